@@ -1,3 +1,12 @@
-fn main() {
-    println!("lkalert");
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    let cli = lkalert::cli::Cli::parse();
+    match lkalert::cli::run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
 }

@@ -1,0 +1,1 @@
+//! The vehicle's CAN/openpilot signals at a frame's time.

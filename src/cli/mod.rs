@@ -1,0 +1,34 @@
+//! The `lkalert` command line. Each subcommand lives in its own module.
+
+use clap::{Parser, Subcommand};
+
+pub mod guidance;
+pub mod serve;
+pub mod vlm;
+
+#[derive(Debug, Parser)]
+#[command(name = "lkalert", version, about = "Lane Keeping Assist failure alerts")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the vision-language model by hand (check a checkpoint).
+    #[command(subcommand)]
+    Vlm(vlm::VlmCommand),
+    /// Compute LaneNet guidance images for frames.
+    Guidance(guidance::GuidanceArgs),
+    /// Serve POST /predict.
+    Serve(serve::ServeArgs),
+}
+
+/// Runs the parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Vlm(cmd) => vlm::run(cmd),
+        Command::Guidance(args) => guidance::run(args),
+        Command::Serve(args) => serve::run(args),
+    }
+}

@@ -1,0 +1,1 @@
+//! LaneNet guidance: binary lane mask and instance-embedding image for each frame.

@@ -1,0 +1,1 @@
+//! The alerting HTTP service.
