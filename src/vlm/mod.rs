@@ -1,1 +1,23 @@
 //! Qwen2-VL / Qwen2.5-VL inference on candle, numerically equal to transformers.
+//!
+//! - [`config`]: `config.json` in both layouts.
+//! - [`weights`]: memory-mapped safetensors, both tensor-name conventions, shape checks.
+//! - [`lora`]: PEFT LoRA adapters merged into the decoder at load.
+//! - [`vision`]: the Qwen2-VL and Qwen2.5-VL vision towers.
+//! - [`rope_index`]: the 3-D M-RoPE positions of a prompt.
+//! - [`text`]: the Qwen2 decoder with M-RoPE and a KV cache.
+//! - [`model`]: vision + decoder over a left-padded batch.
+//! - [`generate`]: batched greedy decoding and the alert probability.
+
+pub mod config;
+pub mod generate;
+pub mod lora;
+pub mod model;
+pub mod rope_index;
+pub mod text;
+pub mod vision;
+pub mod weights;
+
+pub use config::{Family, VlmConfig};
+pub use generate::{greedy_batch, DecodeTokens, GreedyOutput, StageTimings};
+pub use model::{PromptInput, Qwen2Vl};

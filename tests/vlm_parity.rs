@@ -1,0 +1,220 @@
+//! Parity of the candle Qwen2-VL / Qwen2.5-VL with transformers (+ peft), on the tiny random
+//! checkpoints and expected outputs in `tests/fixtures/vlm/` (made by
+//! `tools/make_vlm_fixtures.py`; see its README for the layout).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use lkalert::vlm::lora::LoraAdapter;
+use lkalert::vlm::{greedy_batch, DecodeTokens, PromptInput, Qwen2Vl};
+use serde_json::Value;
+
+const KINDS: [&str; 2] = ["qwen2_5_vl_tiny", "qwen2_vl_tiny"];
+const CASES: [&str; 3] = ["a_lkalert", "b_single", "c_batch"];
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/vlm")
+}
+
+fn manifest() -> Value {
+    let text = std::fs::read_to_string(fixtures().join("expected/manifest.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+fn decode_tokens() -> DecodeTokens {
+    let m = manifest();
+    let special = &m["special_token_ids"];
+    DecodeTokens {
+        stop: vec![
+            special["<|im_end|>"].as_u64().unwrap() as u32,
+            special["<|endoftext|>"].as_u64().unwrap() as u32,
+        ],
+        yes: m["yes_id"].as_u64().unwrap() as u32,
+        no: m["no_id"].as_u64().unwrap() as u32,
+    }
+}
+
+fn load(kind: &str, lora: bool, dtype: DType) -> Qwen2Vl {
+    let adapter = lora.then(|| LoraAdapter::from_dir(&fixtures().join(format!("{kind}_lora"))).unwrap());
+    Qwen2Vl::load(&fixtures().join(kind), adapter, dtype, &Device::Cpu).unwrap()
+}
+
+/// One expected case: its tensors and its JSON summary.
+struct Case {
+    tensors: HashMap<String, Tensor>,
+    meta: Value,
+    images: HashMap<String, Tensor>,
+}
+
+impl Case {
+    fn read(kind: &str, variant: &str, case: &str) -> Self {
+        let dir = fixtures().join("expected").join(kind);
+        let base = dir.join(variant);
+        let tensors = candle_core::safetensors::load(base.join(format!("{case}.safetensors")), &Device::Cpu).unwrap();
+        let meta = serde_json::from_str(&std::fs::read_to_string(base.join(format!("{case}.json"))).unwrap()).unwrap();
+        let images = candle_core::safetensors::load(dir.join("images.safetensors"), &Device::Cpu).unwrap();
+        Self { tensors, meta, images }
+    }
+
+    fn rows(&self) -> usize {
+        self.meta["rows"].as_array().unwrap().len()
+    }
+
+    fn tensor(&self, name: &str) -> &Tensor {
+        self.tensors.get(name).unwrap_or_else(|| panic!("fixture tensor {name}"))
+    }
+
+    fn ids(&self, name: &str) -> Vec<u32> {
+        self.tensor(name).to_vec1::<i64>().unwrap().into_iter().map(|v| v as u32).collect()
+    }
+
+    fn f32s(&self, name: &str) -> Vec<f32> {
+        self.tensor(name).flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    fn prompt(&self, row: usize) -> PromptInput {
+        let names = self.meta["rows"][row]["images"].as_array().unwrap();
+        let mut pixel_values = Vec::new();
+        let mut grids = Vec::new();
+        for name in names {
+            let name = name.as_str().unwrap();
+            pixel_values.extend(self.images[&format!("{name}.pixel_values")].flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let g = self.images[&format!("{name}.image_grid_thw")].to_vec1::<i64>().unwrap();
+            grids.push([g[0] as usize, g[1] as usize, g[2] as usize]);
+        }
+        let expected_grids: Vec<Vec<i64>> = self.tensor(&format!("{row}.image_grid_thw")).to_vec2().unwrap();
+        let as_i64: Vec<Vec<i64>> = grids.iter().map(|g| g.iter().map(|&v| v as i64).collect()).collect();
+        assert_eq!(as_i64, expected_grids, "row {row} grids");
+        PromptInput { input_ids: self.ids(&format!("{row}.input_ids")), pixel_values, grids }
+    }
+
+    fn yes_probability(&self, row: usize) -> f64 {
+        self.meta["rows"][row]["yes_probability"].as_f64().unwrap()
+    }
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+#[test]
+fn image_embeddings_and_positions_match_transformers() {
+    for kind in KINDS {
+        let model = load(kind, false, DType::F32);
+        for case_name in CASES {
+            let case = Case::read(kind, "base", case_name);
+            for row in 0..case.rows() {
+                let prompt = case.prompt(row);
+                let embeds = model.image_embeddings(&prompt.pixel_values, &prompt.grids).unwrap();
+                let expected = case.tensor(&format!("{row}.image_embeds"));
+                assert_eq!(embeds.dims(), expected.dims(), "{kind} {case_name} {row}");
+                let diff = max_abs_diff(&embeds.flatten_all().unwrap().to_vec1().unwrap(), &case.f32s(&format!("{row}.image_embeds")));
+                assert!(diff < 1e-4, "{kind} {case_name} row {row}: image embeds differ by {diff}");
+
+                let pos = model.positions(&prompt).unwrap();
+                let expected: Vec<Vec<i64>> = case.tensor(&format!("{row}.position_ids")).to_vec2().unwrap();
+                assert_eq!(pos.axes.to_vec(), expected, "{kind} {case_name} row {row}: position ids");
+                let delta = case.tensor(&format!("{row}.rope_deltas")).to_vec1::<i64>().unwrap()[0];
+                assert_eq!(pos.delta(), delta, "{kind} {case_name} row {row}: rope delta");
+            }
+        }
+    }
+}
+
+/// Each prompt alone: last-position logits, greedy tokens and yes-probability.
+fn check_alone(kind: &str, lora: bool) {
+    let variant = if lora { "lora" } else { "base" };
+    let model = load(kind, lora, DType::F32);
+    let tokens = decode_tokens();
+    for case_name in CASES {
+        let case = Case::read(kind, variant, case_name);
+        for row in 0..case.rows() {
+            let prompt = case.prompt(row);
+            let expected_ids = case.ids(&format!("{row}.generated_ids"));
+            let (out, timings) = greedy_batch(&model, &[prompt], &[expected_ids.len()], &tokens).unwrap();
+            let what = format!("{kind} {variant} {case_name} row {row}");
+            let diff = max_abs_diff(&out[0].first_logits, &case.f32s(&format!("{row}.last_logits")));
+            assert!(diff < 1e-4, "{what}: last logits differ by {diff}");
+            assert_eq!(out[0].token_ids, expected_ids, "{what}: greedy tokens");
+            let p = out[0].yes_probability;
+            assert!((p - case.yes_probability(row)).abs() < 1e-5, "{what}: yes_probability {p} vs {}", case.yes_probability(row));
+            assert_eq!(timings.decode_steps, expected_ids.len() - 1, "{what}");
+        }
+    }
+}
+
+#[test]
+fn qwen2_5_vl_matches_transformers() {
+    check_alone("qwen2_5_vl_tiny", false);
+}
+
+#[test]
+fn qwen2_vl_matches_transformers() {
+    check_alone("qwen2_vl_tiny", false);
+}
+
+#[test]
+fn qwen2_5_vl_lora_matches_peft() {
+    check_alone("qwen2_5_vl_tiny", true);
+}
+
+#[test]
+fn qwen2_vl_lora_matches_peft() {
+    check_alone("qwen2_vl_tiny", true);
+}
+
+/// Two prompts of different lengths and image sizes in one forward give each one's own result.
+#[test]
+fn batched_equals_unbatched() {
+    let tokens = decode_tokens();
+    for kind in KINDS {
+        for (variant, lora) in [("base", false), ("lora", true)] {
+            let model = load(kind, lora, DType::F32);
+            let case = Case::read(kind, variant, "c_batch");
+            let prompts: Vec<PromptInput> = (0..case.rows()).map(|r| case.prompt(r)).collect();
+            assert_ne!(prompts[0].input_ids.len(), prompts[1].input_ids.len());
+            // Different budgets per row exercise the per-row stop.
+            let budgets = [12, 7];
+            let (batched, _) = greedy_batch(&model, &prompts, &budgets, &tokens).unwrap();
+            for row in 0..case.rows() {
+                let what = format!("{kind} {variant} row {row}");
+                let (alone, _) = greedy_batch(&model, &prompts[row..=row], &budgets[row..=row], &tokens).unwrap();
+                assert_eq!(batched[row].token_ids, alone[0].token_ids, "{what}");
+                let expected = case.ids(&format!("{row}.generated_ids"));
+                let n = budgets[row].min(expected.len());
+                assert_eq!(batched[row].token_ids, expected[..n], "{what}");
+                let diff = max_abs_diff(&batched[row].first_logits, &alone[0].first_logits);
+                assert!(diff < 1e-5, "{what}: batched logits differ from alone by {diff}");
+                assert!((batched[row].yes_probability - alone[0].yes_probability).abs() < 1e-6, "{what}");
+            }
+            // transformers' own left-padded batch gives the same tokens.
+            let padded: Vec<Vec<i64>> = case.tensor("padded.generated_ids").to_vec2().unwrap();
+            let full = greedy_batch(&model, &prompts, &[12, 12], &tokens).unwrap().0;
+            for (row, out) in full.iter().enumerate() {
+                let expected: Vec<u32> = padded[row][..out.token_ids.len()].iter().map(|&v| v as u32).collect();
+                assert_eq!(out.token_ids, expected, "{kind} {variant} row {row} vs padded transformers batch");
+            }
+        }
+    }
+}
+
+/// bf16 and f16 run and stay near the f32 result (tokens may differ after rounding).
+#[test]
+fn half_precision_is_close_to_f32() {
+    let tokens = decode_tokens();
+    let case = Case::read("qwen2_5_vl_tiny", "base", "b_single");
+    let prompt = case.prompt(0);
+    let reference = case.f32s("0.last_logits");
+    let spread = reference.iter().cloned().fold(f32::MIN, f32::max) - reference.iter().cloned().fold(f32::MAX, f32::min);
+    for dtype in [DType::BF16, DType::F16] {
+        let model = load("qwen2_5_vl_tiny", false, dtype);
+        let (out, _) = greedy_batch(&model, &[prompt.clone()], &[4], &tokens).unwrap();
+        let diff = max_abs_diff(&out[0].first_logits, &reference);
+        assert!(out[0].first_logits.iter().all(|v| v.is_finite()), "{dtype:?}: non-finite logits");
+        assert!(diff < 0.05 * spread, "{dtype:?}: logits differ by {diff} (spread {spread})");
+        assert!((out[0].yes_probability - case.yes_probability(0)).abs() < 0.05, "{dtype:?} yes_probability");
+        assert_eq!(out[0].token_ids.len(), 4);
+    }
+}
