@@ -137,6 +137,7 @@ fn check_alone(kind: &str, lora: bool) {
             let what = format!("{kind} {variant} {case_name} row {row}");
             let diff = max_abs_diff(&out[0].first_logits, &case.f32s(&format!("{row}.last_logits")));
             assert!(diff < 1e-4, "{what}: last logits differ by {diff}");
+            eprintln!("{what}: max |logit diff| {diff:.2e}, yes_probability diff {:.2e}", (out[0].yes_probability - case.yes_probability(row)).abs());
             assert_eq!(out[0].token_ids, expected_ids, "{what}: greedy tokens");
             let p = out[0].yes_probability;
             assert!((p - case.yes_probability(row)).abs() < 1e-5, "{what}: yes_probability {p} vs {}", case.yes_probability(row));
@@ -217,4 +218,168 @@ fn half_precision_is_close_to_f32() {
         assert!((out[0].yes_probability - case.yes_probability(0)).abs() < 0.05, "{dtype:?} yes_probability");
         assert_eq!(out[0].token_ids.len(), 4);
     }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Bad input gives an error that says what is wrong, never a panic.
+
+/// A scratch copy of the Qwen2.5-VL checkpoint that a test may break.
+fn scratch_checkpoint(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("vlm_{name}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    for entry in std::fs::read_dir(fixtures().join("qwen2_5_vl_tiny")).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), dir.join(entry.file_name())).unwrap();
+    }
+    dir
+}
+
+fn load_err(dir: &Path) -> String {
+    match Qwen2Vl::load(dir, None, DType::F32, &Device::Cpu) {
+        Ok(_) => panic!("loading {} should fail", dir.display()),
+        Err(e) => format!("{e:#}"),
+    }
+}
+
+fn edit_config(dir: &Path, edit: impl FnOnce(&mut Value)) {
+    let path = dir.join("config.json");
+    let mut cfg: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    edit(&mut cfg);
+    std::fs::write(path, cfg.to_string()).unwrap();
+}
+
+/// Rewrites model.safetensors with `edit` applied to the tensor map.
+fn edit_weights(dir: &Path, edit: impl FnOnce(&mut HashMap<String, Tensor>)) {
+    let path = dir.join("model.safetensors");
+    let mut tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    edit(&mut tensors);
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+}
+
+#[test]
+fn broken_checkpoints_are_clear_errors() {
+    let dir = scratch_checkpoint("no_config");
+    std::fs::remove_file(dir.join("config.json")).unwrap();
+    let err = load_err(&dir);
+    assert!(err.contains("config.json"), "{err}");
+
+    let dir = scratch_checkpoint("bad_json");
+    std::fs::write(dir.join("config.json"), "{\"model_type\": \"qwen2_5_vl\",").unwrap();
+    let err = load_err(&dir);
+    assert!(err.contains("not valid JSON"), "{err}");
+
+    let dir = scratch_checkpoint("model_type");
+    edit_config(&dir, |c| c["model_type"] = "qwen3_vl".into());
+    let err = load_err(&dir);
+    assert!(err.contains("unsupported model_type `qwen3_vl`"), "{err}");
+
+    let dir = scratch_checkpoint("no_weights");
+    std::fs::remove_file(dir.join("model.safetensors")).unwrap();
+    let err = load_err(&dir);
+    assert!(err.contains("no model.safetensors"), "{err}");
+
+    let dir = scratch_checkpoint("truncated_weights");
+    std::fs::write(dir.join("model.safetensors"), b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":").unwrap();
+    let err = load_err(&dir);
+    assert!(err.contains("safetensors"), "{err}");
+
+    let name = "model.layers.1.self_attn.k_proj.weight";
+    let dir = scratch_checkpoint("wrong_shape");
+    edit_weights(&dir, |t| {
+        let w = t[name].narrow(0, 0, 16).unwrap();
+        t.insert(name.to_string(), w);
+    });
+    let err = load_err(&dir);
+    assert!(err.contains(&format!("tensor `{name}` has shape [16, 64], expected [32, 64]")), "{err}");
+
+    let name = "visual.blocks.2.attn.qkv.bias";
+    let dir = scratch_checkpoint("missing_tensor");
+    edit_weights(&dir, |t| {
+        t.remove(name);
+    });
+    let err = load_err(&dir);
+    assert!(err.contains(&format!("tensor `{name}` is missing")), "{err}");
+
+    let dir = scratch_checkpoint("untied_without_head");
+    edit_config(&dir, |c| c["tie_word_embeddings"] = false.into());
+    let err = load_err(&dir);
+    assert!(err.contains("lm_head"), "{err}");
+}
+
+#[test]
+fn bad_prompts_are_clear_errors() {
+    let tokens = decode_tokens();
+    let case = Case::read("qwen2_5_vl_tiny", "base", "b_single");
+    let prompt = case.prompt(0);
+
+    let dir = scratch_checkpoint("short_context");
+    edit_config(&dir, |c| c["max_position_embeddings"] = 40.into());
+    let model = Qwen2Vl::load(&dir, None, DType::F32, &Device::Cpu).unwrap();
+    let err = format!("{:#}", greedy_batch(&model, &[prompt.clone()], &[4], &tokens).unwrap_err());
+    assert!(err.contains("longer than the model's context of 40"), "{err}");
+
+    let model = load("qwen2_5_vl_tiny", false, DType::F32);
+    let mut no_image = prompt.clone();
+    no_image.grids.clear();
+    no_image.pixel_values.clear();
+    let err = format!("{:#}", greedy_batch(&model, &[no_image], &[4], &tokens).unwrap_err());
+    assert!(err.contains("more image-token runs"), "{err}");
+
+    let mut short_pixels = prompt.clone();
+    short_pixels.pixel_values.truncate(1176 * 3);
+    let err = format!("{:#}", greedy_batch(&model, &[short_pixels], &[4], &tokens).unwrap_err());
+    assert!(err.contains("pixel_values"), "{err}");
+
+    let mut bad_token = prompt.clone();
+    bad_token.input_ids[0] = 100_000;
+    let err = format!("{:#}", greedy_batch(&model, &[bad_token], &[4], &tokens).unwrap_err());
+    assert!(err.contains("outside the vocabulary"), "{err}");
+}
+
+#[test]
+fn broken_adapters_are_clear_errors() {
+    let adapter = |name: &str| -> PathBuf {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("lora_{name}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        for file in ["adapter_config.json", "adapter_model.safetensors"] {
+            std::fs::copy(fixtures().join("qwen2_vl_tiny_lora").join(file), dir.join(file)).unwrap();
+        }
+        dir
+    };
+    let err = |dir: &Path| format!("{:#}", LoraAdapter::from_dir(dir).err().expect("adapter should fail"));
+
+    let dir = adapter("no_weights");
+    std::fs::remove_file(dir.join("adapter_model.safetensors")).unwrap();
+    assert!(err(&dir).contains("adapter_model.safetensors"), "{}", err(&dir));
+
+    let dir = adapter("dora");
+    let path = dir.join("adapter_config.json");
+    let mut cfg: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    cfg["use_dora"] = true.into();
+    std::fs::write(&path, cfg.to_string()).unwrap();
+    assert!(err(&dir).contains("DoRA"), "{}", err(&dir));
+
+    let dir = adapter("bad_rank");
+    let path = dir.join("adapter_config.json");
+    let mut cfg: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    cfg["r"] = 8.into();
+    std::fs::write(&path, cfg.to_string()).unwrap();
+    assert!(err(&dir).contains("rank r = 8"), "{}", err(&dir));
+
+    // An adapter for a model with more layers than this decoder has.
+    let dir = adapter("extra_layer");
+    let path = dir.join("adapter_model.safetensors");
+    let mut t = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    let extra: Vec<(String, Tensor)> = t
+        .iter()
+        .filter(|(k, _)| k.contains("layers.1."))
+        .map(|(k, v)| (k.replace("layers.1.", "layers.9."), v.clone()))
+        .collect();
+    t.extend(extra);
+    candle_core::safetensors::save(&t, &path).unwrap();
+    let lora = LoraAdapter::from_dir(&dir).unwrap();
+    let e = Qwen2Vl::load(&fixtures().join("qwen2_vl_tiny"), Some(lora), DType::F32, &Device::Cpu).err().unwrap();
+    assert!(format!("{e:#}").contains("layers.9."), "{e:#}");
 }
