@@ -426,6 +426,8 @@ def write_adapter(model, adapter_dir: Path, seed: int, rslora: bool, regex_targe
     cfg_path = adapter_dir / "adapter_config.json"
     adapter_cfg = json.loads(cfg_path.read_text())
     adapter_cfg["base_model_name_or_path"] = adapter_dir.name.removesuffix("_lora")
+    if isinstance(adapter_cfg["target_modules"], list):  # PEFT keeps a set: make the file reproducible
+        adapter_cfg["target_modules"] = sorted(adapter_cfg["target_modules"])
     cfg_path.write_text(json.dumps(adapter_cfg, indent=2, sort_keys=True) + "\n")
     # Leave the base model untouched for the caller.
     peft_model.unload()
