@@ -671,6 +671,28 @@ def build_checkpoint(kind: str, tok: Tokenizer, ids: dict[str, int], seed: int):
     return loaded, model_cls, proc
 
 
+RESIZE_CHECKS = [(50, 90), (130, 200), (84, 61), (23, 140)]  # (h, w): down, up, mixed, one axis
+
+
+def write_resize_checks(img: Image.Image) -> None:
+    """PIL bicubic on the lossless synthetic PNG: a bit-exact check of a resampler, free of any
+    JPEG-decoder differences."""
+    rgb = img.convert("RGB")
+    tensors = {f"{h}x{w}": np.ascontiguousarray(np.asarray(rgb.resize((w, h), resample=Image.BICUBIC)))
+               for h, w in RESIZE_CHECKS}
+    save_np(tensors, str(OUT / "expected" / "resize_checks.safetensors"))
+
+
+def write_decoded_jpegs(images) -> None:
+    """PIL's (libjpeg-turbo's) decode of the JPEG inputs, stored lossless: JPEG decoders differ by
+    a level or two, so the resize/normalise parity is checked from these exact pixels."""
+    out = OUT / "expected" / "decoded"
+    out.mkdir(parents=True, exist_ok=True)
+    for name, path in IMAGES.items():
+        if path.endswith(".jpg"):
+            images[name].convert("RGB").save(out / f"{name}.png", optimize=True)
+
+
 def make_attempt(kind, tok, ids, images, seed, rslora, regex) -> dict:
     model, model_cls, proc = build_checkpoint(kind, tok, ids, seed)
     img_t = image_fixtures(proc, images)
@@ -749,6 +771,8 @@ def main() -> None:
                           for c, m in s.items()} for v, s in (("base", base), ("lora", lora))},
         }
         print(kind, json.dumps(manifest["checkpoints"][kind]["cases"]["base"]["a_lkalert"]), flush=True)
+    write_resize_checks(images["synthetic"])
+    write_decoded_jpegs(images)
     (OUT / "expected" / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     total = sum(f.stat().st_size for f in OUT.rglob("*") if f.is_file())
     print(f"fixtures: {total / 1e6:.2f} MB in {OUT.relative_to(REPO)}")
