@@ -3,6 +3,8 @@
 //! - [`config`]: `config.json` in both layouts.
 //! - [`weights`]: memory-mapped safetensors, both tensor-name conventions, shape checks.
 //! - [`lora`]: PEFT LoRA adapters merged into the decoder at load.
+//! - [`image_processor`]: transformers' Qwen2-VL image processor (smart_resize, patchify).
+//! - [`prompt`]: the checkpoint's tokenizer and chat template.
 //! - [`vision`]: the Qwen2-VL and Qwen2.5-VL vision towers.
 //! - [`rope_index`]: the 3-D M-RoPE positions of a prompt.
 //! - [`text`]: the Qwen2 decoder with M-RoPE and a KV cache.
@@ -11,8 +13,10 @@
 
 pub mod config;
 pub mod generate;
+pub mod image_processor;
 pub mod lora;
 pub mod model;
+pub mod prompt;
 pub mod rope_index;
 pub mod text;
 pub mod vision;
