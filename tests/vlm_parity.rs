@@ -36,7 +36,8 @@ fn decode_tokens() -> DecodeTokens {
 }
 
 fn load(kind: &str, lora: bool, dtype: DType) -> Qwen2Vl {
-    let adapter = lora.then(|| LoraAdapter::from_dir(&fixtures().join(format!("{kind}_lora"))).unwrap());
+    let adapter =
+        lora.then(|| LoraAdapter::from_dir(&fixtures().join(format!("{kind}_lora"))).unwrap());
     Qwen2Vl::load(&fixtures().join(kind), adapter, dtype, &Device::Cpu).unwrap()
 }
 
@@ -51,10 +52,20 @@ impl Case {
     fn read(kind: &str, variant: &str, case: &str) -> Self {
         let dir = fixtures().join("expected").join(kind);
         let base = dir.join(variant);
-        let tensors = candle_core::safetensors::load(base.join(format!("{case}.safetensors")), &Device::Cpu).unwrap();
-        let meta = serde_json::from_str(&std::fs::read_to_string(base.join(format!("{case}.json"))).unwrap()).unwrap();
-        let images = candle_core::safetensors::load(dir.join("images.safetensors"), &Device::Cpu).unwrap();
-        Self { tensors, meta, images }
+        let tensors =
+            candle_core::safetensors::load(base.join(format!("{case}.safetensors")), &Device::Cpu)
+                .unwrap();
+        let meta = serde_json::from_str(
+            &std::fs::read_to_string(base.join(format!("{case}.json"))).unwrap(),
+        )
+        .unwrap();
+        let images =
+            candle_core::safetensors::load(dir.join("images.safetensors"), &Device::Cpu).unwrap();
+        Self {
+            tensors,
+            meta,
+            images,
+        }
     }
 
     fn rows(&self) -> usize {
@@ -62,15 +73,26 @@ impl Case {
     }
 
     fn tensor(&self, name: &str) -> &Tensor {
-        self.tensors.get(name).unwrap_or_else(|| panic!("fixture tensor {name}"))
+        self.tensors
+            .get(name)
+            .unwrap_or_else(|| panic!("fixture tensor {name}"))
     }
 
     fn ids(&self, name: &str) -> Vec<u32> {
-        self.tensor(name).to_vec1::<i64>().unwrap().into_iter().map(|v| v as u32).collect()
+        self.tensor(name)
+            .to_vec1::<i64>()
+            .unwrap()
+            .into_iter()
+            .map(|v| v as u32)
+            .collect()
     }
 
     fn f32s(&self, name: &str) -> Vec<f32> {
-        self.tensor(name).flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        self.tensor(name)
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
     }
 
     fn prompt(&self, row: usize) -> PromptInput {
@@ -79,14 +101,32 @@ impl Case {
         let mut grids = Vec::new();
         for name in names {
             let name = name.as_str().unwrap();
-            pixel_values.extend(self.images[&format!("{name}.pixel_values")].flatten_all().unwrap().to_vec1::<f32>().unwrap());
-            let g = self.images[&format!("{name}.image_grid_thw")].to_vec1::<i64>().unwrap();
+            pixel_values.extend(
+                self.images[&format!("{name}.pixel_values")]
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
+            );
+            let g = self.images[&format!("{name}.image_grid_thw")]
+                .to_vec1::<i64>()
+                .unwrap();
             grids.push([g[0] as usize, g[1] as usize, g[2] as usize]);
         }
-        let expected_grids: Vec<Vec<i64>> = self.tensor(&format!("{row}.image_grid_thw")).to_vec2().unwrap();
-        let as_i64: Vec<Vec<i64>> = grids.iter().map(|g| g.iter().map(|&v| v as i64).collect()).collect();
+        let expected_grids: Vec<Vec<i64>> = self
+            .tensor(&format!("{row}.image_grid_thw"))
+            .to_vec2()
+            .unwrap();
+        let as_i64: Vec<Vec<i64>> = grids
+            .iter()
+            .map(|g| g.iter().map(|&v| v as i64).collect())
+            .collect();
         assert_eq!(as_i64, expected_grids, "row {row} grids");
-        PromptInput { input_ids: self.ids(&format!("{row}.input_ids")), pixel_values, grids }
+        PromptInput {
+            input_ids: self.ids(&format!("{row}.input_ids")),
+            pixel_values,
+            grids,
+        }
     }
 
     fn yes_probability(&self, row: usize) -> f64 {
@@ -96,7 +136,10 @@ impl Case {
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 #[test]
@@ -107,17 +150,39 @@ fn image_embeddings_and_positions_match_transformers() {
             let case = Case::read(kind, "base", case_name);
             for row in 0..case.rows() {
                 let prompt = case.prompt(row);
-                let embeds = model.image_embeddings(&prompt.pixel_values, &prompt.grids).unwrap();
+                let embeds = model
+                    .image_embeddings(&prompt.pixel_values, &prompt.grids)
+                    .unwrap();
                 let expected = case.tensor(&format!("{row}.image_embeds"));
                 assert_eq!(embeds.dims(), expected.dims(), "{kind} {case_name} {row}");
-                let diff = max_abs_diff(&embeds.flatten_all().unwrap().to_vec1().unwrap(), &case.f32s(&format!("{row}.image_embeds")));
-                assert!(diff < 1e-4, "{kind} {case_name} row {row}: image embeds differ by {diff}");
+                let diff = max_abs_diff(
+                    &embeds.flatten_all().unwrap().to_vec1().unwrap(),
+                    &case.f32s(&format!("{row}.image_embeds")),
+                );
+                assert!(
+                    diff < 1e-4,
+                    "{kind} {case_name} row {row}: image embeds differ by {diff}"
+                );
 
                 let pos = model.positions(&prompt).unwrap();
-                let expected: Vec<Vec<i64>> = case.tensor(&format!("{row}.position_ids")).to_vec2().unwrap();
-                assert_eq!(pos.axes.to_vec(), expected, "{kind} {case_name} row {row}: position ids");
-                let delta = case.tensor(&format!("{row}.rope_deltas")).to_vec1::<i64>().unwrap()[0];
-                assert_eq!(pos.delta(), delta, "{kind} {case_name} row {row}: rope delta");
+                let expected: Vec<Vec<i64>> = case
+                    .tensor(&format!("{row}.position_ids"))
+                    .to_vec2()
+                    .unwrap();
+                assert_eq!(
+                    pos.axes.to_vec(),
+                    expected,
+                    "{kind} {case_name} row {row}: position ids"
+                );
+                let delta = case
+                    .tensor(&format!("{row}.rope_deltas"))
+                    .to_vec1::<i64>()
+                    .unwrap()[0];
+                assert_eq!(
+                    pos.delta(),
+                    delta,
+                    "{kind} {case_name} row {row}: rope delta"
+                );
             }
         }
     }
@@ -133,14 +198,25 @@ fn check_alone(kind: &str, lora: bool) {
         for row in 0..case.rows() {
             let prompt = case.prompt(row);
             let expected_ids = case.ids(&format!("{row}.generated_ids"));
-            let (out, timings) = greedy_batch(&model, &[prompt], &[expected_ids.len()], &tokens).unwrap();
+            let (out, timings) =
+                greedy_batch(&model, &[prompt], &[expected_ids.len()], &tokens).unwrap();
             let what = format!("{kind} {variant} {case_name} row {row}");
-            let diff = max_abs_diff(&out[0].first_logits, &case.f32s(&format!("{row}.last_logits")));
+            let diff = max_abs_diff(
+                &out[0].first_logits,
+                &case.f32s(&format!("{row}.last_logits")),
+            );
             assert!(diff < 1e-4, "{what}: last logits differ by {diff}");
-            eprintln!("{what}: max |logit diff| {diff:.2e}, yes_probability diff {:.2e}", (out[0].yes_probability - case.yes_probability(row)).abs());
+            eprintln!(
+                "{what}: max |logit diff| {diff:.2e}, yes_probability diff {:.2e}",
+                (out[0].yes_probability - case.yes_probability(row)).abs()
+            );
             assert_eq!(out[0].token_ids, expected_ids, "{what}: greedy tokens");
             let p = out[0].yes_probability;
-            assert!((p - case.yes_probability(row)).abs() < 1e-5, "{what}: yes_probability {p} vs {}", case.yes_probability(row));
+            assert!(
+                (p - case.yes_probability(row)).abs() < 1e-5,
+                "{what}: yes_probability {p} vs {}",
+                case.yes_probability(row)
+            );
             assert_eq!(timings.decode_steps, expected_ids.len() - 1, "{what}");
         }
     }
@@ -181,21 +257,37 @@ fn batched_equals_unbatched() {
             let (batched, _) = greedy_batch(&model, &prompts, &budgets, &tokens).unwrap();
             for row in 0..case.rows() {
                 let what = format!("{kind} {variant} row {row}");
-                let (alone, _) = greedy_batch(&model, &prompts[row..=row], &budgets[row..=row], &tokens).unwrap();
+                let (alone, _) =
+                    greedy_batch(&model, &prompts[row..=row], &budgets[row..=row], &tokens)
+                        .unwrap();
                 assert_eq!(batched[row].token_ids, alone[0].token_ids, "{what}");
                 let expected = case.ids(&format!("{row}.generated_ids"));
                 let n = budgets[row].min(expected.len());
                 assert_eq!(batched[row].token_ids, expected[..n], "{what}");
                 let diff = max_abs_diff(&batched[row].first_logits, &alone[0].first_logits);
-                assert!(diff < 1e-5, "{what}: batched logits differ from alone by {diff}");
-                assert!((batched[row].yes_probability - alone[0].yes_probability).abs() < 1e-6, "{what}");
+                assert!(
+                    diff < 1e-5,
+                    "{what}: batched logits differ from alone by {diff}"
+                );
+                assert!(
+                    (batched[row].yes_probability - alone[0].yes_probability).abs() < 1e-6,
+                    "{what}"
+                );
             }
             // transformers' own left-padded batch gives the same tokens.
             let padded: Vec<Vec<i64>> = case.tensor("padded.generated_ids").to_vec2().unwrap();
-            let full = greedy_batch(&model, &prompts, &[12, 12], &tokens).unwrap().0;
+            let full = greedy_batch(&model, &prompts, &[12, 12], &tokens)
+                .unwrap()
+                .0;
             for (row, out) in full.iter().enumerate() {
-                let expected: Vec<u32> = padded[row][..out.token_ids.len()].iter().map(|&v| v as u32).collect();
-                assert_eq!(out.token_ids, expected, "{kind} {variant} row {row} vs padded transformers batch");
+                let expected: Vec<u32> = padded[row][..out.token_ids.len()]
+                    .iter()
+                    .map(|&v| v as u32)
+                    .collect();
+                assert_eq!(
+                    out.token_ids, expected,
+                    "{kind} {variant} row {row} vs padded transformers batch"
+                );
             }
         }
     }
@@ -208,14 +300,24 @@ fn half_precision_is_close_to_f32() {
     let case = Case::read("qwen2_5_vl_tiny", "base", "b_single");
     let prompt = case.prompt(0);
     let reference = case.f32s("0.last_logits");
-    let spread = reference.iter().cloned().fold(f32::MIN, f32::max) - reference.iter().cloned().fold(f32::MAX, f32::min);
+    let spread = reference.iter().cloned().fold(f32::MIN, f32::max)
+        - reference.iter().cloned().fold(f32::MAX, f32::min);
     for dtype in [DType::BF16, DType::F16] {
         let model = load("qwen2_5_vl_tiny", false, dtype);
-        let (out, _) = greedy_batch(&model, &[prompt.clone()], &[4], &tokens).unwrap();
+        let (out, _) = greedy_batch(&model, std::slice::from_ref(&prompt), &[4], &tokens).unwrap();
         let diff = max_abs_diff(&out[0].first_logits, &reference);
-        assert!(out[0].first_logits.iter().all(|v| v.is_finite()), "{dtype:?}: non-finite logits");
-        assert!(diff < 0.05 * spread, "{dtype:?}: logits differ by {diff} (spread {spread})");
-        assert!((out[0].yes_probability - case.yes_probability(0)).abs() < 0.05, "{dtype:?} yes_probability");
+        assert!(
+            out[0].first_logits.iter().all(|v| v.is_finite()),
+            "{dtype:?}: non-finite logits"
+        );
+        assert!(
+            diff < 0.05 * spread,
+            "{dtype:?}: logits differ by {diff} (spread {spread})"
+        );
+        assert!(
+            (out[0].yes_probability - case.yes_probability(0)).abs() < 0.05,
+            "{dtype:?} yes_probability"
+        );
         assert_eq!(out[0].token_ids.len(), 4);
     }
 }
@@ -280,7 +382,11 @@ fn broken_checkpoints_are_clear_errors() {
     assert!(err.contains("no model.safetensors"), "{err}");
 
     let dir = scratch_checkpoint("truncated_weights");
-    std::fs::write(dir.join("model.safetensors"), b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":").unwrap();
+    std::fs::write(
+        dir.join("model.safetensors"),
+        b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":",
+    )
+    .unwrap();
     let err = load_err(&dir);
     assert!(err.contains("safetensors"), "{err}");
 
@@ -291,7 +397,12 @@ fn broken_checkpoints_are_clear_errors() {
         t.insert(name.to_string(), w);
     });
     let err = load_err(&dir);
-    assert!(err.contains(&format!("tensor `{name}` has shape [16, 64], expected [32, 64]")), "{err}");
+    assert!(
+        err.contains(&format!(
+            "tensor `{name}` has shape [16, 64], expected [32, 64]"
+        )),
+        "{err}"
+    );
 
     let name = "visual.blocks.2.attn.qkv.bias";
     let dir = scratch_checkpoint("missing_tensor");
@@ -299,7 +410,10 @@ fn broken_checkpoints_are_clear_errors() {
         t.remove(name);
     });
     let err = load_err(&dir);
-    assert!(err.contains(&format!("tensor `{name}` is missing")), "{err}");
+    assert!(
+        err.contains(&format!("tensor `{name}` is missing")),
+        "{err}"
+    );
 
     let dir = scratch_checkpoint("untied_without_head");
     edit_config(&dir, |c| c["tie_word_embeddings"] = false.into());
@@ -316,24 +430,39 @@ fn bad_prompts_are_clear_errors() {
     let dir = scratch_checkpoint("short_context");
     edit_config(&dir, |c| c["max_position_embeddings"] = 40.into());
     let model = Qwen2Vl::load(&dir, None, DType::F32, &Device::Cpu).unwrap();
-    let err = format!("{:#}", greedy_batch(&model, &[prompt.clone()], &[4], &tokens).unwrap_err());
-    assert!(err.contains("longer than the model's context of 40"), "{err}");
+    let err = format!(
+        "{:#}",
+        greedy_batch(&model, std::slice::from_ref(&prompt), &[4], &tokens).unwrap_err()
+    );
+    assert!(
+        err.contains("longer than the model's context of 40"),
+        "{err}"
+    );
 
     let model = load("qwen2_5_vl_tiny", false, DType::F32);
     let mut no_image = prompt.clone();
     no_image.grids.clear();
     no_image.pixel_values.clear();
-    let err = format!("{:#}", greedy_batch(&model, &[no_image], &[4], &tokens).unwrap_err());
+    let err = format!(
+        "{:#}",
+        greedy_batch(&model, &[no_image], &[4], &tokens).unwrap_err()
+    );
     assert!(err.contains("more image-token runs"), "{err}");
 
     let mut short_pixels = prompt.clone();
     short_pixels.pixel_values.truncate(1176 * 3);
-    let err = format!("{:#}", greedy_batch(&model, &[short_pixels], &[4], &tokens).unwrap_err());
+    let err = format!(
+        "{:#}",
+        greedy_batch(&model, &[short_pixels], &[4], &tokens).unwrap_err()
+    );
     assert!(err.contains("pixel_values"), "{err}");
 
     let mut bad_token = prompt.clone();
     bad_token.input_ids[0] = 100_000;
-    let err = format!("{:#}", greedy_batch(&model, &[bad_token], &[4], &tokens).unwrap_err());
+    let err = format!(
+        "{:#}",
+        greedy_batch(&model, &[bad_token], &[4], &tokens).unwrap_err()
+    );
     assert!(err.contains("outside the vocabulary"), "{err}");
 }
 
@@ -344,15 +473,30 @@ fn broken_adapters_are_clear_errors() {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         for file in ["adapter_config.json", "adapter_model.safetensors"] {
-            std::fs::copy(fixtures().join("qwen2_vl_tiny_lora").join(file), dir.join(file)).unwrap();
+            std::fs::copy(
+                fixtures().join("qwen2_vl_tiny_lora").join(file),
+                dir.join(file),
+            )
+            .unwrap();
         }
         dir
     };
-    let err = |dir: &Path| format!("{:#}", LoraAdapter::from_dir(dir).err().expect("adapter should fail"));
+    let err = |dir: &Path| {
+        format!(
+            "{:#}",
+            LoraAdapter::from_dir(dir)
+                .err()
+                .expect("adapter should fail")
+        )
+    };
 
     let dir = adapter("no_weights");
     std::fs::remove_file(dir.join("adapter_model.safetensors")).unwrap();
-    assert!(err(&dir).contains("adapter_model.safetensors"), "{}", err(&dir));
+    assert!(
+        err(&dir).contains("adapter_model.safetensors"),
+        "{}",
+        err(&dir)
+    );
 
     let dir = adapter("dora");
     let path = dir.join("adapter_config.json");
@@ -380,6 +524,13 @@ fn broken_adapters_are_clear_errors() {
     t.extend(extra);
     candle_core::safetensors::save(&t, &path).unwrap();
     let lora = LoraAdapter::from_dir(&dir).unwrap();
-    let e = Qwen2Vl::load(&fixtures().join("qwen2_vl_tiny"), Some(lora), DType::F32, &Device::Cpu).err().unwrap();
+    let e = Qwen2Vl::load(
+        &fixtures().join("qwen2_vl_tiny"),
+        Some(lora),
+        DType::F32,
+        &Device::Cpu,
+    )
+    .err()
+    .unwrap();
     assert!(format!("{e:#}").contains("layers.9."), "{e:#}");
 }

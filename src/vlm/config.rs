@@ -87,7 +87,8 @@ impl VlmConfig {
         let path = dir.join("config.json");
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("reading model config {}", path.display()))?;
-        Self::from_json_str(&text).with_context(|| format!("parsing model config {}", path.display()))
+        Self::from_json_str(&text)
+            .with_context(|| format!("parsing model config {}", path.display()))
     }
 
     pub fn from_json_str(text: &str) -> Result<Self> {
@@ -103,9 +104,7 @@ impl VlmConfig {
         let family = match model_type {
             "qwen2_vl" => Family::Qwen2Vl,
             "qwen2_5_vl" => Family::Qwen25Vl,
-            other => bail!(
-                "unsupported model_type `{other}` (supported: qwen2_vl, qwen2_5_vl)"
-            ),
+            other => bail!("unsupported model_type `{other}` (supported: qwen2_vl, qwen2_5_vl)"),
         };
         let text = parse_text(root)?;
         let vision_value = root
@@ -142,10 +141,14 @@ impl VlmConfig {
                 bail!("field `{name}` must be positive");
             }
         }
-        if t.hidden_size % t.num_attention_heads != 0 {
-            bail!("hidden_size {} is not a multiple of num_attention_heads {}", t.hidden_size, t.num_attention_heads);
+        if !t.hidden_size.is_multiple_of(t.num_attention_heads) {
+            bail!(
+                "hidden_size {} is not a multiple of num_attention_heads {}",
+                t.hidden_size,
+                t.num_attention_heads
+            );
         }
-        if t.num_attention_heads % t.num_key_value_heads != 0 {
+        if !t.num_attention_heads.is_multiple_of(t.num_key_value_heads) {
             bail!(
                 "num_attention_heads {} is not a multiple of num_key_value_heads {}",
                 t.num_attention_heads,
@@ -159,7 +162,7 @@ impl VlmConfig {
                 t.head_dim() / 2
             );
         }
-        if v.width % v.num_heads != 0 || v.head_dim() % 4 != 0 {
+        if !v.width.is_multiple_of(v.num_heads) || !v.head_dim().is_multiple_of(4) {
             bail!(
                 "vision width {} / num_heads {} must give a head_dim divisible by 4",
                 v.width,
@@ -174,10 +177,16 @@ impl VlmConfig {
             );
         }
         if self.family == Family::Qwen25Vl && v.merged_window_side() == 0 {
-            bail!("vision_config.window_size {} is smaller than one merged patch", v.window_size);
+            bail!(
+                "vision_config.window_size {} is smaller than one merged patch",
+                v.window_size
+            );
         }
         if let Some(bad) = v.fullatt_block_indexes.iter().find(|&&i| i >= v.depth) {
-            bail!("fullatt_block_indexes entry {bad} is out of range for depth {}", v.depth);
+            bail!(
+                "fullatt_block_indexes entry {bad} is out of range for depth {}",
+                v.depth
+            );
         }
         Ok(())
     }
@@ -210,7 +219,11 @@ fn text_usize(root: &Value, key: &str) -> Result<usize> {
 }
 
 fn top_or_text_u32(root: &Value, key: &str, default: u32) -> Result<u32> {
-    match root.get(key).filter(|v| !v.is_null()).or_else(|| text_field(root, key)) {
+    match root
+        .get(key)
+        .filter(|v| !v.is_null())
+        .or_else(|| text_field(root, key))
+    {
         Some(v) => Ok(as_usize(v, key)? as u32),
         None => Ok(default),
     }
@@ -224,16 +237,19 @@ fn parse_text(root: &Value) -> Result<TextConfig> {
     };
     // `rope_scaling` (hub, transformers 4) or `rope_parameters` (transformers 5).
     let rope = text_field(root, "rope_parameters").or_else(|| text_field(root, "rope_scaling"));
-    let mrope_section = rope
-        .and_then(|r| r.get("mrope_section"))
-        .context("field `rope_scaling.mrope_section` (or `rope_parameters.mrope_section`) is missing")?;
+    let mrope_section = rope.and_then(|r| r.get("mrope_section")).context(
+        "field `rope_scaling.mrope_section` (or `rope_parameters.mrope_section`) is missing",
+    )?;
     let mrope_section = mrope_section
         .as_array()
         .context("`mrope_section` must be a list")?
         .iter()
         .map(|v| as_usize(v, "mrope_section"))
         .collect::<Result<Vec<_>>>()?;
-    let rope_theta = match rope.and_then(|r| r.get("rope_theta")).or_else(|| text_field(root, "rope_theta")) {
+    let rope_theta = match rope
+        .and_then(|r| r.get("rope_theta"))
+        .or_else(|| text_field(root, "rope_theta"))
+    {
         Some(v) => as_f64(v, "rope_theta")?,
         None => 1e6,
     };
@@ -242,7 +258,9 @@ fn parse_text(root: &Value) -> Result<TextConfig> {
         None => 1e-5, // transformers' class default
     };
     let tie_word_embeddings = match text_field(root, "tie_word_embeddings") {
-        Some(v) => v.as_bool().context("field `tie_word_embeddings` must be a boolean")?,
+        Some(v) => v
+            .as_bool()
+            .context("field `tie_word_embeddings` must be a boolean")?,
         None => false,
     };
     Ok(TextConfig {
@@ -300,7 +318,11 @@ fn parse_vision(family: Family, v: &Value) -> Result<VisionConfig> {
         }
         Family::Qwen25Vl => {
             let width = vision_usize(v, "hidden_size", None)?;
-            let mut cfg = common(width, vision_usize(v, "intermediate_size", None)?, vision_usize(v, "out_hidden_size", None)?)?;
+            let mut cfg = common(
+                width,
+                vision_usize(v, "intermediate_size", None)?,
+                vision_usize(v, "out_hidden_size", None)?,
+            )?;
             cfg.window_size = vision_usize(v, "window_size", Some(112))?;
             cfg.fullatt_block_indexes = match v.get("fullatt_block_indexes") {
                 Some(list) => list
@@ -339,7 +361,13 @@ mod tests {
         let mut nested = flat_qwen25();
         let obj = nested.as_object_mut().unwrap();
         let mut text = serde_json::Map::new();
-        for key in ["vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers", "tie_word_embeddings"] {
+        for key in [
+            "vocab_size",
+            "hidden_size",
+            "intermediate_size",
+            "num_hidden_layers",
+            "tie_word_embeddings",
+        ] {
             text.insert(key.into(), obj.remove(key).unwrap());
         }
         obj.remove("rope_scaling");
@@ -360,7 +388,12 @@ mod tests {
     fn nested_text_config_shadows_top_level() {
         let mut cfg = flat_qwen25();
         cfg["text_config"] = serde_json::json!({"tie_word_embeddings": false});
-        assert!(!VlmConfig::from_value(&cfg).unwrap().text.tie_word_embeddings);
+        assert!(
+            !VlmConfig::from_value(&cfg)
+                .unwrap()
+                .text
+                .tie_word_embeddings
+        );
     }
 
     #[test]

@@ -68,7 +68,11 @@ pub fn greedy_batch(
     tokens: &DecodeTokens,
 ) -> Result<(Vec<GreedyOutput>, StageTimings)> {
     if prompts.len() != max_new_tokens.len() {
-        bail!("{} prompts but {} max_new_tokens", prompts.len(), max_new_tokens.len());
+        bail!(
+            "{} prompts but {} max_new_tokens",
+            prompts.len(),
+            max_new_tokens.len()
+        );
     }
     let vocab = model.config.text.vocab_size;
     for id in [tokens.yes, tokens.no] {
@@ -116,7 +120,8 @@ pub fn greedy_batch(
             }
             let token = argmax(&step_logits[slot]);
             outputs[row].token_ids.push(token);
-            let finished = tokens.stop.contains(&token) || outputs[row].token_ids.len() >= limits[row];
+            let finished =
+                tokens.stop.contains(&token) || outputs[row].token_ids.len() >= limits[row];
             if !finished {
                 keep.push(slot);
                 step_tokens.push(token);

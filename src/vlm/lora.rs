@@ -62,13 +62,22 @@ impl LoraAdapter {
         let config: AdapterConfig = serde_json::from_str(&text)
             .with_context(|| format!("parsing LoRA config {}", cfg_path.display()))?;
         if let Some(kind) = config.peft_type.as_deref().filter(|k| *k != "LORA") {
-            bail!("{}: peft_type `{kind}` is not supported (only LORA)", cfg_path.display());
+            bail!(
+                "{}: peft_type `{kind}` is not supported (only LORA)",
+                cfg_path.display()
+            );
         }
         if config.use_dora {
-            bail!("{}: DoRA adapters (use_dora) are not supported", cfg_path.display());
+            bail!(
+                "{}: DoRA adapters (use_dora) are not supported",
+                cfg_path.display()
+            );
         }
         if !config.rank_pattern.is_empty() || !config.alpha_pattern.is_empty() {
-            bail!("{}: per-module rank_pattern/alpha_pattern is not supported", cfg_path.display());
+            bail!(
+                "{}: per-module rank_pattern/alpha_pattern is not supported",
+                cfg_path.display()
+            );
         }
         if config.r == 0 {
             bail!("{}: r must be positive", cfg_path.display());
@@ -109,13 +118,21 @@ impl LoraAdapter {
 /// `base_model.model.model.language_model.layers.0.self_attn.q_proj` → `layers.0.self_attn.q_proj`.
 fn decoder_relative(module: &str) -> Option<&str> {
     let inner = module.strip_prefix("base_model.model.").unwrap_or(module);
-    ["model.language_model.", "language_model.model.", "language_model.", "model."]
-        .into_iter()
-        .find_map(|p| inner.strip_prefix(p))
-        .filter(|rest| rest.starts_with("layers."))
+    [
+        "model.language_model.",
+        "language_model.model.",
+        "language_model.",
+        "model.",
+    ]
+    .into_iter()
+    .find_map(|p| inner.strip_prefix(p))
+    .filter(|rest| rest.starts_with("layers."))
 }
 
-fn pair_tensors(tensors: std::collections::HashMap<String, Tensor>, config: &AdapterConfig) -> Result<BTreeMap<String, LoraPair>> {
+fn pair_tensors(
+    tensors: std::collections::HashMap<String, Tensor>,
+    config: &AdapterConfig,
+) -> Result<BTreeMap<String, LoraPair>> {
     let mut a_parts = BTreeMap::new();
     let mut b_parts = BTreeMap::new();
     for (name, tensor) in tensors {
@@ -127,12 +144,17 @@ fn pair_tensors(tensors: std::collections::HashMap<String, Tensor>, config: &Ada
             bail!("tensor `{name}` is not a lora_A/lora_B weight (modules_to_save, LoRA biases and embeddings are not supported)");
         };
         let rel = decoder_relative(module)
-            .with_context(|| format!("tensor `{name}` is not on a decoder layer; only decoder LoRA is supported"))?
+            .with_context(|| {
+                format!("tensor `{name}` is not on a decoder layer; only decoder LoRA is supported")
+            })?
             .to_string();
         check_target(&rel, config).with_context(|| format!("tensor `{name}`"))?;
         let tensor = tensor.to_dtype(DType::F32)?;
         if tensor.rank() != 2 {
-            bail!("tensor `{name}` has shape {:?}, expected a matrix", tensor.dims());
+            bail!(
+                "tensor `{name}` has shape {:?}, expected a matrix",
+                tensor.dims()
+            );
         }
         if is_a {
             a_parts.insert(rel, (name, tensor));
@@ -171,7 +193,10 @@ fn check_target(rel: &str, config: &AdapterConfig) -> Result<()> {
         return Ok(());
     };
     let leaf = rel.rsplit('.').next().unwrap_or(rel);
-    let listed = targets.iter().filter_map(|t| t.as_str()).any(|t| t == leaf || rel.ends_with(&format!(".{t}")));
+    let listed = targets
+        .iter()
+        .filter_map(|t| t.as_str())
+        .any(|t| t == leaf || rel.ends_with(&format!(".{t}")));
     if !listed {
         bail!("module `{rel}` is not in target_modules {targets:?}");
     }
@@ -189,9 +214,16 @@ mod tests {
             "base_model.model.model.layers.3.self_attn.q_proj",
             "base_model.model.language_model.model.layers.3.self_attn.q_proj",
         ] {
-            assert_eq!(decoder_relative(name), Some("layers.3.self_attn.q_proj"), "{name}");
+            assert_eq!(
+                decoder_relative(name),
+                Some("layers.3.self_attn.q_proj"),
+                "{name}"
+            );
         }
-        assert_eq!(decoder_relative("base_model.model.visual.blocks.0.attn.qkv"), None);
+        assert_eq!(
+            decoder_relative("base_model.model.visual.blocks.0.attn.qkv"),
+            None
+        );
     }
 
     #[test]

@@ -10,12 +10,14 @@
 //! - [`text`]: the Qwen2 decoder with M-RoPE and a KV cache.
 //! - [`model`]: vision + decoder over a left-padded batch.
 //! - [`generate`]: batched greedy decoding and the alert probability.
+//! - [`pipeline`]: the [`Vlm`] facade: checkpoint directory in, "images + text → answer".
 
 pub mod config;
 pub mod generate;
 pub mod image_processor;
 pub mod lora;
 pub mod model;
+pub mod pipeline;
 pub mod prompt;
 pub mod rope_index;
 pub mod text;
@@ -25,3 +27,4 @@ pub mod weights;
 pub use config::{Family, VlmConfig};
 pub use generate::{greedy_batch, DecodeTokens, GreedyOutput, StageTimings};
 pub use model::{PromptInput, Qwen2Vl};
+pub use pipeline::{Generation, Request, Vlm};

@@ -42,7 +42,12 @@ pub struct Prefilled {
 
 impl Qwen2Vl {
     /// Loads `dir` (config.json + safetensors), merging `lora` into the decoder.
-    pub fn load(dir: &Path, lora: Option<LoraAdapter>, dtype: DType, device: &Device) -> Result<Self> {
+    pub fn load(
+        dir: &Path,
+        lora: Option<LoraAdapter>,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
         let config = VlmConfig::from_dir(dir)?;
         let weights = Weights::open(dir, dtype, device, lora)?;
         weights.check_lora_used()?;
@@ -79,8 +84,11 @@ impl Qwen2Vl {
     /// Image embeddings `(tokens, hidden)` for the concatenated images of `grids`.
     pub fn image_embeddings(&self, pixel_values: &[f32], grids: &[[usize; 3]]) -> Result<Tensor> {
         let dim = self.vision.patch_dim();
-        if pixel_values.len() % dim != 0 {
-            bail!("pixel_values has {} values, not a multiple of the patch size {dim}", pixel_values.len());
+        if !pixel_values.len().is_multiple_of(dim) {
+            bail!(
+                "pixel_values has {} values, not a multiple of the patch size {dim}",
+                pixel_values.len()
+            );
         }
         let pv = Tensor::from_slice(pixel_values, (pixel_values.len() / dim, dim), &self.device)?;
         self.vision.forward(&pv, grids)
@@ -117,8 +125,15 @@ impl Qwen2Vl {
                     self.max_context()
                 );
             }
-            if let Some(bad) = p.input_ids.iter().find(|&&t| t as usize >= self.config.text.vocab_size) {
-                bail!("prompt {i} has token id {bad}, outside the vocabulary of {}", self.config.text.vocab_size);
+            if let Some(bad) = p
+                .input_ids
+                .iter()
+                .find(|&&t| t as usize >= self.config.text.vocab_size)
+            {
+                bail!(
+                    "prompt {i} has token id {bad}, outside the vocabulary of {}",
+                    self.config.text.vocab_size
+                );
             }
         }
         let started = std::time::Instant::now();
@@ -146,7 +161,11 @@ impl Qwen2Vl {
             batch_positions.push(row_pos);
             for slot in 0..width {
                 let flat = ids.len() as u32;
-                let id = if slot < pad { 0 } else { p.input_ids[slot - pad] };
+                let id = if slot < pad {
+                    0
+                } else {
+                    p.input_ids[slot - pad]
+                };
                 if slot >= pad && id == self.config.image_token_id {
                     gather.push((batch * width) as u32 + next_image);
                     next_image += 1;
@@ -157,11 +176,18 @@ impl Qwen2Vl {
             }
         }
         let ids = Tensor::from_vec(ids, (batch, width), &self.device)?;
-        let token_embeds = self.text.embed(&ids)?.reshape((batch * width, self.config.text.hidden_size))?;
+        let token_embeds = self
+            .text
+            .embed(&ids)?
+            .reshape((batch * width, self.config.text.hidden_size))?;
         let embeds = match image_embeds {
             Some(img) => {
                 if img.dim(0)? != next_image as usize {
-                    bail!("{} image embeddings for {} image tokens", img.dim(0)?, next_image);
+                    bail!(
+                        "{} image embeddings for {} image tokens",
+                        img.dim(0)?,
+                        next_image
+                    );
                 }
                 let table = Tensor::cat(&[&token_embeds, &img.to_dtype(token_embeds.dtype())?], 0)?;
                 let gather = Tensor::from_vec(gather, batch * width, &self.device)?;
@@ -171,7 +197,9 @@ impl Qwen2Vl {
         };
         let embeds = embeds.reshape((batch, width, self.config.text.hidden_size))?;
         let mut cache = KvCache::new(self.text.num_layers(), batch);
-        let hidden = self.text.forward(&embeds, &batch_positions, &valid, &mut cache)?;
+        let hidden = self
+            .text
+            .forward(&embeds, &batch_positions, &valid, &mut cache)?;
         let last = hidden.narrow(1, width - 1, 1)?.squeeze(1)?;
         let logits = self.text.logits(&last)?;
         Ok(Prefilled {
@@ -183,22 +211,36 @@ impl Qwen2Vl {
     }
 
     /// One decoding step: `tokens[b]` at position `positions[b]`; returns `(B, vocab)` logits.
-    pub fn decode_step(&self, tokens: &[u32], positions: &[i64], cache: &mut KvCache) -> Result<Tensor> {
+    pub fn decode_step(
+        &self,
+        tokens: &[u32],
+        positions: &[i64],
+        cache: &mut KvCache,
+    ) -> Result<Tensor> {
         let batch = tokens.len();
         let ids = Tensor::from_slice(tokens, (batch, 1), &self.device)?;
         let embeds = self.text.embed(&ids)?;
-        let pos: BatchPositions = positions.iter().map(|&p| [vec![p], vec![p], vec![p]]).collect();
+        let pos: BatchPositions = positions
+            .iter()
+            .map(|&p| [vec![p], vec![p], vec![p]])
+            .collect();
         let valid = vec![vec![true]; batch];
         let hidden = self.text.forward(&embeds, &pos, &valid, cache)?;
         self.text.logits(&hidden.squeeze(1)?)
     }
 
     fn batch_image_embeddings(&self, prompts: &[PromptInput]) -> Result<Option<Tensor>> {
-        let grids: Vec<[usize; 3]> = prompts.iter().flat_map(|p| p.grids.iter().copied()).collect();
+        let grids: Vec<[usize; 3]> = prompts
+            .iter()
+            .flat_map(|p| p.grids.iter().copied())
+            .collect();
         if grids.is_empty() {
             return Ok(None);
         }
-        let pixels: Vec<f32> = prompts.iter().flat_map(|p| p.pixel_values.iter().copied()).collect();
+        let pixels: Vec<f32> = prompts
+            .iter()
+            .flat_map(|p| p.pixel_values.iter().copied())
+            .collect();
         Ok(Some(self.image_embeddings(&pixels, &grids)?))
     }
 }

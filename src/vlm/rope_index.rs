@@ -23,7 +23,12 @@ impl RopePositions {
 
 /// `grids` are the `[t, h, w]` patch grids of the images in prompt order; each image is one run
 /// of `t*(h/merge)*(w/merge)` consecutive `image_token_id` tokens.
-pub fn rope_positions(ids: &[u32], image_token_id: u32, grids: &[[usize; 3]], merge: usize) -> Result<RopePositions> {
+pub fn rope_positions(
+    ids: &[u32],
+    image_token_id: u32,
+    grids: &[[usize; 3]],
+    merge: usize,
+) -> Result<RopePositions> {
     let mut axes: [Vec<i64>; 3] = Default::default();
     let mut next: i64 = 0;
     let mut images = grids.iter();
@@ -37,13 +42,22 @@ pub fn rope_positions(ids: &[u32], image_token_id: u32, grids: &[[usize; 3]], me
             i += 1;
             continue;
         }
-        let run = ids[i..].iter().take_while(|&&t| t == image_token_id).count();
+        let run = ids[i..]
+            .iter()
+            .take_while(|&&t| t == image_token_id)
+            .count();
         let Some(&[t, h, w]) = images.next() else {
-            bail!("the prompt has more image-token runs than the {} image(s) given", grids.len());
+            bail!(
+                "the prompt has more image-token runs than the {} image(s) given",
+                grids.len()
+            );
         };
         let (lh, lw) = (h / merge, w / merge);
         if run != t * lh * lw {
-            bail!("an image-token run has {run} tokens, but its image grid [{t}, {h}, {w}] needs {}", t * lh * lw);
+            bail!(
+                "an image-token run has {run} tokens, but its image grid [{t}, {h}, {w}] needs {}",
+                t * lh * lw
+            );
         }
         // Still images advance t by 0 per frame (transformers' second_per_grid_t = 0 for
         // images); an image is one temporal frame anyway.
@@ -60,7 +74,10 @@ pub fn rope_positions(ids: &[u32], image_token_id: u32, grids: &[[usize; 3]], me
         i += run;
     }
     if images.next().is_some() {
-        bail!("{} image(s) given but the prompt has fewer image-token runs", grids.len());
+        bail!(
+            "{} image(s) given but the prompt has fewer image-token runs",
+            grids.len()
+        );
     }
     Ok(RopePositions { axes, next })
 }

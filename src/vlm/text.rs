@@ -36,27 +36,37 @@ impl MultimodalRope {
         let hd = cfg.head_dim();
         // Computed in f32 like transformers (`arange(0, hd, 2).float() / hd`, f32 pow).
         let theta = cfg.rope_theta as f32;
-        let inv_freq = (0..hd / 2).map(|j| 1.0 / theta.powf((2 * j) as f32 / hd as f32)).collect();
+        let inv_freq = (0..hd / 2)
+            .map(|j| 1.0 / theta.powf((2 * j) as f32 / hd as f32))
+            .collect();
         let column_axis = cfg
             .mrope_section
             .iter()
             .enumerate()
             .flat_map(|(axis, &n)| std::iter::repeat_n(axis, n))
             .collect();
-        Self { inv_freq, column_axis }
+        Self {
+            inv_freq,
+            column_axis,
+        }
     }
 
     /// cos and sin, `(B, L, hd/2)` in `dtype`.
-    fn cos_sin(&self, positions: &BatchPositions, dtype: DType, device: &Device) -> Result<(Tensor, Tensor)> {
+    fn cos_sin(
+        &self,
+        positions: &BatchPositions,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<(Tensor, Tensor)> {
         let b = positions.len();
         let l = positions.first().map_or(0, |p| p[0].len());
         let half = self.inv_freq.len();
         let mut angles = Vec::with_capacity(b * l * half);
-        for row in positions {
-            for i in 0..l {
-                for (j, f) in self.inv_freq.iter().enumerate() {
-                    angles.push(row[self.column_axis[j]][i] as f32 * f);
-                }
+        for [t, h, w] in positions {
+            for ((&pt, &ph), &pw) in t.iter().zip(h).zip(w) {
+                let by_axis = [pt, ph, pw];
+                let angle = |(&axis, f): (&usize, &f32)| by_axis[axis] as f32 * f;
+                angles.extend(self.column_axis.iter().zip(&self.inv_freq).map(angle));
             }
         }
         let cos: Vec<f32> = angles.iter().map(|a| a.cos()).collect();
@@ -102,7 +112,9 @@ impl Attention {
     ) -> Result<Tensor> {
         let (b, l, _) = xs.dims3()?;
         let split_heads = |t: Tensor, heads: usize| -> Result<Tensor> {
-            Ok(t.reshape((b, l, heads, self.head_dim))?.transpose(1, 2)?.contiguous()?)
+            Ok(t.reshape((b, l, heads, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()?)
         };
         let q = split_heads(self.q_proj.forward(xs)?, self.num_heads)?;
         let k = split_heads(self.k_proj.forward(xs)?, self.num_kv_heads)?;
@@ -124,7 +136,11 @@ impl Attention {
             None => scores,
         };
         let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(q.dtype())?;
-        let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, l, self.num_heads * self.head_dim))?;
+        let out =
+            probs
+                .matmul(&v)?
+                .transpose(1, 2)?
+                .reshape((b, l, self.num_heads * self.head_dim))?;
         Ok(self.o_proj.forward(&out)?)
     }
 }
@@ -146,7 +162,8 @@ impl Mlp {
     }
 
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let gated = (candle_nn::ops::silu(&self.gate_proj.forward(xs)?)? * self.up_proj.forward(xs)?)?;
+        let gated =
+            (candle_nn::ops::silu(&self.gate_proj.forward(xs)?)? * self.up_proj.forward(xs)?)?;
         Ok(self.down_proj.forward(&gated)?)
     }
 }
@@ -162,7 +179,10 @@ impl DecoderLayer {
     fn new(cfg: &TextConfig, w: &Weights, i: usize) -> Result<Self> {
         let p = format!("layers.{i}");
         let norm = |name: &str| -> Result<RmsNorm> {
-            Ok(RmsNorm::new(w.text(&format!("{p}.{name}.weight"), cfg.hidden_size)?, cfg.rms_norm_eps))
+            Ok(RmsNorm::new(
+                w.text(&format!("{p}.{name}.weight"), cfg.hidden_size)?,
+                cfg.rms_norm_eps,
+            ))
         };
         Ok(Self {
             input_layernorm: norm("input_layernorm")?,
@@ -199,7 +219,11 @@ impl KvCache {
     /// Keeps only the batch rows `rows` (in that order), e.g. once the others have finished.
     pub fn retain_rows(&mut self, rows: &[usize]) -> Result<()> {
         if let Some(first) = self.layers.first().and_then(|l| l.as_ref()) {
-            let index = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect(), rows.len(), first.0.device())?;
+            let index = Tensor::from_vec(
+                rows.iter().map(|&r| r as u32).collect(),
+                rows.len(),
+                first.0.device(),
+            )?;
             for (k, v) in self.layers.iter_mut().flatten() {
                 *k = k.index_select(&index, 0)?;
                 *v = v.index_select(&index, 0)?;
@@ -228,7 +252,9 @@ impl TextModel {
         let lm_head = match (cfg.tie_word_embeddings, w.lm_head((v, d))?) {
             (false, Some(head)) => head,
             (true, _) => embed.clone(),
-            (false, None) => bail!("tie_word_embeddings is false but the checkpoint has no `lm_head.weight`"),
+            (false, None) => {
+                bail!("tie_word_embeddings is false but the checkpoint has no `lm_head.weight`")
+            }
         };
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| DecoderLayer::new(cfg, w, i))
@@ -260,10 +286,20 @@ impl TextModel {
 
     /// Runs `embeds (B, L, D)` after what `cache` holds; `valid[b][l]` is false at padding.
     /// Returns the final-normed hidden states `(B, L, D)`.
-    pub fn forward(&self, embeds: &Tensor, positions: &BatchPositions, valid: &[Vec<bool>], cache: &mut KvCache) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        embeds: &Tensor,
+        positions: &BatchPositions,
+        valid: &[Vec<bool>],
+        cache: &mut KvCache,
+    ) -> Result<Tensor> {
         let (b, l, _) = embeds.dims3()?;
         if positions.len() != b || valid.len() != b || cache.key_valid.len() != b {
-            bail!("batch of {b} rows got {} position rows, {} mask rows", positions.len(), valid.len());
+            bail!(
+                "batch of {b} rows got {} position rows, {} mask rows",
+                positions.len(),
+                valid.len()
+            );
         }
         let past = cache.len();
         for (row, v) in cache.key_valid.iter_mut().zip(valid) {
@@ -273,9 +309,17 @@ impl TextModel {
         let (cos, sin) = self.rope.cos_sin(positions, self.dtype, &self.device)?;
         let mut xs = embeds.clone();
         for (layer, kv) in self.layers.iter().zip(cache.layers.iter_mut()) {
-            let h = layer.self_attn.forward(&layer.input_layernorm.forward(&xs)?, &cos, &sin, mask.as_ref(), kv)?;
+            let h = layer.self_attn.forward(
+                &layer.input_layernorm.forward(&xs)?,
+                &cos,
+                &sin,
+                mask.as_ref(),
+                kv,
+            )?;
             xs = (xs + h)?;
-            let h = layer.mlp.forward(&layer.post_attention_layernorm.forward(&xs)?)?;
+            let h = layer
+                .mlp
+                .forward(&layer.post_attention_layernorm.forward(&xs)?)?;
             xs = (xs + h)?;
         }
         Ok(self.norm.forward(&xs)?)
@@ -288,7 +332,12 @@ impl TextModel {
 
     /// Additive `(B, 1, L, past+L)` mask: causal, and padding keys hidden. A padding query still
     /// sees itself so that no softmax row is empty (its output is never used).
-    fn attention_mask(&self, key_valid: &[Vec<bool>], past: usize, l: usize) -> Result<Option<Tensor>> {
+    fn attention_mask(
+        &self,
+        key_valid: &[Vec<bool>],
+        past: usize,
+        l: usize,
+    ) -> Result<Option<Tensor>> {
         let total = past + l;
         let any_pad = key_valid.iter().any(|row| row.iter().any(|v| !v));
         if l == 1 && !any_pad {
@@ -304,6 +353,10 @@ impl TextModel {
                 }
             }
         }
-        Ok(Some(Tensor::from_vec(mask, (b, 1, l, total), &self.device)?))
+        Ok(Some(Tensor::from_vec(
+            mask,
+            (b, 1, l, total),
+            &self.device,
+        )?))
     }
 }

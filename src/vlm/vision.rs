@@ -6,7 +6,7 @@
 //! 2×2 merge unit. Several images are concatenated; attention never crosses an image.
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Module, Tensor, D};
+use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{LayerNorm, Linear, RmsNorm};
 
 use super::config::{Family, VisionConfig};
@@ -54,7 +54,11 @@ impl Norm {
 
 enum Mlp {
     /// Qwen2.5-VL: `down(silu(gate(x)) * up(x))`, all with bias.
-    SwiGlu { gate: Linear, up: Linear, down: Linear },
+    SwiGlu {
+        gate: Linear,
+        up: Linear,
+        down: Linear,
+    },
     /// Qwen2-VL: `fc2(quick_gelu(fc1(x)))`.
     QuickGelu { fc1: Linear, fc2: Linear },
 }
@@ -114,9 +118,17 @@ impl Attention {
         let (n, e) = xs.dims2()?;
         let dtype = xs.dtype();
         // (N, 3, heads, hd): q|k|v is the outer split, heads contiguous inside each.
-        let qkv = self.qkv.forward(xs)?.reshape((n, 3, self.num_heads, self.head_dim))?;
+        let qkv = self
+            .qkv
+            .forward(xs)?
+            .reshape((n, 3, self.num_heads, self.head_dim))?;
         let heads_first = |i: usize| -> Result<Tensor> {
-            Ok(qkv.narrow(1, i, 1)?.squeeze(1)?.transpose(0, 1)?.unsqueeze(0)?.contiguous()?)
+            Ok(qkv
+                .narrow(1, i, 1)?
+                .squeeze(1)?
+                .transpose(0, 1)?
+                .unsqueeze(0)?
+                .contiguous()?)
         };
         // transformers applies the vision rotary embedding in f32.
         let q = rope.apply(&heads_first(0)?)?.to_dtype(dtype)?;
@@ -127,16 +139,26 @@ impl Attention {
         for (start, count, len) in equal_length_runs(cu_seqlens) {
             // `count` consecutive segments of `len` patches go through one batched matmul.
             let split = |t: &Tensor| -> Result<Tensor> {
-                Ok(t.narrow(2, start, count * len)?
-                    .reshape((self.num_heads, count, len, self.head_dim))?)
+                Ok(t.narrow(2, start, count * len)?.reshape((
+                    self.num_heads,
+                    count,
+                    len,
+                    self.head_dim,
+                ))?)
             };
             let (q, k, v) = (split(&q)?, split(&k)?, split(&v)?);
             let scores = (q.matmul(&k.t()?)? * scale)?;
-            let probs = candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
-            let out = probs.matmul(&v)?.reshape((1, self.num_heads, count * len, self.head_dim))?;
+            let probs =
+                candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
+            let out = probs
+                .matmul(&v)?
+                .reshape((1, self.num_heads, count * len, self.head_dim))?;
             outputs.push(out);
         }
-        let out = Tensor::cat(&outputs, 2)?.squeeze(0)?.transpose(0, 1)?.reshape((n, e))?;
+        let out = Tensor::cat(&outputs, 2)?
+            .squeeze(0)?
+            .transpose(0, 1)?
+            .reshape((n, e))?;
         Ok(self.proj.forward(&out)?)
     }
 }
@@ -176,7 +198,10 @@ impl Block {
     }
 
     fn forward(&self, xs: &Tensor, rope: &VisionRope, cu_seqlens: &[usize]) -> Result<Tensor> {
-        let xs = (xs + self.attn.forward(&self.norm1.forward(xs)?, rope, cu_seqlens)?)?;
+        let xs = (xs
+            + self
+                .attn
+                .forward(&self.norm1.forward(xs)?, rope, cu_seqlens)?)?;
         Ok((&xs + self.mlp.forward(&self.norm2.forward(&xs)?)?)?)
     }
 }
@@ -255,7 +280,11 @@ impl VisionRope {
 
     /// rotate_half rotary on `(1, heads, N, hd)`, in f32.
     fn apply(&self, xs: &Tensor) -> Result<Tensor> {
-        Ok(candle_nn::rotary_emb::rope(&xs.to_dtype(DType::F32)?, &self.cos, &self.sin)?)
+        Ok(candle_nn::rotary_emb::rope(
+            &xs.to_dtype(DType::F32)?,
+            &self.cos,
+            &self.sin,
+        )?)
     }
 }
 
@@ -263,7 +292,8 @@ impl VisionRope {
 fn block_major_positions(h: usize, w: usize, merge: usize) -> impl Iterator<Item = (usize, usize)> {
     (0..h / merge).flat_map(move |bh| {
         (0..w / merge).flat_map(move |bw| {
-            (0..merge).flat_map(move |ih| (0..merge).map(move |iw| (bh * merge + ih, bw * merge + iw)))
+            (0..merge)
+                .flat_map(move |ih| (0..merge).map(move |iw| (bh * merge + ih, bw * merge + iw)))
         })
     })
 }
@@ -321,7 +351,10 @@ impl VisionTower {
         let (c, t, p) = (cfg.in_channels, cfg.temporal_patch_size, cfg.patch_size);
         // Conv3d with stride == kernel over a flattened patch is a plain matmul.
         let conv = w.visual("patch_embed.proj.weight", (cfg.width, c, t, p, p))?;
-        let patch_embed = conv.reshape((cfg.width, c * t * p * p))?.t()?.contiguous()?;
+        let patch_embed = conv
+            .reshape((cfg.width, c * t * p * p))?
+            .t()?
+            .contiguous()?;
         let blocks = (0..cfg.depth)
             .map(|i| Block::new(cfg, family, w, i))
             .collect::<Result<Vec<_>>>()?;
@@ -345,7 +378,9 @@ impl VisionTower {
     /// `pixel_values` (N, C*T*P*P) of the concatenated images → (N/4, text hidden) embeddings,
     /// in patch order.
     pub fn forward(&self, pixel_values: &Tensor, grids: &[[usize; 3]]) -> Result<Tensor> {
-        let (n, dim) = pixel_values.dims2().context("pixel_values must be a matrix")?;
+        let (n, dim) = pixel_values
+            .dims2()
+            .context("pixel_values must be a matrix")?;
         let merge = self.cfg.spatial_merge_size;
         let unit = merge * merge;
         let expected: usize = grids.iter().map(|[t, h, w]| t * h * w).sum();
@@ -355,7 +390,10 @@ impl VisionTower {
                 self.patch_dim()
             );
         }
-        if let Some(g) = grids.iter().find(|[_, h, w]| h % merge != 0 || w % merge != 0) {
+        if let Some(g) = grids
+            .iter()
+            .find(|[_, h, w]| h % merge != 0 || w % merge != 0)
+        {
             bail!("image grid {g:?} is not a multiple of the merge size {merge}");
         }
         let xs = pixel_values.to_dtype(self.dtype)?.to_device(&self.device)?;
@@ -371,12 +409,23 @@ impl VisionTower {
             }
             Family::Qwen25Vl => {
                 let (order, windows) = window_index(grids, merge, self.cfg.merged_window_side());
-                let order_t = Tensor::from_vec(order.iter().map(|&i| i as u32).collect(), order.len(), &self.device)?;
+                let order_t = Tensor::from_vec(
+                    order.iter().map(|&i| i as u32).collect(),
+                    order.len(),
+                    &self.device,
+                )?;
                 let rope = rope.permute_units(&order_t, unit)?;
                 let e = self.cfg.width;
-                xs = xs.reshape((n / unit, unit * e))?.index_select(&order_t, 0)?.reshape((n, e))?;
+                xs = xs
+                    .reshape((n / unit, unit * e))?
+                    .index_select(&order_t, 0)?
+                    .reshape((n, e))?;
                 for (i, block) in self.blocks.iter().enumerate() {
-                    let cu = if self.cfg.fullatt_block_indexes.contains(&i) { &full } else { &windows };
+                    let cu = if self.cfg.fullatt_block_indexes.contains(&i) {
+                        &full
+                    } else {
+                        &windows
+                    };
                     xs = block.forward(&xs, &rope, cu)?;
                 }
                 let merged = self.merger.forward(&xs)?;
@@ -398,12 +447,6 @@ impl VisionTower {
     }
 }
 
-/// `(N, D)` → last dim split check used by tests.
-#[allow(dead_code)]
-fn last_dim(t: &Tensor) -> Result<usize> {
-    Ok(t.dim(D::Minus1)?)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -412,18 +455,36 @@ mod tests {
     fn window_index_matches_transformers_example() {
         // grid (1, 6, 10), window_size 56 → 2×2 merged units per window, 3×5 units.
         let (order, cu) = window_index(&[[1, 6, 10]], 2, 2);
-        assert_eq!(order, vec![0, 1, 5, 6, 2, 3, 7, 8, 4, 9, 10, 11, 12, 13, 14]);
+        assert_eq!(
+            order,
+            vec![0, 1, 5, 6, 2, 3, 7, 8, 4, 9, 10, 11, 12, 13, 14]
+        );
         assert_eq!(cu, vec![0, 16, 32, 40, 48, 56, 60]);
     }
 
     #[test]
     fn runs_group_equal_windows() {
-        assert_eq!(equal_length_runs(&[0, 16, 32, 40, 48, 48, 56, 60]), vec![(0, 2, 16), (32, 3, 8), (56, 1, 4)]);
+        assert_eq!(
+            equal_length_runs(&[0, 16, 32, 40, 48, 48, 56, 60]),
+            vec![(0, 2, 16), (32, 3, 8), (56, 1, 4)]
+        );
     }
 
     #[test]
     fn block_major_order() {
         let pos: Vec<_> = block_major_positions(2, 4, 2).collect();
-        assert_eq!(pos, vec![(0, 0), (0, 1), (1, 0), (1, 1), (0, 2), (0, 3), (1, 2), (1, 3)]);
+        assert_eq!(
+            pos,
+            vec![
+                (0, 0),
+                (0, 1),
+                (1, 0),
+                (1, 1),
+                (0, 2),
+                (0, 3),
+                (1, 2),
+                (1, 3)
+            ]
+        );
     }
 }

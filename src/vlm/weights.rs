@@ -58,14 +58,20 @@ pub struct Weights {
 
 impl Weights {
     /// Memory-maps the safetensors file(s) of checkpoint `dir`.
-    pub fn open(dir: &Path, dtype: DType, device: &Device, lora: Option<LoraAdapter>) -> Result<Self> {
+    pub fn open(
+        dir: &Path,
+        dtype: DType,
+        device: &Device,
+        lora: Option<LoraAdapter>,
+    ) -> Result<Self> {
         let paths = safetensors_files(dir)?;
         // SAFETY: the files are mapped read-only; like every safetensors loader we rely on them not
         // being truncated while the model loads.
         let files = unsafe { MmapedSafetensors::multi(&paths) }
             .with_context(|| format!("memory-mapping safetensors in {}", dir.display()))?;
         let names: HashSet<String> = files.tensors().into_iter().map(|(n, _)| n).collect();
-        let layout = NameLayout::detect(&names).with_context(|| format!("weights in {}", dir.display()))?;
+        let layout =
+            NameLayout::detect(&names).with_context(|| format!("weights in {}", dir.display()))?;
         Ok(Self {
             files,
             names,
@@ -112,7 +118,10 @@ impl Weights {
         if !self.names.contains(name) {
             bail!("tensor `{name}` is missing from the checkpoint");
         }
-        let view = self.files.get(name).with_context(|| format!("reading tensor `{name}`"))?;
+        let view = self
+            .files
+            .get(name)
+            .with_context(|| format!("reading tensor `{name}`"))?;
         if view.shape() != shape.dims() {
             bail!(
                 "tensor `{name}` has shape {:?}, expected {:?}",
@@ -145,7 +154,11 @@ impl Weights {
         if let Some(lora) = &self.lora {
             let missing: BTreeSet<&str> = lora
                 .modules()
-                .filter(|m| !self.names.contains(&format!("{}{m}.weight", self.layout.text)))
+                .filter(|m| {
+                    !self
+                        .names
+                        .contains(&format!("{}{m}.weight", self.layout.text))
+                })
                 .collect();
             if !missing.is_empty() {
                 bail!("LoRA adapter targets modules the decoder does not have: {missing:?}");
@@ -169,14 +182,18 @@ pub fn safetensors_files(dir: &Path) -> Result<Vec<PathBuf>> {
             .with_context(|| format!("{} has no `weight_map` object", index.display()))?;
         let mut shards = BTreeSet::new();
         for file in map.values() {
-            let file = file
-                .as_str()
-                .with_context(|| format!("{}: weight_map values must be file names", index.display()))?;
+            let file = file.as_str().with_context(|| {
+                format!("{}: weight_map values must be file names", index.display())
+            })?;
             shards.insert(file.to_string());
         }
         let paths: Vec<PathBuf> = shards.into_iter().map(|f| dir.join(f)).collect();
         if let Some(missing) = paths.iter().find(|p| !p.exists()) {
-            bail!("shard {} named in {} does not exist", missing.display(), index.display());
+            bail!(
+                "shard {} named in {} does not exist",
+                missing.display(),
+                index.display()
+            );
         }
         return Ok(paths);
     }
@@ -200,8 +217,15 @@ mod tests {
 
     #[test]
     fn detects_both_prefix_conventions() {
-        let hub = NameLayout::detect(&names(&["model.embed_tokens.weight", "visual.patch_embed.proj.weight"])).unwrap();
-        assert_eq!((hub.text.as_str(), hub.visual.as_str(), hub.lm_head), ("model.", "visual.", None));
+        let hub = NameLayout::detect(&names(&[
+            "model.embed_tokens.weight",
+            "visual.patch_embed.proj.weight",
+        ]))
+        .unwrap();
+        assert_eq!(
+            (hub.text.as_str(), hub.visual.as_str(), hub.lm_head),
+            ("model.", "visual.", None)
+        );
         let new = NameLayout::detect(&names(&[
             "model.language_model.embed_tokens.weight",
             "model.visual.patch_embed.proj.weight",

@@ -1,0 +1,218 @@
+//! The `Vlm` facade: load a checkpoint directory (and optionally a LoRA adapter), then turn
+//! "images + text" requests into answers, several requests per forward.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use image::DynamicImage;
+
+use super::generate::{greedy_batch, DecodeTokens, StageTimings};
+use super::image_processor::{ImageProcessor, PreprocessorConfig};
+use super::lora::LoraAdapter;
+use super::model::{PromptInput, Qwen2Vl};
+use super::prompt::Prompter;
+
+/// One user turn: the images (in order) then the text, answered greedily.
+#[derive(Debug, Clone)]
+pub struct Request {
+    pub images: Vec<DynamicImage>,
+    pub text: String,
+    pub max_new_tokens: usize,
+}
+
+/// The answer to one [`Request`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Generation {
+    /// The generated text, special tokens removed.
+    pub text: String,
+    /// The generated ids, including the stop token if one ended the answer.
+    pub token_ids: Vec<u32>,
+    /// P(Yes) / (P(Yes) + P(No)) at the first generated position.
+    pub yes_probability: f64,
+    /// Tokens of the rendered, image-expanded prompt.
+    pub prompt_tokens: usize,
+    /// `preprocess` is this request's own; `vision`, `prefill` and `generate` are those of the
+    /// batch it ran in (they are shared by all its requests).
+    pub timings: StageTimings,
+}
+
+pub struct Vlm {
+    model: Qwen2Vl,
+    processor: ImageProcessor,
+    prompter: Prompter,
+    tokens: DecodeTokens,
+}
+
+impl Vlm {
+    /// Loads `model_dir` (config.json, safetensors, tokenizer, chat template,
+    /// preprocessor_config.json) and merges the PEFT adapter in `adapter_dir`, if given.
+    pub fn load(
+        model_dir: &Path,
+        adapter_dir: Option<&Path>,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        if !model_dir.is_dir() {
+            bail!("model directory {} does not exist", model_dir.display());
+        }
+        let processor_cfg =
+            PreprocessorConfig::from_file(model_dir.join("preprocessor_config.json"))?;
+        let processor = ImageProcessor::new(processor_cfg);
+        let prompter = Prompter::from_dir(model_dir)?;
+        let adapter = adapter_dir
+            .map(|dir| {
+                LoraAdapter::from_dir(dir)
+                    .with_context(|| format!("loading LoRA adapter {}", dir.display()))
+            })
+            .transpose()?;
+        let model = Qwen2Vl::load(model_dir, adapter, dtype, device)?;
+        let special = prompter.special();
+        if special.image_pad != model.config.image_token_id {
+            bail!(
+                "the tokenizer's <|image_pad|> is {} but config.json has image_token_id {}",
+                special.image_pad,
+                model.config.image_token_id
+            );
+        }
+        let mut stop = special.eos.clone();
+        if !stop.contains(&special.im_end) {
+            stop.push(special.im_end);
+        }
+        let tokens = DecodeTokens {
+            stop,
+            yes: special.yes,
+            no: special.no,
+        };
+        Ok(Self {
+            model,
+            processor,
+            prompter,
+            tokens,
+        })
+    }
+
+    pub fn model(&self) -> &Qwen2Vl {
+        &self.model
+    }
+
+    pub fn prompter(&self) -> &Prompter {
+        &self.prompter
+    }
+
+    pub fn decode_tokens(&self) -> &DecodeTokens {
+        &self.tokens
+    }
+
+    /// Preprocesses the images and renders + tokenises the user turn of `request`.
+    pub fn prepare(&self, request: &Request) -> Result<PromptInput> {
+        let mut pixel_values = Vec::new();
+        let mut grids = Vec::new();
+        let mut tokens_per_image = Vec::new();
+        for (i, img) in request.images.iter().enumerate() {
+            let processed = self
+                .processor
+                .preprocess(img)
+                .with_context(|| format!("preprocessing image {i}"))?;
+            pixel_values.extend_from_slice(&processed.pixel_values);
+            tokens_per_image.push(self.processor.num_image_tokens(processed.grid_thw));
+            grids.push(processed.grid_thw);
+        }
+        let rendered = self
+            .prompter
+            .render_user_turn(request.images.len(), &request.text)?;
+        let input_ids = self.prompter.encode(&rendered, &tokens_per_image)?;
+        Ok(PromptInput {
+            input_ids,
+            pixel_values,
+            grids,
+        })
+    }
+
+    /// Answers one request.
+    pub fn generate(&self, request: &Request) -> Result<Generation> {
+        self.generate_batch(std::slice::from_ref(request))
+            .pop()
+            .context("no result for the request")?
+    }
+
+    /// Answers several requests in one batched forward. A request that cannot be prepared
+    /// (bad image, prompt too long…) gets its own error and the others still run.
+    pub fn generate_batch(&self, requests: &[Request]) -> Vec<Result<Generation>> {
+        let mut results: Vec<Option<Result<Generation>>> = Vec::with_capacity(requests.len());
+        let mut prepared = Vec::new();
+        for (i, request) in requests.iter().enumerate() {
+            let started = Instant::now();
+            match self.prepare(request).and_then(|p| self.check_fits(p)) {
+                Ok(p) => {
+                    prepared.push((i, p, started.elapsed()));
+                    results.push(None);
+                }
+                Err(e) => results.push(Some(Err(e))),
+            }
+        }
+        if !prepared.is_empty() {
+            let prompts: Vec<PromptInput> = prepared.iter().map(|(_, p, _)| p.clone()).collect();
+            let budgets: Vec<usize> = prepared
+                .iter()
+                .map(|(i, _, _)| requests[*i].max_new_tokens)
+                .collect();
+            match greedy_batch(&self.model, &prompts, &budgets, &self.tokens) {
+                Ok((outputs, timings)) => {
+                    for ((i, prompt, preprocess), out) in prepared.iter().zip(outputs) {
+                        results[*i] = Some(self.finish(
+                            prompt,
+                            out.token_ids,
+                            out.yes_probability,
+                            timings,
+                            *preprocess,
+                        ));
+                    }
+                }
+                Err(e) => {
+                    let message = format!("{e:#}");
+                    for (i, _, _) in &prepared {
+                        results[*i] =
+                            Some(Err(anyhow::anyhow!("batched generation failed: {message}")));
+                    }
+                }
+            }
+        }
+        results
+            .into_iter()
+            .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("the request was not run"))))
+            .collect()
+    }
+
+    fn check_fits(&self, prompt: PromptInput) -> Result<PromptInput> {
+        let context = self.model.max_context();
+        if prompt.input_ids.len() > context {
+            bail!(
+                "the prompt has {} tokens, longer than the model's context of {context}",
+                prompt.input_ids.len()
+            );
+        }
+        Ok(prompt)
+    }
+
+    fn finish(
+        &self,
+        prompt: &PromptInput,
+        token_ids: Vec<u32>,
+        yes_probability: f64,
+        timings: StageTimings,
+        preprocess: Duration,
+    ) -> Result<Generation> {
+        Ok(Generation {
+            text: self.prompter.decode(&token_ids)?,
+            token_ids,
+            yes_probability,
+            prompt_tokens: prompt.input_ids.len(),
+            timings: StageTimings {
+                preprocess,
+                ..timings
+            },
+        })
+    }
+}

@@ -1,0 +1,158 @@
+#!/usr/bin/env python3
+"""Benchmark transformers' Qwen2.5-VL next to lkalert's candle implementation (bench_vlm).
+
+A Qwen2.5-VL-3B-shaped model (text hidden 2048, intermediate 11008, 16 heads, 2 KV heads,
+vocab 151936; vision hidden 1280, intermediate 3420, 16 heads, out 2048) cut to 4 text and 4
+vision layers, with random weights from a fixed seed, is written once to --checkpoint (about
+3 GB, never committed). Both implementations load that same file and run the LKAlert input
+shape: a 526x330 frame and two 640x480 masks (grids 24x38, 34x46, 34x46: 1010 image tokens)
+plus 174 text tokens, 1190 prompt tokens.
+
+Reported per dtype and batch size: vision seconds, prefill seconds (vision + decoder over the
+prompt, logits at the last position only, as generate does) and decode seconds per step.
+
+    python tools/bench_vlm_transformers.py --checkpoint /tmp/qwen25vl_3b_4l \
+        --candle-bin target/debug/bench_vlm
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+
+GRIDS = [[1, 24, 38], [1, 34, 46], [1, 34, 46]]
+PREFIX_TEXT_TOKENS = 20
+SUFFIX_TEXT_TOKENS = 154
+
+
+def build_checkpoint(path: Path) -> None:
+    if (path / "config.json").exists():
+        return
+    torch.manual_seed(0)
+    cfg = Qwen2_5_VLConfig(
+        vocab_size=151936, hidden_size=2048, intermediate_size=11008, num_hidden_layers=4,
+        num_attention_heads=16, num_key_value_heads=2, rms_norm_eps=1e-6, rope_theta=1e6,
+        max_position_embeddings=128000, tie_word_embeddings=True, hidden_act="silu",
+        rope_scaling={"type": "mrope", "mrope_section": [16, 24, 24]},
+        vision_config=dict(depth=4, hidden_size=1280, intermediate_size=3420, num_heads=16,
+                           out_hidden_size=2048, patch_size=14, spatial_merge_size=2,
+                           temporal_patch_size=2, window_size=112, fullatt_block_indexes=[3],
+                           hidden_act="silu", in_channels=3, tokens_per_second=2),
+        attn_implementation="eager",
+    )
+    model = Qwen2_5_VLForConditionalGeneration(cfg).eval().float()
+    model.save_pretrained(str(path), safe_serialization=True)
+
+
+def lkalert_inputs(cfg, batch: int) -> dict:
+    """The token layout bench_vlm builds: text, each image in vision_start/end, text."""
+    def text_token(i: int) -> int:
+        return 1000 + (i * 7919) % 100_000
+
+    ids = [text_token(i) for i in range(PREFIX_TEXT_TOKENS)]
+    for t, h, w in GRIDS:
+        ids += [cfg.vision_start_token_id] + [cfg.image_token_id] * (t * h * w // 4) + [cfg.vision_end_token_id]
+    ids += [text_token(PREFIX_TEXT_TOKENS + i) for i in range(SUFFIX_TEXT_TOKENS)]
+    patches = sum(t * h * w for t, h, w in GRIDS)
+    i = np.arange(patches * 1176, dtype=np.int64)
+    pixels = ((i * 2654435761) % 1000).astype(np.float32) / 500.0 - 1.0
+    input_ids = torch.tensor([ids] * batch)
+    return dict(
+        input_ids=input_ids,
+        attention_mask=torch.ones_like(input_ids),
+        mm_token_type_ids=(input_ids == cfg.image_token_id).int(),
+        pixel_values=torch.from_numpy(pixels.reshape(patches, 1176)).repeat(batch, 1),
+        image_grid_thw=torch.tensor(GRIDS * batch),
+    )
+
+
+def timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def bench_transformers(path: Path, dtype: str, batches: list[int], steps: int, repeats: int) -> list[dict]:
+    torch_dtype = {"f32": torch.float32, "bf16": torch.bfloat16}[dtype]
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        str(path), dtype=torch_dtype, attn_implementation="eager").eval()
+    inner = model.model
+    rows = []
+    with torch.inference_mode():
+        for n, batch in enumerate(batches):
+            inputs = lkalert_inputs(model.config, batch)
+            pv = inputs["pixel_values"].to(torch_dtype)
+            common = dict(inputs, pixel_values=pv)
+
+            def vision():
+                inner.get_image_features(pv, inputs["image_grid_thw"])
+
+            def prefill():
+                inner.rope_deltas = None
+                model(**common, logits_to_keep=1)
+
+            def generate(new: int):
+                inner.rope_deltas = None
+                model.generate(**common, do_sample=False, max_new_tokens=new, min_new_tokens=new)
+
+            if n == 0:
+                prefill()  # warm-up
+            vision_s = min(timed(vision) for _ in range(repeats))
+            prefill_s = min(timed(prefill) for _ in range(repeats))
+            one = min(timed(lambda: generate(1)) for _ in range(repeats))
+            many = min(timed(lambda: generate(1 + steps)) for _ in range(repeats))
+            rows.append(dict(impl="transformers", dtype=dtype, batch=batch,
+                             prompt_tokens=int(inputs["input_ids"].shape[1]), vision_s=vision_s,
+                             prefill_s=prefill_s, decode_s_per_step=(many - one) / steps))
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--candle-bin", type=Path)
+    ap.add_argument("--dtype", action="append", choices=["f32", "bf16"])
+    ap.add_argument("--batch", action="append", type=int)
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    dtypes = args.dtype or ["f32", "bf16"]
+    batches = args.batch or [1, 4]
+    build_checkpoint(args.checkpoint)
+    rows = []
+    for dtype in dtypes:
+        rows += bench_transformers(args.checkpoint, dtype, batches, args.steps, args.repeats)
+        if args.candle_bin:
+            cmd = [str(args.candle_bin), "--model", str(args.checkpoint), "--dtype", dtype,
+                   "--steps", str(args.steps), "--repeats", str(args.repeats)]
+            for b in batches:
+                cmd += ["--batch", str(b)]
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+            for line in out.splitlines():
+                rows.append(json.loads(line))
+                print(line, flush=True)
+    print("\n| dtype | batch | stage | transformers (s) | candle (s) | candle / transformers |")
+    print("|---|---|---|---|---|---|")
+    for dtype in dtypes:
+        for b in batches:
+            ref = next((r for r in rows if r["impl"] == "transformers" and r["dtype"] == dtype and r["batch"] == b), None)
+            ours = next((r for r in rows if r["impl"] == "candle" and r["dtype"] == dtype and r["batch"] == b), None)
+            if not ref or not ours:
+                continue
+            for key, label in [("vision_s", "vision"), ("prefill_s", "prefill (incl. vision)"),
+                               ("decode_s_per_step", "decode / step")]:
+                print(f"| {dtype} | {b} | {label} | {ref[key]:.3f} | {ours[key]:.3f} | {ours[key] / ref[key]:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
