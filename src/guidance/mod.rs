@@ -19,6 +19,7 @@
 
 pub mod network;
 pub mod ops;
+pub mod postprocess;
 pub mod preprocess;
 pub mod weights;
 
@@ -29,6 +30,7 @@ use candle_core::{DType, Device, Tensor};
 use image::RgbImage;
 
 pub use network::{NetworkConfig, NetworkOutput};
+pub use postprocess::{Lane, LaneSummary, PostprocessConfig};
 pub use preprocess::{INPUT_HEIGHT, INPUT_WIDTH};
 use weights::Weights;
 
@@ -36,6 +38,7 @@ use weights::Weights;
 pub struct LaneNet {
     network: network::Network,
     config: NetworkConfig,
+    postprocess: PostprocessConfig,
     device: Device,
 }
 
@@ -54,11 +57,21 @@ impl LaneNet {
     fn build(vb: &Weights, device: &Device) -> Result<Self> {
         let config = NetworkConfig::default();
         let network = network::Network::new(&config, vb)?;
-        Ok(Self { network, config, device: device.clone() })
+        Ok(Self { network, config, postprocess: PostprocessConfig::default(), device: device.clone() })
+    }
+
+    /// Replaces the public post-process settings (min area, DBSCAN eps / min_samples).
+    pub fn with_postprocess(mut self, cfg: PostprocessConfig) -> Self {
+        self.postprocess = cfg;
+        self
     }
 
     pub fn config(&self) -> &NetworkConfig {
         &self.config
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 
     /// Runs the network on frames already resized to 512x256, interleaved BGR uint8.
@@ -77,33 +90,42 @@ impl LaneNet {
         self.network.forward(&x)
     }
 
-    /// Raw guidance for each frame (any size, RGB): argmax mask and embedding at 512x256.
-    pub fn infer_batch(&self, frames: &[RgbImage]) -> Result<Vec<RawGuidance>> {
+    /// Guidance for each frame (any size, RGB): argmax mask, embedding and lane summary.
+    pub fn run_batch(&self, frames: &[RgbImage]) -> Result<Vec<Guidance>> {
         let resized = frames.iter().map(preprocess::resize_frame_bgr).collect::<Result<Vec<_>>>()?;
         let views: Vec<&[u8]> = resized.iter().map(|f| f.as_slice()).collect();
         let out = self.forward_resized_bgr(&views)?;
         let binary = network::binary_argmax(&out.binary_logits)?.to_dtype(DType::U8)?;
-        // NCHW → NHWC on the device, then one copy to the host.
+        // NCHW → NHWC on the device, then one copy per frame to the host.
         let embedding = out.embedding.permute((0, 2, 3, 1))?.contiguous()?;
         let dims = self.config.embedding_dims;
         (0..frames.len())
             .map(|i| {
-                Ok(RawGuidance {
-                    binary: binary.get(i)?.flatten_all()?.to_vec1::<u8>()?,
-                    embedding: embedding.get(i)?.flatten_all()?.to_vec1::<f32>()?,
-                    embedding_dims: dims,
-                })
+                let binary = binary.get(i)?.flatten_all()?.to_vec1::<u8>()?;
+                let embedding = embedding.get(i)?.flatten_all()?.to_vec1::<f32>()?;
+                Guidance::new(binary, embedding, dims, &self.postprocess)
             })
             .collect()
     }
 }
 
-/// Network outputs of one frame at 512x256 (row-major).
+/// LaneNet's outputs for one frame at 512x256 (row-major), with the post-processed summary.
 #[derive(Debug, Clone)]
-pub struct RawGuidance {
-    /// The argmax lane mask, 0 or 1 per pixel.
+pub struct Guidance {
+    /// The raw argmax lane mask, 0 or 1 per pixel (what the dataset's binary figures show).
     pub binary: Vec<u8>,
     /// The pixel embedding, `[256, 512, embedding_dims]` (HWC).
     pub embedding: Vec<f32>,
     pub embedding_dims: usize,
+    /// Lane count and per-side numbers from the public post-process.
+    pub summary: LaneSummary,
+}
+
+impl Guidance {
+    /// Post-processes a 512x256 mask and embedding.
+    pub fn new(binary: Vec<u8>, embedding: Vec<f32>, dims: usize, cfg: &PostprocessConfig) -> Result<Self> {
+        let clustering = postprocess::cluster_lanes(&binary, &embedding, dims, INPUT_WIDTH, INPUT_HEIGHT, cfg)?;
+        let summary = postprocess::summarise(&clustering, INPUT_WIDTH, INPUT_HEIGHT);
+        Ok(Self { binary, embedding, embedding_dims: dims, summary })
+    }
 }

@@ -15,7 +15,6 @@ Steps, mirroring the public `tools/test_lanenet.py`:
   3. feed frames read with cv2.imread and resized with cv2.resize(INTER_LINEAR) to 512x256,
      scaled by x/127.5 - 1, and record the binary logits, argmax and embedding;
   4. convert the checkpoint with convert_checkpoint.py (f16) into weights_f16.safetensors.
-The OpenCV resize outputs are also stored for the preprocessing test.
 """
 import argparse
 import json
@@ -33,11 +32,6 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 PARITY_FRAMES = [
     "tusimple-sample/test-images/0.jpg",
     "openlka-failure-sample/CHEVROLET_SILVERADO_1500_2020/dc7716b32bf25574/00000011--858b557bc6/1--5/frame_0002.jpg",
-]
-# Extra frames for the resize test only (other sizes and formats).
-RESIZE_ONLY_FRAMES = [
-    "tusimple-sample/train-example/image/0001.png",
-    "tusimple-sample/test-images/2.jpg",
 ]
 # Rows of the full-resolution outputs kept in the fixture: stride 3 covers every row phase of
 # the x8 upsampling while keeping the fixture small.
@@ -161,12 +155,7 @@ def main():
             raise SystemExit(f"cannot read {rel}")
         return cv2.resize(frame, (512, 256), interpolation=cv2.INTER_LINEAR)
 
-    resized = {rel: load_resized(rel) for rel in PARITY_FRAMES + RESIZE_ONLY_FRAMES}
-    save_file(
-        {f"frame_{i}": resized[rel] for i, rel in enumerate(PARITY_FRAMES + RESIZE_ONLY_FRAMES)},
-        os.path.join(out, "resize_opencv.safetensors"),
-    )
-    images = [resized[rel] for rel in PARITY_FRAMES]
+    images = [load_resized(rel) for rel in PARITY_FRAMES]
 
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = os.path.join(tmp, "random_lanenet.ckpt")
@@ -189,7 +178,7 @@ def main():
         },
         os.path.join(out, "parity_tf.safetensors"),
     )
-    with open(os.path.join(out, "fixtures.json"), "w") as f:
+    with open(os.path.join(out, "parity.json"), "w") as f:
         json.dump(
             {
                 "generator": "tools/lanenet/make_parity_fixtures.py",
@@ -197,7 +186,6 @@ def main():
                 "opencv": cv2.__version__,
                 "seed": args.seed,
                 "parity_frames": PARITY_FRAMES,
-                "resize_frames": PARITY_FRAMES + RESIZE_ONLY_FRAMES,
                 "row_stride": ROW_STRIDE,
                 "layout": "NHWC as TF computes it; weights in candle layout (see convert_checkpoint.py)",
             },
