@@ -12,7 +12,7 @@
 //! let lanenet = LaneNet::load("lanenet.safetensors".as_ref(), &device)?;
 //! let frame = image::open("frame.jpg")?.to_rgb8();
 //! let guidance = lanenet.run_batch(&[frame])?;
-//! let (binary, instance) = lkalert::guidance::render(&guidance[0], Style::OpenLka);
+//! let (binary, instance) = lkalert::guidance::render(&guidance[0], Style::OpenLka)?;
 //! println!("{} lanes", guidance[0].summary.lane_count);
 //! # Ok(()) }
 //! ```
@@ -21,6 +21,7 @@ pub mod network;
 pub mod ops;
 pub mod postprocess;
 pub mod preprocess;
+pub mod render;
 pub mod weights;
 
 use std::path::Path;
@@ -32,6 +33,7 @@ use image::RgbImage;
 pub use network::{NetworkConfig, NetworkOutput};
 pub use postprocess::{Lane, LaneSummary, PostprocessConfig};
 pub use preprocess::{INPUT_HEIGHT, INPUT_WIDTH};
+pub use render::{render, Style};
 use weights::Weights;
 
 /// The LaneNet model on one device.
