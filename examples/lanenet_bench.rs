@@ -13,7 +13,12 @@ use lkalert::guidance::{Guidance, LaneNet, PostprocessConfig, INPUT_HEIGHT, INPU
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let flag = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
+    let flag = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
     let iters: usize = flag("--iters").map_or(Ok(5), |v| v.parse())?;
     let device = Device::Cpu;
     let lanenet = match flag("--weights") {
@@ -43,20 +48,34 @@ fn main() -> Result<()> {
     // post-process fixture's largest case: ~10k lane pixels, 4 lanes).
     let g = lanenet.run_batch(std::slice::from_ref(&frame))?.remove(0);
     let cfg = PostprocessConfig::default();
-    let fixture = candle_core::safetensors::load("tests/fixtures/lanenet/postprocess_reference.safetensors", &device)?;
+    let fixture = candle_core::safetensors::load(
+        "tests/fixtures/lanenet/postprocess_reference.safetensors",
+        &device,
+    )?;
     let masks = fixture["masks_0"].flatten_all()?.to_vec1::<u8>()?;
     let rgb = fixture["embedding_0"].flatten_all()?.to_vec1::<u8>()?;
     let real_mask: Vec<u8> = masks.iter().map(|m| m & 1).collect();
-    let real_embedding: Vec<f32> = rgb.chunks_exact(3).flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.0]).collect();
-    for (name, mask, embedding) in [("random-weights mask", &g.binary, &g.embedding), ("OpenLKA mask", &real_mask, &real_embedding)] {
+    let real_embedding: Vec<f32> = rgb
+        .chunks_exact(3)
+        .flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.0])
+        .collect();
+    for (name, mask, embedding) in [
+        ("random-weights mask", &g.binary, &g.embedding),
+        ("OpenLKA mask", &real_mask, &real_embedding),
+    ] {
         let start = Instant::now();
         let mut lanes = 0;
         for _ in 0..iters {
-            lanes = Guidance::new(mask.clone(), embedding.clone(), 4, &cfg)?.summary.lane_count;
+            lanes = Guidance::new(mask.clone(), embedding.clone(), 4, &cfg)?
+                .summary
+                .lane_count;
         }
         let ms = start.elapsed().as_secs_f64() / iters as f64 * 1e3;
-        let fraction = mask.iter().map(|&b| b as f64).sum::<f64>() / (INPUT_WIDTH * INPUT_HEIGHT) as f64;
-        println!("post-process, {name}: {ms:.1} ms/frame (lane fraction {fraction:.3}, {lanes} lanes)");
+        let fraction =
+            mask.iter().map(|&b| b as f64).sum::<f64>() / (INPUT_WIDTH * INPUT_HEIGHT) as f64;
+        println!(
+            "post-process, {name}: {ms:.1} ms/frame (lane fraction {fraction:.3}, {lanes} lanes)"
+        );
     }
     for style in [Style::Plain, Style::OpenLka] {
         render(&g, style)?; // builds the chrome once
@@ -64,7 +83,10 @@ fn main() -> Result<()> {
         for _ in 0..iters {
             render(&g, style)?;
         }
-        println!("render {style:?}: {:.2} ms/frame (both images)", start.elapsed().as_secs_f64() / iters as f64 * 1e3);
+        println!(
+            "render {style:?}: {:.2} ms/frame (both images)",
+            start.elapsed().as_secs_f64() / iters as f64 * 1e3
+        );
     }
     Ok(())
 }

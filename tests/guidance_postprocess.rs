@@ -14,8 +14,11 @@ fn vec_u8(t: &Tensor) -> Vec<u8> {
 }
 
 fn fixture() -> (HashMap<String, Tensor>, serde_json::Value) {
-    let tensors =
-        candle_core::safetensors::load(format!("{FIXTURES}/postprocess_reference.safetensors"), &Device::Cpu).unwrap();
+    let tensors = candle_core::safetensors::load(
+        format!("{FIXTURES}/postprocess_reference.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
     let meta = std::fs::read_to_string(format!("{FIXTURES}/postprocess.json")).unwrap();
     (tensors, serde_json::from_str(&meta).unwrap())
 }
@@ -35,20 +38,43 @@ fn matches_public_postprocess() {
         let binary: Vec<u8> = masks.iter().map(|m| m & 1).collect();
         let expected_clean: Vec<u8> = masks.iter().map(|m| (m >> 1) & 1).collect();
         let rgb = vec_u8(&t[&format!("embedding_{i}")]);
-        let embedding: Vec<f32> = rgb.chunks_exact(3).flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.0]).collect();
+        let embedding: Vec<f32> = rgb
+            .chunks_exact(3)
+            .flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.0])
+            .collect();
         for run in case["runs"].as_array().unwrap() {
             let min_samples = run["min_samples"].as_u64().unwrap() as usize;
-            let cfg = PostprocessConfig { dbscan_min_samples: min_samples, ..Default::default() };
+            let cfg = PostprocessConfig {
+                dbscan_min_samples: min_samples,
+                ..Default::default()
+            };
             let c = cluster_lanes(&binary, &embedding, 4, 512, 256, &cfg).unwrap();
-            assert_eq!(c.cleaned, expected_clean, "case {i}: cleaned mask differs from OpenCV");
+            assert_eq!(
+                c.cleaned, expected_clean,
+                "case {i}: cleaned mask differs from OpenCV"
+            );
             let expected = labels(&t[&format!("labels_{i}_min_samples_{min_samples}")]);
-            let differing = c.labels.iter().zip(&expected).filter(|(a, b)| a != b).count();
+            let differing = c
+                .labels
+                .iter()
+                .zip(&expected)
+                .filter(|(a, b)| a != b)
+                .count();
             let s = summarise(&c, 512, 256);
-            println!("case {i} min_samples {min_samples}: {} lanes, {} noise, {differing} labels differ", s.lane_count, s.noise_pixels);
-            assert_eq!(differing, 0, "case {i}, min_samples {min_samples}: labels differ from sklearn");
+            println!(
+                "case {i} min_samples {min_samples}: {} lanes, {} noise, {differing} labels differ",
+                s.lane_count, s.noise_pixels
+            );
+            assert_eq!(
+                differing, 0,
+                "case {i}, min_samples {min_samples}: labels differ from sklearn"
+            );
             assert_eq!(s.lane_count as u64, run["clusters"].as_u64().unwrap());
             assert_eq!(s.noise_pixels as u64, run["noise"].as_u64().unwrap());
-            assert_eq!(s.lane_pixels, c.labels.iter().filter(|&&l| l != BACKGROUND).count());
+            assert_eq!(
+                s.lane_pixels,
+                c.labels.iter().filter(|&&l| l != BACKGROUND).count()
+            );
             clustered_lanes += s.lane_count;
         }
     }
@@ -67,8 +93,15 @@ fn summary_sides() {
             embedding[(y * w + x) * 4] = if x < 256 { 0.0 } else { 10.0 };
         }
     }
-    let cfg = PostprocessConfig { dbscan_min_samples: 50, ..Default::default() };
-    let s = summarise(&cluster_lanes(&binary, &embedding, 4, w, h, &cfg).unwrap(), w, h);
+    let cfg = PostprocessConfig {
+        dbscan_min_samples: 50,
+        ..Default::default()
+    };
+    let s = summarise(
+        &cluster_lanes(&binary, &embedding, 4, w, h, &cfg).unwrap(),
+        w,
+        h,
+    );
     assert_eq!(s.lane_count, 2);
     assert_eq!(s.lane_pixels, 2 * 4 * 156);
     let left = s.nearest_left_offset.unwrap();
@@ -80,9 +113,16 @@ fn summary_sides() {
 
 #[test]
 fn empty_mask_has_no_lanes_and_bad_sizes_error() {
-    let s = summarise(&cluster_lanes(&[0; 8], &[0.0; 32], 4, 4, 2, &Default::default()).unwrap(), 4, 2);
+    let s = summarise(
+        &cluster_lanes(&[0; 8], &[0.0; 32], 4, 4, 2, &Default::default()).unwrap(),
+        4,
+        2,
+    );
     assert_eq!((s.lane_count, s.lane_pixels), (0, 0));
     assert_eq!(s.nearest_left_offset, None);
-    let err = cluster_lanes(&[0; 8], &[0.0; 31], 4, 4, 2, &Default::default()).err().unwrap().to_string();
+    let err = cluster_lanes(&[0; 8], &[0.0; 31], 4, 4, 2, &Default::default())
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("4x2x4"), "{err}");
 }

@@ -5,7 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
-use lkalert::guidance::render::{binary_image, encode_jpeg_q75, instance_image, openlka_figure, render, Style};
+use lkalert::guidance::render::{
+    binary_image, encode_jpeg_q75, instance_image, openlka_figure, render, Style,
+};
 use lkalert::guidance::{Guidance, LaneSummary};
 
 const DATA: &str = "../shared/data/openlka-failure-sample";
@@ -15,7 +17,12 @@ fn figures(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
         let path = entry.unwrap().path();
         if path.is_dir() {
             figures(&path, prefix, out);
-        } else if path.file_name().unwrap().to_string_lossy().starts_with(prefix) {
+        } else if path
+            .file_name()
+            .unwrap()
+            .to_string_lossy()
+            .starts_with(prefix)
+        {
             out.push(path);
         }
     }
@@ -37,7 +44,10 @@ fn recover(fig: &RgbImage) -> RgbImage {
     };
     let scale = 496.0 / 512.0;
     RgbImage::from_fn(512, 256, |u, v| {
-        let (x, y) = (80.0 + (u as f64 + 0.5) * scale, 118.4 + (v as f64 + 0.5) * scale);
+        let (x, y) = (
+            80.0 + (u as f64 + 0.5) * scale,
+            118.4 + (v as f64 + 0.5) * scale,
+        );
         image::Rgb([0, 1, 2].map(|c| sample(x, y, c).round() as u8))
     })
 }
@@ -55,20 +65,31 @@ impl Error {
             let q = theirs.get_pixel(x, y);
             let d: f64 = (0..3).map(|c| (p[c] as f64 - q[c] as f64).abs()).sum();
             let inside = (80..576).contains(&x) && (118..366).contains(&y);
-            let slot = if inside { &mut self.inside } else { &mut self.outside };
+            let slot = if inside {
+                &mut self.inside
+            } else {
+                &mut self.outside
+            };
             slot.0 += d;
             slot.1 += 3;
         }
     }
     fn mae(&self) -> (f64, f64) {
-        (self.inside.0 / self.inside.1 as f64, self.outside.0 / self.outside.1 as f64)
+        (
+            self.inside.0 / self.inside.1 as f64,
+            self.outside.0 / self.outside.1 as f64,
+        )
     }
 }
 
 fn check(prefix: &str, draw: impl Fn(&RgbImage) -> RgbImage) {
     let mut files = vec![];
     figures(Path::new(DATA), prefix, &mut files);
-    assert!(files.len() >= 100, "expected the OpenLKA sample's {prefix} figures, found {}", files.len());
+    assert!(
+        files.len() >= 100,
+        "expected the OpenLKA sample's {prefix} figures, found {}",
+        files.len()
+    );
     let (mut raw, mut jpeg) = (Error::default(), Error::default());
     let mut worst: (f64, String) = (0.0, String::new());
     for path in &files {
@@ -81,24 +102,35 @@ fn check(prefix: &str, draw: impl Fn(&RgbImage) -> RgbImage) {
             worst = (one.mae().0, path.display().to_string());
         }
         raw.add(&ours, &theirs);
-        let reencoded = image::load_from_memory(&encode_jpeg_q75(&ours).unwrap()).unwrap().to_rgb8();
+        let reencoded = image::load_from_memory(&encode_jpeg_q75(&ours).unwrap())
+            .unwrap()
+            .to_rgb8();
         jpeg.add(&reencoded, &theirs);
     }
     let ((ri, ro), (ji, jo)) = (raw.mae(), jpeg.mae());
     println!("{prefix}: {} figures; MAE inside/outside: raw {ri:.3}/{ro:.3}, JPEG q75 {ji:.3}/{jo:.3}; worst inside {:.3} ({})", files.len(), worst.0, worst.1);
     for (name, inside, outside) in [("raw", ri, ro), ("jpeg", ji, jo)] {
-        assert!(inside <= 2.0, "{prefix} {name}: MAE inside the box {inside}");
-        assert!(outside <= 1.5, "{prefix} {name}: MAE outside the box {outside}");
+        assert!(
+            inside <= 2.0,
+            "{prefix} {name}: MAE inside the box {inside}"
+        );
+        assert!(
+            outside <= 1.5,
+            "{prefix} {name}: MAE outside the box {outside}"
+        );
     }
 }
 
 #[test]
 fn binary_figures_match_the_dataset() {
     check("binary_", |content| {
-        let mask: Vec<u8> = content.pixels().map(|p| {
-            let luma = (p[0] as u32 * 299 + p[1] as u32 * 587 + p[2] as u32 * 114) / 1000;
-            (luma > 127) as u8
-        }).collect();
+        let mask: Vec<u8> = content
+            .pixels()
+            .map(|p| {
+                let luma = (p[0] as u32 * 299 + p[1] as u32 * 587 + p[2] as u32 * 114) / 1000;
+                (luma > 127) as u8
+            })
+            .collect();
         binary_image(&mask).unwrap()
     });
 }
@@ -113,12 +145,23 @@ fn instance_image_is_minmax_truncated_bgr() {
     // Channel c of pixel i = i * (c + 1); channel 3 is never shown. Expected values from the
     // public `minmax_scale` + `np.array(..., np.uint8)` + `[:, :, (2, 1, 0)]` in numpy (float32).
     let n = 512 * 256;
-    let embedding: Vec<f32> = (0..n).flat_map(|i| (0..4).map(move |c| (i * (c + 1)) as f32)).collect();
+    let embedding: Vec<f32> = (0..n)
+        .flat_map(|i| (0..4).map(move |c| (i * (c + 1)) as f32))
+        .collect();
     let img = instance_image(&embedding, 4).unwrap();
-    for (i, expected) in [(1000u32, [1, 1, 1]), (77777, [151, 151, 151]), (131071, [254, 254, 254])] {
+    for (i, expected) in [
+        (1000u32, [1, 1, 1]),
+        (77777, [151, 151, 151]),
+        (131071, [254, 254, 254]),
+    ] {
         assert_eq!(img.get_pixel(i % 512, i / 512).0, expected, "pixel {i}");
     }
-    let g = Guidance { binary: vec![0; n], embedding, embedding_dims: 4, summary: empty_summary() };
+    let g = Guidance {
+        binary: vec![0; n],
+        embedding,
+        embedding_dims: 4,
+        summary: empty_summary(),
+    };
     let (b, i) = render(&g, Style::Plain).unwrap();
     assert_eq!((b.dimensions(), i.dimensions()), ((512, 256), (512, 256)));
     let (b, i) = render(&g, Style::OpenLka).unwrap();

@@ -43,16 +43,24 @@ pub fn run(args: GuidanceArgs) -> Result<()> {
     let lanenet = match &args.weights {
         Some(path) => LaneNet::load(path, &device)?,
         None => {
-            tracing::warn!("no --weights given: using random LaneNet weights (seed {})", args.seed);
+            tracing::warn!(
+                "no --weights given: using random LaneNet weights (seed {})",
+                args.seed
+            );
             LaneNet::random(args.seed, &device)?
         }
     };
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let names = output_names(&args.frames);
     for (paths, names) in args.frames.chunks(args.batch).zip(names.chunks(args.batch)) {
         let frames = paths
             .iter()
-            .map(|p| Ok(image::open(p).with_context(|| format!("reading frame {}", p.display()))?.to_rgb8()))
+            .map(|p| {
+                Ok(image::open(p)
+                    .with_context(|| format!("reading frame {}", p.display()))?
+                    .to_rgb8())
+            })
             .collect::<Result<Vec<_>>>()?;
         for ((guidance, name), path) in lanenet.run_batch(&frames)?.iter().zip(names).zip(paths) {
             write_outputs(&args, guidance, name, path)?;
@@ -64,26 +72,50 @@ pub fn run(args: GuidanceArgs) -> Result<()> {
 /// File stems for the outputs: the frame's stem, made unique with its position when two frames
 /// share one (OpenLKA clips all name theirs `frame_NNNN`).
 fn output_names(frames: &[PathBuf]) -> Vec<String> {
-    let stems: Vec<String> =
-        frames.iter().map(|p| p.file_stem().map_or("frame".into(), |s| s.to_string_lossy().into_owned())).collect();
+    let stems: Vec<String> = frames
+        .iter()
+        .map(|p| {
+            p.file_stem()
+                .map_or("frame".into(), |s| s.to_string_lossy().into_owned())
+        })
+        .collect();
     let mut seen = HashSet::new();
     let duplicated: HashSet<&String> = stems.iter().filter(|s| !seen.insert(*s)).collect();
-    stems.iter().enumerate().map(|(i, s)| if duplicated.contains(s) { format!("{s}_{i}") } else { s.clone() }).collect()
+    stems
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            if duplicated.contains(s) {
+                format!("{s}_{i}")
+            } else {
+                s.clone()
+            }
+        })
+        .collect()
 }
 
 fn write_outputs(args: &GuidanceArgs, guidance: &Guidance, name: &str, frame: &Path) -> Result<()> {
     let (binary, instance) = render(guidance, args.style)?;
     for (kind, img) in [("binary", &binary), ("instance", &instance)] {
         let path = args.out.join(format!("{kind}_{name}.png"));
-        img.save(&path).with_context(|| format!("writing {}", path.display()))?;
+        img.save(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
         if args.jpeg {
             let path = args.out.join(format!("{kind}_{name}.jpg"));
-            std::fs::write(&path, encode_jpeg_q75(img)?).with_context(|| format!("writing {}", path.display()))?;
+            std::fs::write(&path, encode_jpeg_q75(img)?)
+                .with_context(|| format!("writing {}", path.display()))?;
         }
     }
-    let summary = serde_json::json!({ "frame": frame.display().to_string(), "summary": guidance.summary });
+    let summary =
+        serde_json::json!({ "frame": frame.display().to_string(), "summary": guidance.summary });
     let path = args.out.join(format!("summary_{name}.json"));
-    std::fs::write(&path, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
-    println!("{}: {} lanes -> {}", frame.display(), guidance.summary.lane_count, args.out.join(format!("*_{name}.*")).display());
+    std::fs::write(&path, serde_json::to_string_pretty(&summary)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!(
+        "{}: {} lanes -> {}",
+        frame.display(),
+        guidance.summary.lane_count,
+        args.out.join(format!("*_{name}.*")).display()
+    );
     Ok(())
 }

@@ -48,7 +48,8 @@ impl LaneNet {
     /// Loads weights converted by `tools/lanenet/convert_checkpoint.py` (TF variable names).
     pub fn load(weights: &Path, device: &Device) -> Result<Self> {
         let vb = Weights::from_file(weights, device)?;
-        Self::build(&vb, device).with_context(|| format!("loading LaneNet from {}", weights.display()))
+        Self::build(&vb, device)
+            .with_context(|| format!("loading LaneNet from {}", weights.display()))
     }
 
     /// Deterministic random weights (no checkpoint needed; output is meaningless but stable).
@@ -59,7 +60,12 @@ impl LaneNet {
     fn build(vb: &Weights, device: &Device) -> Result<Self> {
         let config = NetworkConfig::default();
         let network = network::Network::new(&config, vb)?;
-        Ok(Self { network, config, postprocess: PostprocessConfig::default(), device: device.clone() })
+        Ok(Self {
+            network,
+            config,
+            postprocess: PostprocessConfig::default(),
+            device: device.clone(),
+        })
     }
 
     /// Replaces the public post-process settings (min area, DBSCAN eps / min_samples).
@@ -84,17 +90,27 @@ impl LaneNet {
         let mut input = Vec::with_capacity(frames.len() * 3 * INPUT_WIDTH * INPUT_HEIGHT);
         for (i, f) in frames.iter().enumerate() {
             if f.len() != INPUT_WIDTH * INPUT_HEIGHT * 3 {
-                bail!("LaneNet: frame {i} has {} bytes, expected 512x256x3 BGR", f.len());
+                bail!(
+                    "LaneNet: frame {i} has {} bytes, expected 512x256x3 BGR",
+                    f.len()
+                );
             }
             input.extend(preprocess::normalise_chw(f, INPUT_WIDTH, INPUT_HEIGHT));
         }
-        let x = Tensor::from_vec(input, (frames.len(), 3, INPUT_HEIGHT, INPUT_WIDTH), &self.device)?;
+        let x = Tensor::from_vec(
+            input,
+            (frames.len(), 3, INPUT_HEIGHT, INPUT_WIDTH),
+            &self.device,
+        )?;
         self.network.forward(&x)
     }
 
     /// Guidance for each frame (any size, RGB): argmax mask, embedding and lane summary.
     pub fn run_batch(&self, frames: &[RgbImage]) -> Result<Vec<Guidance>> {
-        let resized = frames.iter().map(preprocess::resize_frame_bgr).collect::<Result<Vec<_>>>()?;
+        let resized = frames
+            .iter()
+            .map(preprocess::resize_frame_bgr)
+            .collect::<Result<Vec<_>>>()?;
         let views: Vec<&[u8]> = resized.iter().map(|f| f.as_slice()).collect();
         let out = self.forward_resized_bgr(&views)?;
         let binary = network::binary_argmax(&out.binary_logits)?.to_dtype(DType::U8)?;
@@ -125,9 +141,20 @@ pub struct Guidance {
 
 impl Guidance {
     /// Post-processes a 512x256 mask and embedding.
-    pub fn new(binary: Vec<u8>, embedding: Vec<f32>, dims: usize, cfg: &PostprocessConfig) -> Result<Self> {
-        let clustering = postprocess::cluster_lanes(&binary, &embedding, dims, INPUT_WIDTH, INPUT_HEIGHT, cfg)?;
+    pub fn new(
+        binary: Vec<u8>,
+        embedding: Vec<f32>,
+        dims: usize,
+        cfg: &PostprocessConfig,
+    ) -> Result<Self> {
+        let clustering =
+            postprocess::cluster_lanes(&binary, &embedding, dims, INPUT_WIDTH, INPUT_HEIGHT, cfg)?;
         let summary = postprocess::summarise(&clustering, INPUT_WIDTH, INPUT_HEIGHT);
-        Ok(Self { binary, embedding, embedding_dims: dims, summary })
+        Ok(Self {
+            binary,
+            embedding,
+            embedding_dims: dims,
+            summary,
+        })
     }
 }

@@ -8,7 +8,10 @@ use anyhow::Result;
 use candle_core::Tensor;
 use candle_nn::ops::sigmoid;
 
-use super::ops::{avg_pool_same, max_pool_same_nonneg, pad_same, resize_bilinear_legacy, spatial_mean, DepthwiseConv};
+use super::ops::{
+    avg_pool_same, max_pool_same_nonneg, resize_bilinear_legacy, spatial_mean, DepthwiseConv,
+    SameConv,
+};
 use super::weights::Weights;
 
 /// TF `tf.layers.batch_normalization` default epsilon.
@@ -29,7 +32,12 @@ pub struct NetworkConfig {
 
 impl Default for NetworkConfig {
     fn default() -> Self {
-        Self { embedding_dims: 4, ge_expand_ratio: 6, semantic_channel_lambda: 0.25, num_classes: 2 }
+        Self {
+            embedding_dims: 4,
+            ge_expand_ratio: 6,
+            semantic_channel_lambda: 0.25,
+            num_classes: 2,
+        }
     }
 }
 
@@ -47,7 +55,10 @@ impl BatchNorm {
         let var = vb.get(&[channels], "moving_variance")?;
         let scale = (gamma * (var + BN_EPS)?.sqrt()?.recip()?)?;
         let shift = (beta - (&mean * &scale)?)?;
-        Ok(Self { scale: scale.reshape((1, channels, 1, 1))?, shift: shift.reshape((1, channels, 1, 1))? })
+        Ok(Self {
+            scale: scale.reshape((1, channels, 1, 1))?,
+            shift: shift.reshape((1, channels, 1, 1))?,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -56,21 +67,18 @@ impl BatchNorm {
 }
 
 /// `cnn_basenet.conv2d(use_bias=False, padding='SAME')`: variable `W`.
-struct Conv {
-    weight: Tensor,
-    kernel: usize,
-    stride: usize,
-}
+struct Conv(SameConv);
 
 impl Conv {
     fn new(vb: &Weights, c_in: usize, c_out: usize, kernel: usize, stride: usize) -> Result<Self> {
-        let weight = vb.get(&[c_out, c_in, kernel, kernel], "W")?;
-        Ok(Self { weight, kernel, stride })
+        Ok(Self(SameConv::new(
+            vb.get(&[c_out, c_in, kernel, kernel], "W")?,
+            stride,
+        )?))
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = pad_same(x, self.kernel, self.stride)?;
-        Ok(x.conv2d(&self.weight, 0, self.stride, 1, 1)?)
+        self.0.forward(x)
     }
 }
 
@@ -82,9 +90,20 @@ struct ConvBlock {
 }
 
 impl ConvBlock {
-    fn new(vb: &Weights, c_in: usize, c_out: usize, kernel: usize, stride: usize, relu: bool) -> Result<Self> {
+    fn new(
+        vb: &Weights,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        relu: bool,
+    ) -> Result<Self> {
         let conv = Conv::new(&vb.pp("conv"), c_in, c_out, kernel, stride)?;
-        Ok(Self { conv, bn: BatchNorm::new(&vb.pp("bn"), c_out)?, relu })
+        Ok(Self {
+            conv,
+            bn: BatchNorm::new(&vb.pp("bn"), c_out)?,
+            relu,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -100,16 +119,31 @@ struct DepthwiseBn {
 }
 
 impl DepthwiseBn {
-    fn new(vb: &Weights, conv: &str, bn: &str, c_in: usize, multiplier: usize, stride: usize) -> Result<Self> {
-        let weight = vb.pp(conv).get(&[c_in * multiplier, 1, 3, 3], "depthwise_filter_w")?;
+    fn new(
+        vb: &Weights,
+        conv: &str,
+        bn: &str,
+        c_in: usize,
+        multiplier: usize,
+        stride: usize,
+    ) -> Result<Self> {
+        let weight = vb
+            .pp(conv)
+            .get(&[c_in * multiplier, 1, 3, 3], "depthwise_filter_w")?;
         let conv = DepthwiseConv::new(&weight, multiplier, stride)?;
-        Ok(Self { conv, bn: BatchNorm::new(&vb.pp(bn), c_in * multiplier)? })
+        Ok(Self {
+            conv,
+            bn: BatchNorm::new(&vb.pp(bn), c_in * multiplier)?,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.bn.forward(&self.conv.forward(x)?)
     }
 }
+
+/// (output channels, stride, repeats) of one detail-branch block.
+type Block = (usize, usize, usize);
 
 /// Detail branch: three stages of 3x3 conv blocks, 1/8 resolution, 128 channels.
 struct DetailBranch {
@@ -118,7 +152,7 @@ struct DetailBranch {
 
 impl DetailBranch {
     /// (stage, [(channels, stride, repeats)]) from `_build_detail_branch_hyper_params`.
-    const STAGES: [(&'static str, [(usize, usize, usize); 2]); 3] = [
+    const STAGES: [(&'static str, [Block; 2]); 3] = [
         ("stage_1", [(64, 2, 1), (64, 1, 1)]),
         ("stage_2", [(64, 2, 1), (64, 1, 2)]),
         ("stage_3", [(128, 2, 1), (128, 1, 2)]),
@@ -130,7 +164,10 @@ impl DetailBranch {
         for (stage, params) in Self::STAGES {
             for (b, (c_out, stride, repeats)) in params.into_iter().enumerate() {
                 for r in 0..repeats {
-                    let scope = vb.pp(stage).pp(&format!("conv_block_{}_repeat_{}", b + 1, r + 1)).pp("3x3_conv");
+                    let scope = vb
+                        .pp(stage)
+                        .pp(&format!("conv_block_{}_repeat_{}", b + 1, r + 1))
+                        .pp("3x3_conv");
                     // The branch's very last block has no ReLU.
                     let relu = !(stage == "stage_3" && b == 1 && r == 1);
                     blocks.push(ConvBlock::new(&scope, c_in, c_out, 3, stride, relu)?);
@@ -175,8 +212,19 @@ impl Stem {
 
 /// Gather-and-expansion layer, stride 1 (residual) or 2 (projected shortcut).
 enum GatherExpansion {
-    Stride1 { conv: ConvBlock, dw: DepthwiseBn, project: ConvBlock },
-    Stride2 { short_dw: DepthwiseBn, short_project: ConvBlock, conv: ConvBlock, dw1: DepthwiseBn, dw2: DepthwiseBn, project: ConvBlock },
+    Stride1 {
+        conv: ConvBlock,
+        dw: DepthwiseBn,
+        project: ConvBlock,
+    },
+    Stride2 {
+        short_dw: DepthwiseBn,
+        short_project: ConvBlock,
+        conv: ConvBlock,
+        dw1: DepthwiseBn,
+        dw2: DepthwiseBn,
+        project: ConvBlock,
+    },
 }
 
 impl GatherExpansion {
@@ -192,8 +240,22 @@ impl GatherExpansion {
         }
         let vb = vb.pp("stride_equal_two_module");
         Ok(Self::Stride2 {
-            short_dw: DepthwiseBn::new(&vb, "input_project_dw_conv_block", "input_project_bn", c_in, 1, 2)?,
-            short_project: ConvBlock::new(&vb.pp("input_project_1x1_conv_block"), c_in, c_out, 1, 1, false)?,
+            short_dw: DepthwiseBn::new(
+                &vb,
+                "input_project_dw_conv_block",
+                "input_project_bn",
+                c_in,
+                1,
+                2,
+            )?,
+            short_project: ConvBlock::new(
+                &vb.pp("input_project_1x1_conv_block"),
+                c_in,
+                c_out,
+                1,
+                1,
+                false,
+            )?,
             conv: ConvBlock::new(&vb.pp("3x3_conv_block"), c_in, c_in, 3, 1, true)?,
             dw1: DepthwiseBn::new(&vb, "depthwise_conv_block_1", "dw_bn_1", c_in, expand, 2)?,
             dw2: DepthwiseBn::new(&vb, "depthwise_conv_block_2", "dw_bn_2", wide, 1, 1)?,
@@ -203,8 +265,17 @@ impl GatherExpansion {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let sum = match self {
-            Self::Stride1 { conv, dw, project } => (x + project.forward(&dw.forward(&conv.forward(x)?)?)?)?,
-            Self::Stride2 { short_dw, short_project, conv, dw1, dw2, project } => {
+            Self::Stride1 { conv, dw, project } => {
+                (x + project.forward(&dw.forward(&conv.forward(x)?)?)?)?
+            }
+            Self::Stride2 {
+                short_dw,
+                short_project,
+                conv,
+                dw1,
+                dw2,
+                project,
+            } => {
                 let shortcut = short_project.forward(&short_dw.forward(x)?)?;
                 let main = project.forward(&dw2.forward(&dw1.forward(&conv.forward(x)?)?)?)?;
                 (shortcut + main)?
@@ -252,9 +323,15 @@ impl SemanticBranch {
         let mut layers = vec![];
         let mut c_in = c1;
         // (stage, output channels, stride-1 repeats) from `_build_semantic_branch_hyper_params`.
-        for (stage, c_out, repeats) in [("stage_3", c3, 1), ("stage_4", 2 * c3, 1), ("stage_5", 4 * c3, 3)] {
+        for (stage, c_out, repeats) in [
+            ("stage_3", c3, 1),
+            ("stage_4", 2 * c3, 1),
+            ("stage_5", 4 * c3, 3),
+        ] {
             let ge = |block: usize, repeat: usize| {
-                vb.pp(stage).pp(&format!("ge_block_{block}_repeat_{repeat}")).pp("gather_expansion_block")
+                vb.pp(stage)
+                    .pp(&format!("ge_block_{block}_repeat_{repeat}"))
+                    .pp("gather_expansion_block")
             };
             layers.push(GatherExpansion::new(&ge(1, 1), c_in, c_out, e, 2)?);
             for r in 0..repeats {
@@ -262,12 +339,22 @@ impl SemanticBranch {
             }
             c_in = c_out;
         }
-        let context = ContextEmbedding::new(&vb.pp("stage_5/ce_block_3_repeat_1/context_embedding_block"), c_in)?;
-        Ok(Self { stem, layers, context })
+        let context = ContextEmbedding::new(
+            &vb.pp("stage_5/ce_block_3_repeat_1/context_embedding_block"),
+            c_in,
+        )?;
+        Ok(Self {
+            stem,
+            layers,
+            context,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = self.layers.iter().try_fold(self.stem.forward(x)?, |x, l| l.forward(&x))?;
+        let x = self
+            .layers
+            .iter()
+            .try_fold(self.stem.forward(x)?, |x, l| l.forward(&x))?;
         self.context.forward(&x)
     }
 }
@@ -293,7 +380,14 @@ impl GuidedAggregation {
             semantic_dw: DepthwiseBn::new(&s, "3x3_dw_conv_block", "bn_1", c, 1, 1)?,
             semantic_1x1: Conv::new(&s.pp("1x1_conv_block"), c, c, 1, 1)?,
             semantic_up: ConvBlock::new(&s.pp("3x3_conv_block"), c, c, 3, 1, false)?,
-            output: ConvBlock::new(&vb.pp("aggregation_features/aggregation_feature_output"), c, c, 3, 1, true)?,
+            output: ConvBlock::new(
+                &vb.pp("aggregation_features/aggregation_feature_output"),
+                c,
+                c,
+                3,
+                1,
+                true,
+            )?,
         })
     }
 
@@ -301,8 +395,16 @@ impl GuidedAggregation {
         let (_, _, h, w) = detail.dims4()?;
         let detail_keep = self.detail_1x1.forward(&self.detail_dw.forward(detail)?)?;
         let detail_down = avg_pool_same(&self.detail_down.forward(detail)?, 3, 2)?;
-        let semantic_keep = sigmoid(&self.semantic_1x1.forward(&self.semantic_dw.forward(semantic)?)?)?;
-        let semantic_up = sigmoid(&resize_bilinear_legacy(&self.semantic_up.forward(semantic)?, h, w)?)?;
+        let semantic_keep = sigmoid(
+            &self
+                .semantic_1x1
+                .forward(&self.semantic_dw.forward(semantic)?)?,
+        )?;
+        let semantic_up = sigmoid(&resize_bilinear_legacy(
+            &self.semantic_up.forward(semantic)?,
+            h,
+            w,
+        )?)?;
         let guided_detail = (detail_keep * semantic_up)?;
         let guided_semantic = resize_bilinear_legacy(&(detail_down * semantic_keep)?, h, w)?;
         self.output.forward(&(guided_detail + guided_semantic)?)
@@ -336,11 +438,16 @@ impl Network {
         let c = 128;
         let bin = front.pp("binary_segmentation_branch");
         let inst = front.pp("instance_segmentation_branch");
-        let pix_embedding = back.pp("pix_embedding_conv").get(&[cfg.embedding_dims, c, 1, 1], "W")?;
+        let pix_embedding = back
+            .pp("pix_embedding_conv")
+            .get(&[cfg.embedding_dims, c, 1, 1], "W")?;
         Ok(Self {
             detail: DetailBranch::new(&front.pp("detail_branch"))?,
             semantic: SemanticBranch::new(&front.pp("semantic_branch"), cfg)?,
-            aggregation: GuidedAggregation::new(&front.pp("aggregation_branch/guided_aggregation_block"), c)?,
+            aggregation: GuidedAggregation::new(
+                &front.pp("aggregation_branch/guided_aggregation_block"),
+                c,
+            )?,
             binary_head: [
                 ConvBlock::new(&bin.pp("conv_3x3"), c, 64, 3, 1, true)?,
                 ConvBlock::new(&bin.pp("conv_1x1"), 64, c, 1, 1, true)?,
@@ -362,17 +469,28 @@ impl Network {
         let semantic = self.semantic.forward(x)?;
         let features = self.aggregation.forward(&detail, &semantic)?;
 
-        let logits = self.binary_head.iter().try_fold(features.clone(), |x, b| b.forward(&x))?;
+        let logits = self
+            .binary_head
+            .iter()
+            .try_fold(features.clone(), |x, b| b.forward(&x))?;
         let binary_logits = resize_bilinear_legacy(&logits, h, w)?;
 
         // pix_bn is a per-channel affine and the resize's weights sum to one, so the BN can run
         // before the x8 upsampling (64x fewer pixels); the ReLU cannot.
-        let inst = self.instance_head.iter().try_fold(features, |x, b| b.forward(&x))?;
+        let inst = self
+            .instance_head
+            .iter()
+            .try_fold(features, |x, b| b.forward(&x))?;
         let inst = resize_bilinear_legacy(&self.pix_bn.forward(&inst)?, h, w)?.relu()?;
         let (n, c, _, _) = inst.dims4()?;
-        let embedding = self.pix_embedding.broadcast_matmul(&inst.reshape((n, c, h * w))?)?;
+        let embedding = self
+            .pix_embedding
+            .broadcast_matmul(&inst.reshape((n, c, h * w))?)?;
         let embedding = embedding.reshape((n, (), h, w))?;
-        Ok(NetworkOutput { binary_logits, embedding })
+        Ok(NetworkOutput {
+            binary_logits,
+            embedding,
+        })
     }
 }
 
@@ -382,4 +500,3 @@ pub fn binary_argmax(logits: &Tensor) -> Result<Tensor> {
     let l1 = logits.narrow(1, 1, 1)?;
     Ok(l1.gt(&l0)?.squeeze(1)?)
 }
-

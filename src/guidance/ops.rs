@@ -41,7 +41,10 @@ pub fn avg_pool_same(x: &Tensor, kernel: usize, stride: usize) -> Result<Tensor>
     let rows = real_cells(h, kernel, stride);
     let cols = real_cells(w, kernel, stride);
     let full = (kernel * kernel) as f32;
-    let rescale: Vec<f32> = rows.iter().flat_map(|r| cols.iter().map(move |c| full / (r * c) as f32)).collect();
+    let rescale: Vec<f32> = rows
+        .iter()
+        .flat_map(|r| cols.iter().map(move |c| full / (r * c) as f32))
+        .collect();
     let rescale = Tensor::from_vec(rescale, (1, 1, rows.len(), cols.len()), x.device())?;
     Ok(pooled.broadcast_mul(&rescale)?)
 }
@@ -58,51 +61,118 @@ fn real_cells(size: usize, kernel: usize, stride: usize) -> Vec<usize> {
         .collect()
 }
 
-/// One axis of TF1's legacy bilinear resize: `src = dst * in / out`, `i0 = floor(src)`,
-/// `i1 = min(i0 + 1, in - 1)`, weight `src - i0`.
-struct LegacyAxis {
-    lower: Tensor,
-    upper: Tensor,
-    weight: Vec<f32>,
-}
-
-impl LegacyAxis {
-    fn new(input: usize, output: usize, device: &Device) -> Result<Self> {
-        let scale = input as f32 / output as f32;
-        let (mut lower, mut upper, mut weight) = (vec![], vec![], vec![]);
-        for o in 0..output {
-            let src = o as f32 * scale;
-            let i0 = (src.floor() as usize).min(input - 1);
-            lower.push(i0 as u32);
-            upper.push((i0 + 1).min(input - 1) as u32);
-            weight.push(src - i0 as f32);
-        }
-        Ok(Self {
-            lower: Tensor::new(lower, device)?,
-            upper: Tensor::new(upper, device)?,
-            weight,
-        })
+/// One axis of TF1's legacy bilinear resize as an `[out, in]` matrix: `src = dst * in / out`,
+/// `i0 = floor(src)`, `i1 = min(i0 + 1, in - 1)`, weights `1 - (src - i0)` and `src - i0`.
+/// As a matrix the resize runs on the matmul kernels (CPU and GPU alike).
+fn legacy_matrix(input: usize, output: usize, device: &Device) -> Result<Tensor> {
+    let scale = input as f32 / output as f32;
+    let mut m = vec![0f32; output * input];
+    for o in 0..output {
+        let src = o as f32 * scale;
+        let i0 = (src.floor() as usize).min(input - 1);
+        let i1 = (i0 + 1).min(input - 1);
+        let w = src - i0 as f32;
+        m[o * input + i0] += 1.0 - w;
+        m[o * input + i1] += w;
     }
-
-    /// Interpolates along `dim` with `weight` shaped to broadcast along that dim.
-    fn apply(&self, x: &Tensor, dim: usize) -> Result<Tensor> {
-        let lo = x.index_select(&self.lower, dim)?;
-        let hi = x.index_select(&self.upper, dim)?;
-        let mut shape = vec![1; x.rank()];
-        shape[dim] = self.weight.len();
-        let w = Tensor::from_slice(&self.weight, shape, x.device())?;
-        // TF's order: lo + (hi - lo) * w.
-        Ok((&lo + (hi - &lo)?.broadcast_mul(&w)?)?)
-    }
+    Ok(Tensor::from_vec(m, (output, input), device)?)
 }
 
 /// `tf.image.resize_bilinear(x, [out_h, out_w])` with TF1 defaults (align_corners=False,
 /// half_pixel_centers=False), on NCHW.
 pub fn resize_bilinear_legacy(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
-    let (_, _, h, w) = x.dims4()?;
-    // Width first at the low height: TF interpolates x inside each row, then blends the rows.
-    let x = LegacyAxis::new(w, out_w, x.device())?.apply(x, 3)?;
-    LegacyAxis::new(h, out_h, x.device())?.apply(&x, 2)
+    let (n, c, h, w) = x.dims4()?;
+    let device = x.device();
+    // Width first at the low height (cheap), then the rows.
+    let along_w = legacy_matrix(w, out_w, device)?.t()?;
+    let x = x
+        .reshape((n * c * h, w))?
+        .matmul(&along_w)?
+        .reshape((n * c, h, out_w))?;
+    let along_h = legacy_matrix(h, out_h, device)?;
+    Ok(along_h
+        .broadcast_matmul(&x)?
+        .reshape((n, c, out_h, out_w))?)
+}
+
+/// A `SAME`-padded convolution without bias, `weight` OIHW, computed as one matrix product per
+/// frame over explicit patches (`[k*k*C_in, H_out*W_out]`): on CPU this is several times faster
+/// than candle's tiled convolution for these shapes.
+pub struct SameConv {
+    /// `[C_out, k*k*C_in]`, columns ordered (ky, kx, c_in) like the patches.
+    matrix: Tensor,
+    weight: Tensor,
+    kernel: usize,
+    stride: usize,
+}
+
+impl SameConv {
+    pub fn new(weight: Tensor, stride: usize) -> Result<Self> {
+        let (c_out, c_in, kernel, _) = weight.dims4()?;
+        let matrix = weight
+            .permute((0, 2, 3, 1))?
+            .reshape((c_out, kernel * kernel * c_in))?
+            .contiguous()?;
+        Ok(Self {
+            matrix,
+            weight,
+            kernel,
+            stride,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.kernel == 1 && self.stride == 1 {
+            return Ok(x.conv2d(&self.weight, 0, 1, 1, 1)?);
+        }
+        let (n, _, h, w) = x.dims4()?;
+        let (out_h, out_w) = (h.div_ceil(self.stride), w.div_ceil(self.stride));
+        let padded = pad_same(x, self.kernel, self.stride)?;
+        let frames = (0..n)
+            .map(|i| {
+                let frame = padded.narrow(0, i, 1)?;
+                let taps = (0..self.kernel * self.kernel)
+                    .map(|t| {
+                        strided_window(
+                            &frame,
+                            t / self.kernel,
+                            t % self.kernel,
+                            out_h,
+                            out_w,
+                            self.stride,
+                        )
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let patches = Tensor::cat(&taps, 1)?.reshape(((), out_h * out_w))?;
+                Ok(self.matrix.matmul(&patches)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Tensor::stack(&frames, 0)?.reshape((n, (), out_h, out_w))?)
+    }
+}
+
+/// The view of padded NCHW `x` read by kernel tap (ky, kx): positions `ky + stride * o`.
+fn strided_window(
+    x: &Tensor,
+    ky: usize,
+    kx: usize,
+    out_h: usize,
+    out_w: usize,
+    stride: usize,
+) -> Result<Tensor> {
+    if stride == 1 {
+        return Ok(x.narrow(2, ky, out_h)?.narrow(3, kx, out_w)?);
+    }
+    let (n, c, h, w) = x.dims4()?;
+    // Pad to multiples of the stride, split each axis into (position, phase), pick the phase.
+    let (hp, wp) = (h.div_ceil(stride) * stride, w.div_ceil(stride) * stride);
+    let x = x
+        .pad_with_zeros(2, 0, hp - h)?
+        .pad_with_zeros(3, 0, wp - w)?;
+    let x = x.reshape((n, c, hp / stride, stride, wp / stride, stride))?;
+    let v = x.narrow(2, ky / stride, out_h)?.narrow(3, ky % stride, 1)?;
+    let v = v.narrow(4, kx / stride, out_w)?.narrow(5, kx % stride, 1)?;
+    Ok(v.squeeze(5)?.squeeze(3)?)
 }
 
 /// `tf.nn.depthwise_conv2d` with `SAME` padding: output channel `c*m + j` is input channel `c`
@@ -128,7 +198,12 @@ impl DepthwiseConv {
         } else {
             None
         };
-        Ok(Self { taps, expand, kernel, stride })
+        Ok(Self {
+            taps,
+            expand,
+            kernel,
+            stride,
+        })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -143,7 +218,9 @@ impl DepthwiseConv {
         for ky in 0..self.kernel {
             let rows = self.window(&padded, 2, ky, out_h)?;
             for kx in 0..self.kernel {
-                let view = self.window(&rows, 3, kx, out_w)?;
+                // A contiguous copy first: candle's element-wise kernels are far slower on
+                // strided views than a block copy plus a contiguous multiply.
+                let view = self.window(&rows, 3, kx, out_w)?.contiguous()?;
                 let term = view.broadcast_mul(&self.taps[ky * self.kernel + kx])?;
                 acc = Some(match acc {
                     Some(a) => (a + term)?,
@@ -159,7 +236,9 @@ impl DepthwiseConv {
         if self.stride == 1 {
             return Ok(x.narrow(dim, offset, len)?);
         }
-        let idx: Vec<u32> = (0..len).map(|o| (offset + o * self.stride) as u32).collect();
+        let idx: Vec<u32> = (0..len)
+            .map(|o| (offset + o * self.stride) as u32)
+            .collect();
         Ok(x.index_select(&Tensor::new(idx, x.device())?, dim)?)
     }
 }

@@ -19,41 +19,74 @@ pub struct PostprocessConfig {
 
 impl Default for PostprocessConfig {
     fn default() -> Self {
-        Self { min_area: 100, dbscan_eps: 0.35, dbscan_min_samples: 1000 }
+        Self {
+            min_area: 100,
+            dbscan_eps: 0.35,
+            dbscan_min_samples: 1000,
+        }
     }
 }
 
-/// OpenCV's `getStructuringElement(MORPH_ELLIPSE, (5, 5))`.
-const ELLIPSE_5: [[bool; 5]; 5] = {
-    const O: bool = false;
-    const X: bool = true;
-    [[O, O, X, O, O], [X, X, X, X, X], [X, X, X, X, X], [X, X, X, X, X], [O, O, X, O, O]]
-};
+/// Dilation (`grow = true`) or erosion of a 0/1 mask with OpenCV's 5x5 ellipse
+/// (`getStructuringElement(MORPH_ELLIPSE, (5, 5))`):
+///
+/// ```text
+/// . . X . .
+/// X X X X X
+/// X X X X X
+/// X X X X X
+/// . . X . .
+/// ```
+///
+/// That is a 5x3 rectangle plus a 1x5 column, both separable. Pixels outside the image are
+/// ignored, like OpenCV's default border for morphology.
+fn morph(mask: &[u8], width: usize, height: usize, grow: bool) -> Vec<u8> {
+    let rect = window_pass(
+        &window_pass(mask, width, height, 2, 1, grow),
+        width,
+        height,
+        1,
+        width,
+        grow,
+    );
+    let column = window_pass(mask, width, height, 2, width, grow);
+    rect.iter()
+        .zip(&column)
+        .map(|(&a, &b)| if grow { a | b } else { a & b })
+        .collect()
+}
 
-/// Dilation (`want = true`) or erosion (`want = false`) of a 0/1 mask with the 5x5 ellipse.
-/// Pixels outside the image are ignored, like OpenCV's default border for morphology.
-fn morph(mask: &[u8], width: usize, height: usize, want: bool) -> Vec<u8> {
-    let mut out = vec![0u8; mask.len()];
-    for y in 0..height {
-        for x in 0..width {
-            let mut hit = !want;
-            'kernel: for (ky, row) in ELLIPSE_5.iter().enumerate() {
-                let sy = y as isize + ky as isize - 2;
-                if sy < 0 || sy >= height as isize {
-                    continue;
-                }
-                for (kx, &on) in row.iter().enumerate() {
-                    let sx = x as isize + kx as isize - 2;
-                    if !on || sx < 0 || sx >= width as isize {
-                        continue;
-                    }
-                    if (mask[sy as usize * width + sx as usize] != 0) == want {
-                        hit = want;
-                        break 'kernel;
-                    }
-                }
-            }
-            out[y * width + x] = hit as u8;
+/// OR (`grow`) or AND of the 0/1 values within `radius` along rows (`step` 1) or columns
+/// (`step` = width), over the in-image part of the window, via running sums.
+fn window_pass(
+    src: &[u8],
+    width: usize,
+    height: usize,
+    radius: usize,
+    step: usize,
+    grow: bool,
+) -> Vec<u8> {
+    let (lines, len, line_step) = if step == 1 {
+        (height, width, width)
+    } else {
+        (width, height, 1)
+    };
+    let mut out = vec![0u8; src.len()];
+    let mut prefix = vec![0u32; len + 1];
+    for line in 0..lines {
+        let base = line * line_step;
+        for i in 0..len {
+            prefix[i + 1] = prefix[i] + src[base + i * step] as u32;
+        }
+        for i in 0..len {
+            let (lo, hi) = (i.saturating_sub(radius), (i + radius).min(len - 1));
+            let ones = prefix[hi + 1] - prefix[lo];
+            let hit = if grow {
+                ones > 0
+            } else {
+                ones as usize == hi - lo + 1
+            };
+            out[base + i * step] = hit as u8;
         }
     }
     out
@@ -61,11 +94,17 @@ fn morph(mask: &[u8], width: usize, height: usize, want: bool) -> Vec<u8> {
 
 /// `cv2.morphologyEx(MORPH_CLOSE)` with the 5x5 ellipse: dilate, then erode.
 pub fn close(mask: &[u8], width: usize, height: usize) -> Vec<u8> {
-    morph(&morph(mask, width, height, true), width, height, false)
+    let binary: Vec<u8> = mask.iter().map(|&m| (m != 0) as u8).collect();
+    morph(&morph(&binary, width, height, true), width, height, false)
 }
 
 /// Zeroes every 8-connected foreground component of at most `min_area` pixels.
-pub fn remove_small_components(mask: &[u8], width: usize, height: usize, min_area: usize) -> Vec<u8> {
+pub fn remove_small_components(
+    mask: &[u8],
+    width: usize,
+    height: usize,
+    min_area: usize,
+) -> Vec<u8> {
     let mut out = mask.to_vec();
     let mut seen = vec![false; mask.len()];
     let mut component = Vec::new();
@@ -78,7 +117,10 @@ pub fn remove_small_components(mask: &[u8], width: usize, height: usize, min_are
         seen[start] = true;
         let mut next = 0;
         while next < component.len() {
-            let (x, y) = ((component[next] % width) as isize, (component[next] / width) as isize);
+            let (x, y) = (
+                (component[next] % width) as isize,
+                (component[next] / width) as isize,
+            );
             next += 1;
             for dy in -1..=1 {
                 for dx in -1..=1 {
@@ -110,7 +152,11 @@ pub fn standardise(features: &[f32], dims: usize) -> Vec<f32> {
         let column = || features.iter().skip(d).step_by(dims).map(|&v| v as f64);
         let mean = column().sum::<f64>() / n as f64;
         let var = column().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
-        let scale = if var.sqrt() < 10.0 * f64::EPSILON { 1.0 } else { var.sqrt() };
+        let scale = if var.sqrt() < 10.0 * f64::EPSILON {
+            1.0
+        } else {
+            var.sqrt()
+        };
         for v in out.iter_mut().skip(d).step_by(dims) {
             let centred = (*v as f64 - mean) as f32;
             *v = (centred as f64 / scale) as f32;
@@ -125,62 +171,75 @@ pub const NOISE: i32 = -1;
 /// DBSCAN with sklearn's semantics: a point is core when at least `min_samples` points
 /// (itself included) lie within distance `eps` (inclusive); clusters are numbered in the order
 /// of their lowest-index core point, and a border point joins the first cluster that reaches
-/// it. Uses a grid of side `eps` so that neighbours are searched in the 3^d adjacent cells.
+/// it. Points are bucketed in a grid whose cells have diagonal `eps`, so a whole cell is either
+/// within reach of a point, out of reach, or checked point by point.
 pub fn dbscan(points: &[f32], dims: usize, eps: f64, min_samples: usize) -> Result<Vec<i32>> {
-    if dims == 0 || dims > MAX_DIMS || points.len() % dims != 0 {
-        bail!("dbscan: {} values do not form points of 1..={MAX_DIMS} dims (got {dims})", points.len());
+    if dims == 0 || dims > MAX_DIMS || !points.len().is_multiple_of(dims) {
+        bail!(
+            "dbscan: {} values do not form points of 1..={MAX_DIMS} dims (got {dims})",
+            points.len()
+        );
     }
-    let grid = Grid::new(points, dims, eps);
-    let n = points.len() / dims;
-    let eps2 = eps * eps;
-    let within = |a: usize, b: usize| {
-        let (pa, pb) = (&points[a * dims..(a + 1) * dims], &points[b * dims..(b + 1) * dims]);
-        pa.iter().zip(pb).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() <= eps2
-    };
-    let core: Vec<bool> = (0..n)
+    let points: Vec<Point> = points
+        .chunks_exact(dims)
         .map(|p| {
-            let mut count = 0;
-            for &cell in &grid.neighbours[grid.cell_of[p]] {
-                for &q in &grid.members[cell] {
-                    if within(p, q as usize) {
-                        count += 1;
-                        if count >= min_samples {
-                            return true;
-                        }
-                    }
-                }
-            }
-            false
+            let mut q = [0.0; MAX_DIMS];
+            q.iter_mut().zip(p).for_each(|(q, &v)| *q = v as f64);
+            q
         })
         .collect();
+    let grid = Grid::new(&points, dims, eps);
+    let eps2 = eps * eps;
+    // The core test is most of the work and independent per point: split it across threads.
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(8);
+    let chunk = points.len().div_ceil(threads).max(1);
+    let core: Vec<bool> = std::thread::scope(|scope| {
+        let (grid, points) = (&grid, &points);
+        let jobs: Vec<_> = (0..points.len())
+            .step_by(chunk)
+            .map(|start| {
+                scope.spawn(move || {
+                    (start..(start + chunk).min(points.len()))
+                        .map(|p| grid.count_within(points, p, eps2, min_samples) >= min_samples)
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        jobs.into_iter()
+            .flat_map(|j| j.join().expect("core-point worker panicked"))
+            .collect()
+    });
 
-    let mut labels = vec![NOISE; n];
-    let mut unlabeled: Vec<usize> = grid.members.iter().map(|m| m.len()).collect();
+    let mut labels = vec![NOISE; points.len()];
+    // Per cell, the points no cluster has claimed yet: expansion only ever looks at these.
+    let mut pending = grid.members.clone();
     let mut stack = Vec::new();
     let mut cluster = 0;
-    for seed in 0..n {
+    for seed in 0..points.len() {
         if labels[seed] != NOISE || !core[seed] {
             continue;
         }
         labels[seed] = cluster;
-        unlabeled[grid.cell_of[seed]] -= 1;
+        pending[grid.cell_of[seed]].retain(|&q| q as usize != seed);
         stack.push(seed);
         while let Some(p) = stack.pop() {
             for &cell in &grid.neighbours[grid.cell_of[p]] {
-                // Most cells of a dense lane are finished early: skip them without distances.
-                if unlabeled[cell] == 0 {
+                if pending[cell].is_empty() || grid.reach(&points[p], cell, eps2) == Reach::None {
                     continue;
                 }
-                for &q in &grid.members[cell] {
+                pending[cell].retain(|&q| {
                     let q = q as usize;
-                    if labels[q] == NOISE && within(p, q) {
-                        labels[q] = cluster;
-                        unlabeled[cell] -= 1;
-                        if core[q] {
-                            stack.push(q);
-                        }
+                    if distance2(&points[p], &points[q]) > eps2 {
+                        return true;
                     }
-                }
+                    labels[q] = cluster;
+                    if core[q] {
+                        stack.push(q);
+                    }
+                    false
+                });
             }
         }
         cluster += 1;
@@ -188,32 +247,45 @@ pub fn dbscan(points: &[f32], dims: usize, eps: f64, min_samples: usize) -> Resu
     Ok(labels)
 }
 
-const MAX_DIMS: usize = 8;
+const MAX_DIMS: usize = 4;
+type Point = [f64; MAX_DIMS];
 
-/// Points bucketed into cubic cells of side `eps`, with each cell's occupied neighbour cells.
+fn distance2(a: &Point, b: &Point) -> f64 {
+    let mut sum = 0.0;
+    for i in 0..MAX_DIMS {
+        let d = a[i] - b[i];
+        sum += d * d;
+    }
+    sum
+}
+
+#[derive(PartialEq)]
+enum Reach {
+    None,
+    Some,
+    All,
+}
+
+/// Points bucketed into cubic cells of diagonal `eps`, with each cell's list of cells that
+/// hold points within `eps` of it (box distance).
 struct Grid {
+    side: f64,
+    keys: Vec<[i64; MAX_DIMS]>,
     cell_of: Vec<usize>,
     members: Vec<Vec<u32>>,
     neighbours: Vec<Vec<usize>>,
 }
 
 impl Grid {
-    fn new(points: &[f32], dims: usize, eps: f64) -> Self {
-        let key_of = |p: &[f32]| {
-            let mut key = [0i32; MAX_DIMS];
-            for (k, &v) in key.iter_mut().zip(p) {
-                *k = (v as f64 / eps).floor() as i32;
-            }
-            key
-        };
-        let mut index: HashMap<[i32; MAX_DIMS], usize> = HashMap::new();
-        let mut members: Vec<Vec<u32>> = Vec::new();
-        let mut keys = Vec::new();
+    fn new(points: &[Point], dims: usize, eps: f64) -> Self {
+        let side = eps / (dims as f64).sqrt();
+        let mut index: HashMap<[i64; MAX_DIMS], usize> = HashMap::new();
+        let (mut members, mut keys): (Vec<Vec<u32>>, Vec<[i64; MAX_DIMS]>) = (vec![], vec![]);
         let cell_of = points
-            .chunks_exact(dims)
+            .iter()
             .enumerate()
             .map(|(i, p)| {
-                let key = key_of(p);
+                let key = p.map(|v| (v / side).floor() as i64);
                 let cell = *index.entry(key).or_insert_with(|| {
                     members.push(Vec::new());
                     keys.push(key);
@@ -223,24 +295,69 @@ impl Grid {
                 cell
             })
             .collect();
-        let offsets = 3usize.pow(dims as u32);
+        // Two cells can hold points within eps when their boxes are: at most
+        // ceil(sqrt(d)) cells apart per axis and the gap between the boxes is <= eps.
+        let eps2 = eps * eps;
         let neighbours = keys
             .iter()
-            .map(|key| {
-                (0..offsets)
-                    .filter_map(|o| {
-                        let mut k = *key;
-                        let mut rest = o;
-                        for slot in k.iter_mut().take(dims) {
-                            *slot += (rest % 3) as i32 - 1;
-                            rest /= 3;
-                        }
-                        index.get(&k).copied()
+            .map(|a| {
+                (0..keys.len())
+                    .filter(|&j| {
+                        let gap2: f64 = (0..MAX_DIMS)
+                            .map(|d| ((a[d] - keys[j][d]).abs() - 1).max(0) as f64 * side)
+                            .map(|g| g * g)
+                            .sum();
+                        gap2 <= eps2
                     })
                     .collect()
             })
             .collect();
-        Self { cell_of, members, neighbours }
+        Self {
+            side,
+            keys,
+            cell_of,
+            members,
+            neighbours,
+        }
+    }
+
+    /// Whether none, some or all of `cell`'s box lies within `eps` of `p`.
+    fn reach(&self, p: &Point, cell: usize, eps2: f64) -> Reach {
+        let (mut near, mut far) = (0.0, 0.0);
+        for (&v, &key) in p.iter().zip(&self.keys[cell]) {
+            let lo = key as f64 * self.side;
+            let hi = lo + self.side;
+            let gap = (lo - v).max(v - hi).max(0.0);
+            let span = (v - lo).max(hi - v);
+            near += gap * gap;
+            far += span * span;
+        }
+        if near > eps2 {
+            Reach::None
+        } else if far <= eps2 {
+            Reach::All
+        } else {
+            Reach::Some
+        }
+    }
+
+    /// Points within `eps` of point `p` (itself included), counting stops at `enough`.
+    fn count_within(&self, points: &[Point], p: usize, eps2: f64, enough: usize) -> usize {
+        let mut count = 0;
+        for &cell in &self.neighbours[self.cell_of[p]] {
+            count += match self.reach(&points[p], cell, eps2) {
+                Reach::None => 0,
+                Reach::All => self.members[cell].len(),
+                Reach::Some => self.members[cell]
+                    .iter()
+                    .filter(|&&q| distance2(&points[p], &points[q as usize]) <= eps2)
+                    .count(),
+            };
+            if count >= enough {
+                break;
+            }
+        }
+        count
     }
 }
 
@@ -291,14 +408,27 @@ pub fn cluster_lanes(
     cfg: &PostprocessConfig,
 ) -> Result<Clustering> {
     if binary.len() != width * height || embedding.len() != binary.len() * dims {
-        bail!("post-process: mask {} and embedding {} do not match {width}x{height}x{dims}", binary.len(), embedding.len());
+        bail!(
+            "post-process: mask {} and embedding {} do not match {width}x{height}x{dims}",
+            binary.len(),
+            embedding.len()
+        );
     }
-    let cleaned = remove_small_components(&close(binary, width, height), width, height, cfg.min_area);
+    let cleaned =
+        remove_small_components(&close(binary, width, height), width, height, cfg.min_area);
     let lane: Vec<usize> = (0..cleaned.len()).filter(|&i| cleaned[i] != 0).collect();
     let mut labels = vec![BACKGROUND; cleaned.len()];
     if !lane.is_empty() {
-        let feats: Vec<f32> = lane.iter().flat_map(|&i| embedding[i * dims..(i + 1) * dims].iter().copied()).collect();
-        let clusters = dbscan(&standardise(&feats, dims), dims, cfg.dbscan_eps, cfg.dbscan_min_samples)?;
+        let feats: Vec<f32> = lane
+            .iter()
+            .flat_map(|&i| embedding[i * dims..(i + 1) * dims].iter().copied())
+            .collect();
+        let clusters = dbscan(
+            &standardise(&feats, dims),
+            dims,
+            cfg.dbscan_eps,
+            cfg.dbscan_min_samples,
+        )?;
         lane.iter().zip(clusters).for_each(|(&i, c)| labels[i] = c);
     }
     Ok(Clustering { cleaned, labels })
@@ -307,7 +437,12 @@ pub fn cluster_lanes(
 /// Lane count and per-side numbers from a clustering.
 pub fn summarise(clustering: &Clustering, width: usize, height: usize) -> LaneSummary {
     let half = width / 2;
-    let n_clusters = clustering.labels.iter().copied().max().map_or(0, |m| (m + 1).max(0) as usize);
+    let n_clusters = clustering
+        .labels
+        .iter()
+        .copied()
+        .max()
+        .map_or(0, |m| (m + 1).max(0) as usize);
     let mut pixels = vec![0usize; n_clusters];
     let mut near = vec![(0f64, 0usize); n_clusters];
     let (mut left, mut right, mut noise) = (0usize, 0usize, 0usize);

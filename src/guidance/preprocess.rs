@@ -51,9 +51,19 @@ fn axis_taps(input: usize, output: usize) -> Vec<Tap> {
 
 /// Resizes interleaved 3-channel uint8 pixels (`width x height`, row-major) like OpenCV's
 /// `cv2.resize(..., interpolation=INTER_LINEAR)`. Channel order is untouched.
-pub fn resize_linear_u8(src: &[u8], width: usize, height: usize, out_w: usize, out_h: usize) -> Result<Vec<u8>> {
+pub fn resize_linear_u8(
+    src: &[u8],
+    width: usize,
+    height: usize,
+    out_w: usize,
+    out_h: usize,
+) -> Result<Vec<u8>> {
     if width == 0 || height == 0 || src.len() != width * height * 3 {
-        bail!("resize: expected {width}x{height}x3 = {} bytes, got {}", width * height * 3, src.len());
+        bail!(
+            "resize: expected {width}x{height}x3 = {} bytes, got {}",
+            width * height * 3,
+            src.len()
+        );
     }
     if width == 2 * out_w && height == 2 * out_h {
         return Ok(halve(src, width, out_w, out_h));
@@ -79,7 +89,10 @@ pub fn resize_linear_u8(src: &[u8], width: usize, height: usize, out_w: usize, o
                 cache[r] = Some(horizontal(r));
             }
         }
-        let (h0, h1) = (cache[t.index].as_ref().unwrap(), cache[t.next].as_ref().unwrap());
+        let (h0, h1) = (
+            cache[t.index].as_ref().unwrap(),
+            cache[t.next].as_ref().unwrap(),
+        );
         for (a, b) in h0.iter().zip(h1) {
             let v = (((t.w0 * (a >> 4)) >> 16) + ((t.w1 * (b >> 4)) >> 16) + 2) >> 2;
             dst.push(v.clamp(0, 255) as u8);
@@ -100,7 +113,10 @@ fn halve(src: &[u8], width: usize, out_w: usize, out_h: usize) -> Vec<u8> {
         for x in 0..out_w {
             for c in 0..3 {
                 let i = 2 * x * 3 + c;
-                let sum = src[r0 + i] as u32 + src[r0 + i + 3] as u32 + src[r1 + i] as u32 + src[r1 + i + 3] as u32;
+                let sum = src[r0 + i] as u32
+                    + src[r0 + i + 3] as u32
+                    + src[r1 + i] as u32
+                    + src[r1 + i + 3] as u32;
                 dst.push(((sum + 2) >> 2) as u8);
             }
         }

@@ -20,7 +20,9 @@ use image::{codecs::jpeg::JpegEncoder, RgbImage};
 use super::{Guidance, INPUT_HEIGHT, INPUT_WIDTH};
 
 /// How guidance images are drawn.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Style {
     /// The OpenLKA dataset's 640x480 matplotlib figures (what fine-tuned LKAlert models saw).
@@ -46,7 +48,10 @@ pub fn binary_image(mask: &[u8]) -> Result<RgbImage> {
     if mask.len() != INPUT_WIDTH * INPUT_HEIGHT {
         bail!("render: mask has {} pixels, expected 512x256", mask.len());
     }
-    let raw = mask.iter().flat_map(|&m| [if m != 0 { 255 } else { 0 }; 3]).collect();
+    let raw = mask
+        .iter()
+        .flat_map(|&m| [if m != 0 { 255 } else { 0 }; 3])
+        .collect();
     Ok(RgbImage::from_raw(INPUT_WIDTH as u32, INPUT_HEIGHT as u32, raw).expect("size checked"))
 }
 
@@ -55,17 +60,32 @@ pub fn binary_image(mask: &[u8]) -> Result<RgbImage> {
 pub fn instance_image(embedding: &[f32], dims: usize) -> Result<RgbImage> {
     let n = INPUT_WIDTH * INPUT_HEIGHT;
     if dims < 3 || embedding.len() != n * dims {
-        bail!("render: embedding has {} values, expected 512x256x{dims} with at least 3 channels", embedding.len());
+        bail!(
+            "render: embedding has {} values, expected 512x256x{dims} with at least 3 channels",
+            embedding.len()
+        );
     }
     let scaled: Vec<Vec<u8>> = (0..3)
         .map(|c| {
             let channel = || embedding.iter().skip(c).step_by(dims).copied();
-            let (lo, hi) = channel().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
+            let (lo, hi) = channel().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), v| {
+                (l.min(v), h.max(v))
+            });
             let range = hi - lo;
-            channel().map(|v| if range > 0.0 { ((v - lo) * 255.0 / range) as u8 } else { 0 }).collect()
+            channel()
+                .map(|v| {
+                    if range > 0.0 {
+                        ((v - lo) * 255.0 / range) as u8
+                    } else {
+                        0
+                    }
+                })
+                .collect()
         })
         .collect();
-    let raw = (0..n).flat_map(|i| [scaled[2][i], scaled[1][i], scaled[0][i]]).collect();
+    let raw = (0..n)
+        .flat_map(|i| [scaled[2][i], scaled[1][i], scaled[0][i]])
+        .collect();
     Ok(RgbImage::from_raw(INPUT_WIDTH as u32, INPUT_HEIGHT as u32, raw).expect("size checked"))
 }
 
@@ -92,7 +112,9 @@ struct Taps {
 }
 
 fn decode_rgb(png: &[u8], name: &str) -> Result<Vec<u8>> {
-    let img = image::load_from_memory(png).with_context(|| format!("decoding chrome {name}"))?.to_rgb8();
+    let img = image::load_from_memory(png)
+        .with_context(|| format!("decoding chrome {name}"))?
+        .to_rgb8();
     if img.dimensions() != (FIGURE_WIDTH as u32, FIGURE_HEIGHT as u32) {
         bail!("chrome {name} is {:?}, expected 640x480", img.dimensions());
     }
@@ -109,7 +131,10 @@ fn axis_taps(len: usize, origin: f64, size: usize) -> Vec<Taps> {
             if src < -1.0 || src > size as f64 {
                 return Taps::default();
             }
-            let (lo, hi) = ((src - radius).ceil().max(0.0) as usize, ((src + radius).floor() as usize).min(size - 1));
+            let (lo, hi) = (
+                (src - radius).ceil().max(0.0) as usize,
+                ((src + radius).floor() as usize).min(size - 1),
+            );
             let mut taps = Taps::default();
             for i in lo..=hi {
                 let w = 0.5 + 0.5 * (std::f64::consts::PI * (i as f64 - src) * SCALE).cos();
@@ -129,20 +154,34 @@ fn figure() -> Result<&'static Figure> {
         let build = || -> Result<Figure> {
             let black = decode_rgb(include_bytes!("assets/openlka_chrome_black.png"), "black")?;
             let white = decode_rgb(include_bytes!("assets/openlka_chrome_white.png"), "white")?;
-            let weight = black.iter().zip(&white).map(|(&b, &w)| (w as f32 - b as f32) / 255.0).collect();
+            let weight = black
+                .iter()
+                .zip(&white)
+                .map(|(&b, &w)| (w as f32 - b as f32) / 255.0)
+                .collect();
             let columns = axis_taps(FIGURE_WIDTH, BOX_LEFT, INPUT_WIDTH);
             let rows = axis_taps(FIGURE_HEIGHT, BOX_TOP, INPUT_HEIGHT);
-            Ok(Figure { black, weight, columns, rows })
+            Ok(Figure {
+                black,
+                weight,
+                columns,
+                rows,
+            })
         };
         build().map_err(|e| format!("{e:#}"))
     });
-    built.as_ref().map_err(|e| anyhow::anyhow!("OpenLKA figure chrome: {e}"))
+    built
+        .as_ref()
+        .map_err(|e| anyhow::anyhow!("OpenLKA figure chrome: {e}"))
 }
 
 /// Draws a 512x256 image into the OpenLKA figure (640x480).
 pub fn openlka_figure(content: &RgbImage) -> Result<RgbImage> {
     if content.dimensions() != (INPUT_WIDTH as u32, INPUT_HEIGHT as u32) {
-        bail!("render: content is {:?}, expected 512x256", content.dimensions());
+        bail!(
+            "render: content is {:?}, expected 512x256",
+            content.dimensions()
+        );
     }
     let fig = figure()?;
     let mut out = fig.black.clone();
@@ -153,7 +192,8 @@ pub fn openlka_figure(content: &RgbImage) -> Result<RgbImage> {
         for (x, taps) in fig.columns.iter().enumerate() {
             for (&i, &w) in taps.index.iter().zip(&taps.weight) {
                 for c in 0..3 {
-                    horizontal[(y * FIGURE_WIDTH + x) * 3 + c] += w * src[(y * INPUT_WIDTH + i) * 3 + c] as f32;
+                    horizontal[(y * FIGURE_WIDTH + x) * 3 + c] +=
+                        w * src[(y * INPUT_WIDTH + i) * 3 + c] as f32;
                 }
             }
         }
@@ -168,8 +208,15 @@ pub fn openlka_figure(content: &RgbImage) -> Result<RgbImage> {
                 continue;
             }
             for c in 0..3 {
-                let v: f32 = taps.index.iter().zip(&taps.weight).map(|(&i, &w)| w * horizontal[(i * FIGURE_WIDTH + x) * 3 + c]).sum();
-                out[p + c] = (fig.black[p + c] as f32 + fig.weight[p + c] * v).round().clamp(0.0, 255.0) as u8;
+                let v: f32 = taps
+                    .index
+                    .iter()
+                    .zip(&taps.weight)
+                    .map(|(&i, &w)| w * horizontal[(i * FIGURE_WIDTH + x) * 3 + c])
+                    .sum();
+                out[p + c] = (fig.black[p + c] as f32 + fig.weight[p + c] * v)
+                    .round()
+                    .clamp(0.0, 255.0) as u8;
             }
         }
     }
@@ -179,7 +226,8 @@ pub fn openlka_figure(content: &RgbImage) -> Result<RgbImage> {
 /// JPEG at quality 75, as the dataset's figures were saved.
 pub fn encode_jpeg_q75(img: &RgbImage) -> Result<Vec<u8>> {
     let mut bytes = Vec::new();
-    JpegEncoder::new_with_quality(&mut bytes, 75).encode_image(img).context("encoding JPEG")?;
+    JpegEncoder::new_with_quality(&mut bytes, 75)
+        .encode_image(img)
+        .context("encoding JPEG")?;
     Ok(bytes)
 }
-

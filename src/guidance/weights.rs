@@ -13,8 +13,13 @@ use candle_core::{DType, Device, Tensor};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 
 enum Source {
-    File { path: String, tensors: HashMap<String, Tensor> },
-    Random { seed: u64 },
+    File {
+        path: String,
+        tensors: HashMap<String, Tensor>,
+    },
+    Random {
+        seed: u64,
+    },
 }
 
 /// A view of the weights under one TF variable scope.
@@ -28,21 +33,43 @@ pub struct Weights {
 impl Weights {
     /// Reads every tensor of a safetensors file (any float dtype; used as f32).
     pub fn from_file(path: &Path, device: &Device) -> Result<Self> {
-        let tensors = candle_core::safetensors::load(path, device)
-            .with_context(|| format!("LaneNet weights {}: cannot read safetensors", path.display()))?;
-        let source = Source::File { path: path.display().to_string(), tensors };
-        Ok(Self { source: Arc::new(source), scope: String::new(), device: device.clone() })
+        let tensors = candle_core::safetensors::load(path, device).with_context(|| {
+            format!(
+                "LaneNet weights {}: cannot read safetensors",
+                path.display()
+            )
+        })?;
+        let source = Source::File {
+            path: path.display().to_string(),
+            tensors,
+        };
+        Ok(Self {
+            source: Arc::new(source),
+            scope: String::new(),
+            device: device.clone(),
+        })
     }
 
     /// Deterministic random weights (He-uniform convolutions, BN near identity): same seed, same net.
     pub fn random(seed: u64, device: &Device) -> Self {
-        Self { source: Arc::new(Source::Random { seed }), scope: String::new(), device: device.clone() }
+        Self {
+            source: Arc::new(Source::Random { seed }),
+            scope: String::new(),
+            device: device.clone(),
+        }
     }
 
     /// The sub-scope `name` (TF `variable_scope(name)`).
     pub fn pp(&self, name: &str) -> Self {
-        let scope = if self.scope.is_empty() { name.to_string() } else { format!("{}/{name}", self.scope) };
-        Self { scope, ..self.clone() }
+        let scope = if self.scope.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}/{name}", self.scope)
+        };
+        Self {
+            scope,
+            ..self.clone()
+        }
     }
 
     /// The f32 tensor `scope/name`, checked against `shape`.
@@ -50,9 +77,9 @@ impl Weights {
         let full = self.pp(name).scope;
         match self.source.as_ref() {
             Source::File { path, tensors } => {
-                let t = tensors
-                    .get(&full)
-                    .with_context(|| format!("LaneNet weights {path}: tensor `{full}` is missing"))?;
+                let t = tensors.get(&full).with_context(|| {
+                    format!("LaneNet weights {path}: tensor `{full}` is missing")
+                })?;
                 if t.dims() != shape {
                     bail!("LaneNet weights {path}: tensor `{full}` has shape {:?}, expected {shape:?}", t.dims());
                 }
@@ -65,7 +92,9 @@ impl Weights {
 
 /// FNV-1a: a stable per-name seed (std's hasher is randomised per process).
 fn name_hash(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
+    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
 }
 
 fn random_tensor(seed: u64, name: &str, shape: &[usize], device: &Device) -> Result<Tensor> {
