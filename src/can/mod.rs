@@ -1,1 +1,11 @@
-//! The vehicle's CAN/openpilot signals at a frame's time.
+//! The vehicle's CAN/openpilot signals at a frame's time: the typed snapshot, the OpenLKA clip
+//! reader that takes snapshots from a clip's CSV, and the prompt template that turns a snapshot
+//! into the model's text.
+
+mod clip;
+mod prompt;
+mod snapshot;
+
+pub use clip::{Clip, ClipCsv, FRAME_PERIOD_S};
+pub use prompt::{PromptTemplate, DEFAULT_TEMPLATE};
+pub use snapshot::{CanFieldError, CanSnapshot};
