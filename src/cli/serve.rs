@@ -1,8 +1,86 @@
-//! `lkalert serve …`
+//! `lkalert serve …`: the alerting HTTP service.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+
+use crate::server::config::{ConfigArgs, ServerConfig};
+use crate::server::pack::ModelPack;
+use crate::server::pipeline::Pipeline;
+use crate::server::RunningServer;
 
 #[derive(Debug, clap::Args)]
-pub struct ServeArgs {}
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Model pack directory (with lkalert-pack.toml); the embedded default pack when absent.
+    #[arg(long, env = "LKALERT_MODEL_PACK")]
+    pub model_pack: Option<PathBuf>,
+}
 
-pub fn run(_args: ServeArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`lkalert serve` is not built yet")
+pub fn run(args: ServeArgs) -> Result<()> {
+    let config = args.config.resolve()?;
+    init_logging(config.log_json);
+    let pack = match &args.model_pack {
+        Some(dir) => ModelPack::open_dir(dir)?,
+        None => bail!(
+            "the embedded default model pack is not built into this binary yet; pass --model-pack DIR"
+        ),
+    };
+    let pipeline = build_pipeline(&pack, &config)?;
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(serve(config, pipeline, pack))
+}
+
+/// Loads LaneNet and the VLM of `pack` into the pipeline the workers share.
+fn build_pipeline(pack: &ModelPack, _config: &ServerConfig) -> Result<Arc<dyn Pipeline>> {
+    bail!(
+        "model pack `{}` is valid, but the model pipeline (LaneNet guidance → VLM) is not built \
+         into this binary yet, so there is nothing to serve",
+        pack.manifest.name
+    )
+}
+
+async fn serve(config: ServerConfig, pipeline: Arc<dyn Pipeline>, pack: ModelPack) -> Result<()> {
+    let server = RunningServer::start(config, pipeline, pack.prompt).await?;
+    shutdown_signal().await;
+    server.shutdown();
+    server.wait().await
+}
+
+/// SIGTERM (what an orchestrator sends) or Ctrl-C.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+fn init_logging(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter);
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
 }

@@ -1,0 +1,124 @@
+//! Layers every request passes: request id and log span, metrics, API-key check.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::extract::{Request, State};
+use axum::http::{header, HeaderName, HeaderValue};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use subtle::ConstantTimeEq;
+use tracing::Instrument;
+use uuid::Uuid;
+
+use super::problem::ApiError;
+use crate::server::metrics::Refusal;
+use crate::server::AppState;
+
+pub static REQUEST_ID_HEADER: HeaderName = HeaderName::from_static("x-request-id");
+
+/// The id of the HTTP request, in every log line, problem body and `x-request-id` header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RequestId(pub Uuid);
+
+/// Takes the caller's `x-request-id` when it is a UUID (so a fleet back end can correlate),
+/// else makes one.
+pub async fn request_id(mut req: Request, next: Next) -> Response {
+    let id = req
+        .headers()
+        .get(&REQUEST_ID_HEADER)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| Uuid::parse_str(v).ok())
+        .unwrap_or_else(Uuid::new_v4);
+    req.extensions_mut().insert(RequestId(id));
+    let span = tracing::info_span!(
+        "request",
+        request_id = %id,
+        method = %req.method(),
+        path = %req.uri().path()
+    );
+    async move {
+        let started = Instant::now();
+        let mut response = next.run(req).await;
+        let status = response.status().as_u16();
+        let ms = started.elapsed().as_secs_f64() * 1000.0;
+        if status >= 500 {
+            tracing::warn!(status, ms, "answered");
+        } else {
+            tracing::info!(status, ms, "answered");
+        }
+        if let Ok(v) = HeaderValue::from_str(&id.to_string()) {
+            response.headers_mut().insert(REQUEST_ID_HEADER.clone(), v);
+        }
+        response
+    }
+    .instrument(span)
+    .await
+}
+
+/// The routes, as labelled in metrics; anything else is `unmatched` (bounded label values).
+const ROUTES: [&str; 8] = [
+    "/v1/predict",
+    "/predict",
+    "/v1/predict/batch",
+    "/healthz",
+    "/readyz",
+    "/metrics",
+    "/openapi.json",
+    "/v1/model",
+];
+
+pub async fn metrics(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+    let path = req.uri().path();
+    let route = ROUTES.iter().find(|r| **r == path).copied().unwrap_or("unmatched");
+    let started = Instant::now();
+    state.metrics.in_flight.inc();
+    // Decrement even when the client goes away and this future is dropped.
+    let _in_flight = InFlight(&state);
+    let response = next.run(req).await;
+    state
+        .metrics
+        .request_duration
+        .with_label_values(&[route, response.status().as_str()])
+        .observe(started.elapsed().as_secs_f64());
+    response
+}
+
+struct InFlight<'a>(&'a AppState);
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        self.0.metrics.in_flight.dec();
+    }
+}
+
+/// Bearer API keys, compared in constant time over every configured key (no early exit, so
+/// timing tells neither which key nor how much of one matched).
+pub async fn auth(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+    let keys = &state.config.api_keys;
+    let path = req.uri().path();
+    let probe = matches!(path, "/healthz" | "/readyz" | "/metrics");
+    let open = keys.is_empty()
+        || path == "/openapi.json"
+        || (probe && state.config.auth_exempt_probes);
+    if open {
+        return next.run(req).await;
+    }
+    let presented = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(str::as_bytes);
+    let accepted = presented.is_some_and(|p| {
+        keys.iter()
+            .fold(subtle::Choice::from(0), |any, k| any | k.as_bytes().ct_eq(p))
+            .into()
+    });
+    if accepted {
+        return next.run(req).await;
+    }
+    state.metrics.refuse(Refusal::Unauthorized);
+    let id = req.extensions().get::<RequestId>().map(|r| r.0);
+    ApiError::Unauthorized.to_problem(id).into_response()
+}

@@ -1,0 +1,12 @@
+//! The HTTP API: routes, wire types, problem documents, middleware and the OpenAPI document.
+
+mod middleware;
+mod openapi;
+mod problem;
+mod routes;
+pub mod types;
+
+pub use middleware::{RequestId, REQUEST_ID_HEADER};
+pub use openapi::ApiDoc;
+pub use problem::{ApiError, Problem, PROBLEM_JSON};
+pub use routes::router;

@@ -1,0 +1,79 @@
+//! The OpenAPI document, generated from the handlers and types. The committed copy in
+//! `openapi/openapi.json` is checked against it by `tests/server_openapi.rs`; regenerate it
+//! with `LKALERT_UPDATE_OPENAPI=1 cargo test --test server_openapi`.
+
+use utoipa::openapi::security::{Http, HttpAuthScheme, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+
+use super::problem::Problem;
+use super::routes;
+use super::types::*;
+use crate::can::CanSnapshot;
+use crate::server::pipeline::{GuidanceSummary, ModelInfo};
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "lkalert",
+        description = "Warns 1–3 s ahead that Lane Keeping Assist is about to fail, and says why, from one dash-cam frame and the vehicle's CAN/openpilot signals. Every error is an RFC 9457 problem document (application/problem+json)."
+    ),
+    paths(
+        routes::predict,
+        routes::predict_alias,
+        routes::predict_batch,
+        routes::model,
+        routes::healthz,
+        routes::readyz,
+        routes::metrics,
+        routes::openapi_json,
+    ),
+    components(schemas(
+        PredictRequest,
+        PredictMultipart,
+        PredictOptions,
+        CanSnapshot,
+        BatchRequest,
+        PredictResponse,
+        BatchResponse,
+        BatchItemResult,
+        GuidanceReport,
+        GuidanceSummary,
+        ModelRef,
+        TimingsMs,
+        ModelReport,
+        ModelInfo,
+        Limits,
+        Health,
+        Readiness,
+        Problem,
+    )),
+    modifiers(&BearerKeys),
+    tags(
+        (name = "predict", description = "LKA failure alerts"),
+        (name = "operations", description = "Health, readiness, metrics, model and API description"),
+    )
+)]
+pub struct ApiDoc;
+
+struct BearerKeys;
+
+impl Modify for BearerKeys {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(Http::new(HttpAuthScheme::Bearer)),
+        );
+    }
+}
+
+impl ApiDoc {
+    /// The document as pretty JSON with a trailing newline, exactly as committed.
+    pub fn json() -> String {
+        let mut text = ApiDoc::openapi()
+            .to_pretty_json()
+            .expect("the OpenAPI document serialises");
+        text.push('\n');
+        text
+    }
+}

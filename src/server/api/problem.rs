@@ -1,0 +1,231 @@
+//! Errors as RFC 9457 `application/problem+json`: one body for every 4xx/5xx, naming the
+//! field and the reason, so a fleet back end can act on it without parsing prose.
+
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use utoipa::ToSchema;
+use uuid::Uuid;
+
+use crate::server::engine::JobError;
+use crate::server::metrics::Refusal;
+use crate::server::pipeline::ItemError;
+
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// An RFC 9457 problem document with the service's extension members.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[schema(example = json!({
+    "type": "urn:lkalert:problem:invalid-field",
+    "title": "A field is invalid",
+    "status": 422,
+    "detail": "CAN field `op_lane_left_prob`: 1.5 is outside the valid range 0 to 1",
+    "field": "can.op_lane_left_prob",
+    "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"
+}))]
+pub struct Problem {
+    /// A URN naming the kind of problem, stable across releases.
+    #[serde(rename = "type")]
+    pub type_uri: String,
+    pub title: String,
+    pub status: u16,
+    pub detail: String,
+    /// The offending field as a dotted path (`can.vEgo`, `items[2].frame`), when one is.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub request_id: Option<Uuid>,
+    /// Seconds to wait before retrying (also sent as `Retry-After`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub retry_after_s: Option<u64>,
+    /// Requests of the batch that failed together (a model failure).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub batch_request_ids: Option<Vec<Uuid>>,
+}
+
+/// Everything a request can fail with.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ApiError {
+    #[error("{detail}")]
+    Malformed { detail: String },
+    #[error("unsupported content type {found:?}")]
+    UnsupportedMediaType { found: String },
+    #[error("{field}: {detail}")]
+    TooLarge { field: String, detail: String },
+    #[error("{field}: {detail}")]
+    Invalid { field: String, detail: String },
+    #[error("missing or unknown API key")]
+    Unauthorized,
+    #[error("no such route")]
+    NotFound,
+    #[error("method not allowed")]
+    MethodNotAllowed,
+    #[error("the queue is full")]
+    QueueFull { retry_after_s: u64 },
+    #[error("the service is shutting down")]
+    ShuttingDown { retry_after_s: u64 },
+    #[error("the deadline passed before a worker could start this request")]
+    DeadlineExceeded,
+    #[error("the model failed on this request's batch")]
+    WorkerPanic { batch_request_ids: Vec<Uuid> },
+    #[error("{detail}")]
+    Model { detail: String },
+}
+
+impl ApiError {
+    pub fn invalid(field: impl Into<String>, detail: impl Into<String>) -> Self {
+        ApiError::Invalid {
+            field: field.into(),
+            detail: detail.into(),
+        }
+    }
+
+    pub fn too_large(field: impl Into<String>, detail: impl Into<String>) -> Self {
+        ApiError::TooLarge {
+            field: field.into(),
+            detail: detail.into(),
+        }
+    }
+
+    /// Puts a batch item's position in front of the field path (`items[3].can.vEgo`).
+    pub fn in_item(self, index: usize) -> Self {
+        let prefix = |field: String| format!("items[{index}].{field}");
+        match self {
+            ApiError::Invalid { field, detail } => ApiError::Invalid {
+                field: prefix(field),
+                detail,
+            },
+            ApiError::TooLarge { field, detail } => ApiError::TooLarge {
+                field: prefix(field),
+                detail,
+            },
+            other => other,
+        }
+    }
+
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::Malformed { .. } => StatusCode::BAD_REQUEST,
+            ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::NotFound => StatusCode::NOT_FOUND,
+            ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+            ApiError::QueueFull { .. } | ApiError::ShuttingDown { .. } => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
+            ApiError::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
+            ApiError::WorkerPanic { .. } | ApiError::Model { .. } => {
+                StatusCode::INTERNAL_SERVER_ERROR
+            }
+        }
+    }
+
+    /// The refusal this error counts as in the metrics, if any.
+    pub fn refusal(&self) -> Option<Refusal> {
+        match self {
+            ApiError::Malformed { .. }
+            | ApiError::UnsupportedMediaType { .. }
+            | ApiError::TooLarge { .. }
+            | ApiError::Invalid { .. } => Some(Refusal::Invalid),
+            ApiError::Unauthorized => Some(Refusal::Unauthorized),
+            ApiError::QueueFull { .. } => Some(Refusal::QueueFull),
+            ApiError::ShuttingDown { .. } => Some(Refusal::ShuttingDown),
+            // Counted by the worker or the deadline timer where it happens.
+            _ => None,
+        }
+    }
+
+    fn kind(&self) -> (&'static str, &'static str) {
+        match self {
+            ApiError::Malformed { .. } => ("malformed-body", "The body cannot be parsed"),
+            ApiError::UnsupportedMediaType { .. } => {
+                ("unsupported-media-type", "Unsupported content type")
+            }
+            ApiError::TooLarge { .. } => ("too-large", "Too large"),
+            ApiError::Invalid { .. } => ("invalid-field", "A field is invalid"),
+            ApiError::Unauthorized => ("unauthorized", "Unauthorized"),
+            ApiError::NotFound => ("not-found", "Not found"),
+            ApiError::MethodNotAllowed => ("method-not-allowed", "Method not allowed"),
+            ApiError::QueueFull { .. } => ("queue-full", "The queue is full"),
+            ApiError::ShuttingDown { .. } => ("shutting-down", "The service is shutting down"),
+            ApiError::DeadlineExceeded => ("deadline-exceeded", "Deadline exceeded"),
+            ApiError::WorkerPanic { .. } => ("model-panic", "The model failed"),
+            ApiError::Model { .. } => ("model-error", "The model failed"),
+        }
+    }
+
+    pub fn to_problem(&self, request_id: Option<Uuid>) -> Problem {
+        let (slug, title) = self.kind();
+        let (field, retry_after_s, batch_request_ids) = match self {
+            ApiError::TooLarge { field, .. } | ApiError::Invalid { field, .. } => {
+                (Some(field.clone()), None, None)
+            }
+            ApiError::QueueFull { retry_after_s } | ApiError::ShuttingDown { retry_after_s } => {
+                (None, Some(*retry_after_s), None)
+            }
+            ApiError::WorkerPanic { batch_request_ids } => {
+                (None, None, Some(batch_request_ids.clone()))
+            }
+            _ => (None, None, None),
+        };
+        let detail = match self {
+            // The field is its own member; the detail says what is wrong with it.
+            ApiError::TooLarge { detail, .. } | ApiError::Invalid { detail, .. } => detail.clone(),
+            other => other.to_string(),
+        };
+        Problem {
+            type_uri: format!("urn:lkalert:problem:{slug}"),
+            title: title.to_string(),
+            status: self.status().as_u16(),
+            detail,
+            field,
+            request_id,
+            retry_after_s,
+            batch_request_ids,
+        }
+    }
+
+    /// The response, carrying the request id in the body.
+    pub fn into_response_for(self, request_id: Uuid) -> Response {
+        self.to_problem(Some(request_id)).into_response()
+    }
+}
+
+impl From<JobError> for ApiError {
+    fn from(e: JobError) -> Self {
+        match e {
+            JobError::DeadlineExceeded => ApiError::DeadlineExceeded,
+            JobError::WorkerPanic { batch_request_ids } => ApiError::WorkerPanic { batch_request_ids },
+            JobError::Item(ItemError::Invalid { field, reason }) => ApiError::invalid(field, reason),
+            JobError::Item(ItemError::Model(detail)) => ApiError::Model { detail },
+        }
+    }
+}
+
+impl IntoResponse for Problem {
+    fn into_response(self) -> Response {
+        let status = StatusCode::from_u16(self.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+        let retry_after = self.retry_after_s;
+        let unauthorized = status == StatusCode::UNAUTHORIZED;
+        let body = serde_json::to_vec(&self).expect("a problem serialises");
+        let mut response = (status, body).into_response();
+        let headers = response.headers_mut();
+        headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+        if let Some(s) = retry_after {
+            headers.insert(header::RETRY_AFTER, HeaderValue::from(s));
+        }
+        if unauthorized {
+            headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        response
+    }
+}
+
+impl IntoResponse for ApiError {
+    /// Without a request id (the request-id layer fills it in where the handler could not).
+    fn into_response(self) -> Response {
+        self.to_problem(None).into_response()
+    }
+}

@@ -1,0 +1,223 @@
+//! Request and response bodies of the HTTP API.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+use uuid::Uuid;
+
+use crate::can::CanSnapshot;
+use crate::server::pipeline::{GuidanceSummary, ModelInfo};
+
+/// Per-request model options; each falls back to the pack's or the server's default.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PredictOptions {
+    /// Feed the LaneNet masks to the VLM (default: the pack's mode).
+    pub guided: Option<bool>,
+    /// Return the two guidance images as base64 PNG (needs guidance).
+    pub return_guidance: Option<bool>,
+    /// Most tokens to generate for the explanation, 1 to the model's limit.
+    #[schema(minimum = 1)]
+    pub max_new_tokens: Option<usize>,
+}
+
+/// One frame and the vehicle's signals at its time.
+#[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(example = json!({
+    "frame": "/9j/4AAQSkZJRgABAQAAAQABAAD... (base64 JPEG)",
+    "can": CanSnapshot::example(),
+    "vehicle_id": "veh-0042",
+    "timestamp": 1714956176.42,
+    "deadline_ms": 1500,
+    "options": {"guided": true, "return_guidance": false, "max_new_tokens": 32}
+}))]
+pub struct PredictRequest {
+    /// The dash-cam frame, base64 JPEG or PNG (a `data:image/...;base64,` prefix is allowed).
+    pub frame: String,
+    pub can: CanSnapshot,
+    /// Echoed back; for the caller's bookkeeping.
+    #[schema(max_length = 128)]
+    pub vehicle_id: Option<String>,
+    /// Capture time of the frame, unix seconds; echoed back.
+    pub timestamp: Option<f64>,
+    /// Answer within this many ms of arrival or get 504 (default: the server's).
+    #[schema(minimum = 1)]
+    pub deadline_ms: Option<u64>,
+    pub options: Option<PredictOptions>,
+}
+
+/// The multipart form of a prediction request (documentation of `multipart/form-data`).
+#[derive(Debug, ToSchema)]
+#[allow(dead_code)]
+pub struct PredictMultipart {
+    /// The frame file, JPEG or PNG.
+    #[schema(value_type = String, format = Binary)]
+    pub frame: Vec<u8>,
+    /// The CAN snapshot as JSON text (same fields as `PredictRequest.can`).
+    pub can: String,
+    pub vehicle_id: Option<String>,
+    /// Unix seconds, as text.
+    pub timestamp: Option<String>,
+    /// Deadline, ms, as text.
+    pub deadline_ms: Option<String>,
+    /// Options as JSON text (same fields as `PredictRequest.options`).
+    pub options: Option<String>,
+}
+
+/// Many frames in one call (a fleet back end flushing its buffer).
+#[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BatchRequest {
+    /// 1 to the server's `max_batch_items`. All are queued together or the call is refused.
+    pub items: Vec<PredictRequest>,
+}
+
+/// The guidance for a frame: summary numbers, and the images when asked.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct GuidanceReport {
+    #[serde(flatten)]
+    pub summary: GuidanceSummary,
+    /// Binary lane mask, base64 PNG (with `return_guidance`).
+    pub binary_png: Option<String>,
+    /// Instance-embedding image, base64 PNG (with `return_guidance`).
+    pub instance_png: Option<String>,
+}
+
+/// Which model answered.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct ModelRef {
+    pub name: String,
+    pub revision: String,
+    /// True when the weights are untrained: the answer is not a meaningful alert.
+    pub untrained: bool,
+}
+
+impl From<&ModelInfo> for ModelRef {
+    fn from(info: &ModelInfo) -> Self {
+        ModelRef {
+            name: info.name.clone(),
+            revision: info.revision.clone(),
+            untrained: info.untrained,
+        }
+    }
+}
+
+/// Where the time went, ms. Model stages run per batch: they are the batch's times.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, ToSchema)]
+pub struct TimingsMs {
+    pub queue: f64,
+    pub decode: f64,
+    pub guidance: f64,
+    pub vision: f64,
+    pub prefill: f64,
+    pub generate: f64,
+    pub total: f64,
+}
+
+/// The answer for one frame.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[schema(example = json!({
+    "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11",
+    "vehicle_id": "veh-0042",
+    "timestamp": 1714956176.42,
+    "alert": true,
+    "probability": 0.87,
+    "explanation": "Faded Laneline - the left marking is worn and barely visible.",
+    "raw_text": "Yes. Faded Laneline - the left marking is worn and barely visible.",
+    "guidance": {"lane_pixel_fraction": 0.031, "lane_count": 2, "mask_width": 512, "mask_height": 256, "binary_png": null, "instance_png": null},
+    "model": {"name": "lkalert-qwen2.5-vl-3b-lora", "revision": "2026-01-20", "untrained": false},
+    "batch_size": 4,
+    "timings_ms": {"queue": 3.1, "decode": 1.2, "guidance": 41.0, "vision": 180.5, "prefill": 95.2, "generate": 310.7, "total": 633.0}
+}))]
+pub struct PredictResponse {
+    pub request_id: Uuid,
+    pub vehicle_id: Option<String>,
+    pub timestamp: Option<f64>,
+    /// Whether LKA is predicted to fail within the alert horizon.
+    pub alert: bool,
+    /// Probability of "Yes", 0 to 1.
+    pub probability: f32,
+    /// The model's reason, when it gave one.
+    pub explanation: Option<String>,
+    /// The generated text, verbatim.
+    pub raw_text: String,
+    /// `null` when the frame ran unguided.
+    pub guidance: Option<GuidanceReport>,
+    pub model: ModelRef,
+    /// Items in the batch this frame ran in.
+    pub batch_size: usize,
+    pub timings_ms: TimingsMs,
+}
+
+/// One item of a batch answer: a prediction or a problem, never both.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct BatchItemResult {
+    /// Position in the request's `items`.
+    pub index: usize,
+    /// The HTTP status this item would have had on its own.
+    pub status: u16,
+    pub prediction: Option<PredictResponse>,
+    pub error: Option<super::problem::Problem>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct BatchResponse {
+    pub request_id: Uuid,
+    pub results: Vec<BatchItemResult>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[schema(example = json!({"status": "ok"}))]
+pub struct Health {
+    pub status: String,
+}
+
+/// Readiness and why not.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[schema(example = json!({"ready": true, "draining": false, "workers_alive": 2, "workers": 2, "queue_occupancy": 0, "queue_high_water": 48, "reason": null}))]
+pub struct Readiness {
+    pub ready: bool,
+    pub draining: bool,
+    pub workers_alive: usize,
+    pub workers: usize,
+    /// Requests queued or being decoded.
+    pub queue_occupancy: usize,
+    pub queue_high_water: usize,
+    /// Why the service is not ready.
+    pub reason: Option<String>,
+}
+
+/// The limits a client must respect.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct Limits {
+    pub workers: usize,
+    pub max_batch_size: usize,
+    pub max_wait_ms: u64,
+    pub queue_capacity: usize,
+    pub default_deadline_ms: u64,
+    pub max_deadline_ms: u64,
+    pub max_body_bytes: usize,
+    pub max_image_bytes: usize,
+    pub max_image_width: u32,
+    pub max_image_height: u32,
+    pub max_image_pixels: u64,
+    pub max_batch_items: usize,
+    pub default_max_new_tokens: usize,
+}
+
+/// What is loaded and the limits it is served with.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[schema(example = json!({
+    "model": {"name": "lkalert-qwen2.5-vl-3b-lora", "revision": "2026-01-20", "untrained": false,
+              "backbone": "Qwen2.5-VL-3B-Instruct", "dtype": "bf16", "device": "cuda:0",
+              "adapter": "lora", "guidance": "lanenet.safetensors", "guided": true,
+              "alert_threshold": 0.5, "max_new_tokens_limit": 64},
+    "limits": {"workers": 1, "max_batch_size": 8, "max_wait_ms": 5, "queue_capacity": 64,
+               "default_deadline_ms": 2000, "max_deadline_ms": 30000, "max_body_bytes": 16777216,
+               "max_image_bytes": 8388608, "max_image_width": 4096, "max_image_height": 4096,
+               "max_image_pixels": 8847360, "max_batch_items": 32, "default_max_new_tokens": 48}
+}))]
+pub struct ModelReport {
+    pub model: ModelInfo,
+    pub limits: Limits,
+}

@@ -1,0 +1,279 @@
+//! Service configuration: CLI flags, each with an environment-variable fallback, over an
+//! optional TOML file, over built-in defaults (flag > env > file > default).
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+/// Every setting of the service, with defaults sized for the 1–3 s alert horizon.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    pub bind: SocketAddr,
+    /// Model worker threads.
+    pub workers: usize,
+    /// Compute threads each worker's model may use (given to the pipeline when it is built).
+    pub threads_per_worker: usize,
+    pub max_batch_size: usize,
+    /// How long a worker waits for a batch to fill after its first item, ms.
+    pub max_wait_ms: u64,
+    pub queue_capacity: usize,
+    /// `/readyz` reports not ready at or above this many queued requests.
+    pub queue_high_water: usize,
+    /// Deadline of a request that gives none: the middle of the 1–3 s alert horizon.
+    pub default_deadline_ms: u64,
+    pub max_deadline_ms: u64,
+    pub max_body_bytes: usize,
+    pub max_image_bytes: usize,
+    pub max_image_width: u32,
+    pub max_image_height: u32,
+    pub max_image_pixels: u64,
+    /// Items in one `/v1/predict/batch` call.
+    pub max_batch_items: usize,
+    /// `max_new_tokens` of a request that gives none.
+    pub default_max_new_tokens: usize,
+    /// Bearer API keys; empty means no authentication.
+    pub api_keys: Vec<String>,
+    /// `/healthz`, `/readyz` and `/metrics` need no key even when keys are set.
+    pub auth_exempt_probes: bool,
+    /// How long queued and running work may take to finish after SIGTERM, s.
+    pub grace_period_s: u64,
+    /// `Retry-After` sent with 503 answers, s.
+    pub retry_after_s: u64,
+    pub log_json: bool,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            bind: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            workers: 1,
+            threads_per_worker: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            max_batch_size: 8,
+            max_wait_ms: 5,
+            queue_capacity: 64,
+            queue_high_water: 48,
+            default_deadline_ms: 2000,
+            max_deadline_ms: 30_000,
+            max_body_bytes: 16 << 20,
+            max_image_bytes: 8 << 20,
+            max_image_width: 4096,
+            max_image_height: 4096,
+            max_image_pixels: 4096 * 2160,
+            max_batch_items: 32,
+            default_max_new_tokens: 48,
+            api_keys: Vec::new(),
+            auth_exempt_probes: true,
+            grace_period_s: 30,
+            retry_after_s: 1,
+            log_json: false,
+        }
+    }
+}
+
+impl ServerConfig {
+    pub fn from_toml_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config file {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("parsing config file {}", path.display()))
+    }
+
+    /// Rejects settings the service cannot run with, naming the setting.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("workers", self.workers),
+            ("threads_per_worker", self.threads_per_worker),
+            ("max_batch_size", self.max_batch_size),
+            ("queue_capacity", self.queue_capacity),
+            ("queue_high_water", self.queue_high_water),
+            ("max_batch_items", self.max_batch_items),
+            ("default_max_new_tokens", self.default_max_new_tokens),
+            ("max_body_bytes", self.max_body_bytes),
+            ("max_image_bytes", self.max_image_bytes),
+        ];
+        for (name, value) in positive {
+            if value == 0 {
+                bail!("config `{name}` must be at least 1");
+            }
+        }
+        if self.default_deadline_ms == 0 || self.default_deadline_ms > self.max_deadline_ms {
+            bail!(
+                "config `default_deadline_ms` = {} must be between 1 and `max_deadline_ms` = {}",
+                self.default_deadline_ms,
+                self.max_deadline_ms
+            );
+        }
+        if self.max_batch_items > self.queue_capacity {
+            bail!(
+                "config `max_batch_items` = {} exceeds `queue_capacity` = {}: such a batch could never be queued",
+                self.max_batch_items,
+                self.queue_capacity
+            );
+        }
+        if self.api_keys.iter().any(|k| k.len() < 16) {
+            bail!("config `api_keys`: every key must be at least 16 characters");
+        }
+        Ok(())
+    }
+}
+
+/// The command-line flags; every one falls back to an environment variable.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ConfigArgs {
+    /// TOML file with any of the settings below (flags and env vars override it).
+    #[arg(long, env = "LKALERT_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Address to listen on.
+    #[arg(long, env = "LKALERT_BIND")]
+    pub bind: Option<SocketAddr>,
+    /// Model worker threads.
+    #[arg(long, env = "LKALERT_WORKERS")]
+    pub workers: Option<usize>,
+    /// Compute threads per worker.
+    #[arg(long, env = "LKALERT_THREADS_PER_WORKER")]
+    pub threads_per_worker: Option<usize>,
+    /// Largest batch a worker runs.
+    #[arg(long, env = "LKALERT_MAX_BATCH_SIZE")]
+    pub max_batch_size: Option<usize>,
+    /// Milliseconds a worker waits for a batch to fill.
+    #[arg(long, env = "LKALERT_MAX_WAIT_MS")]
+    pub max_wait_ms: Option<u64>,
+    /// Requests that may wait for a worker; more are refused with 503.
+    #[arg(long, env = "LKALERT_QUEUE_CAPACITY")]
+    pub queue_capacity: Option<usize>,
+    /// Queued requests at which /readyz turns not ready.
+    #[arg(long, env = "LKALERT_QUEUE_HIGH_WATER")]
+    pub queue_high_water: Option<usize>,
+    /// Deadline of a request that gives none, ms.
+    #[arg(long, env = "LKALERT_DEFAULT_DEADLINE_MS")]
+    pub default_deadline_ms: Option<u64>,
+    /// Largest deadline a request may ask for, ms.
+    #[arg(long, env = "LKALERT_MAX_DEADLINE_MS")]
+    pub max_deadline_ms: Option<u64>,
+    /// Largest request body, bytes.
+    #[arg(long, env = "LKALERT_MAX_BODY_BYTES")]
+    pub max_body_bytes: Option<usize>,
+    /// Largest encoded frame, bytes.
+    #[arg(long, env = "LKALERT_MAX_IMAGE_BYTES")]
+    pub max_image_bytes: Option<usize>,
+    /// Largest frame width, pixels.
+    #[arg(long, env = "LKALERT_MAX_IMAGE_WIDTH")]
+    pub max_image_width: Option<u32>,
+    /// Largest frame height, pixels.
+    #[arg(long, env = "LKALERT_MAX_IMAGE_HEIGHT")]
+    pub max_image_height: Option<u32>,
+    /// Largest frame area, pixels.
+    #[arg(long, env = "LKALERT_MAX_IMAGE_PIXELS")]
+    pub max_image_pixels: Option<u64>,
+    /// Items in one batch call.
+    #[arg(long, env = "LKALERT_MAX_BATCH_ITEMS")]
+    pub max_batch_items: Option<usize>,
+    /// Generated tokens of a request that gives no max_new_tokens.
+    #[arg(long, env = "LKALERT_DEFAULT_MAX_NEW_TOKENS")]
+    pub default_max_new_tokens: Option<usize>,
+    /// Bearer API keys, comma-separated (none: no authentication).
+    #[arg(long, env = "LKALERT_API_KEYS", value_delimiter = ',')]
+    pub api_keys: Option<Vec<String>>,
+    /// Whether /healthz, /readyz and /metrics are open without a key.
+    #[arg(long, env = "LKALERT_AUTH_EXEMPT_PROBES")]
+    pub auth_exempt_probes: Option<bool>,
+    /// Seconds queued and running work may take to finish after SIGTERM.
+    #[arg(long, env = "LKALERT_GRACE_PERIOD_S")]
+    pub grace_period_s: Option<u64>,
+    /// Retry-After of 503 answers, s.
+    #[arg(long, env = "LKALERT_RETRY_AFTER_S")]
+    pub retry_after_s: Option<u64>,
+    /// Log as JSON lines.
+    #[arg(long, env = "LKALERT_LOG_JSON")]
+    pub log_json: Option<bool>,
+}
+
+impl ConfigArgs {
+    /// Defaults, then the TOML file if given, then flags/env; validated.
+    pub fn resolve(&self) -> Result<ServerConfig> {
+        let mut cfg = match &self.config {
+            Some(path) => ServerConfig::from_toml_file(path)?,
+            None => ServerConfig::default(),
+        };
+        macro_rules! apply {
+            ($($field:ident),*) => {
+                $(if let Some(v) = &self.$field { cfg.$field = v.clone(); })*
+            };
+        }
+        apply!(
+            bind,
+            workers,
+            threads_per_worker,
+            max_batch_size,
+            max_wait_ms,
+            queue_capacity,
+            queue_high_water,
+            default_deadline_ms,
+            max_deadline_ms,
+            max_body_bytes,
+            max_image_bytes,
+            max_image_width,
+            max_image_height,
+            max_image_pixels,
+            max_batch_items,
+            default_max_new_tokens,
+            api_keys,
+            auth_exempt_probes,
+            grace_period_s,
+            retry_after_s,
+            log_json
+        );
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: ConfigArgs,
+    }
+
+    #[test]
+    fn flags_override_the_file_which_overrides_defaults() {
+        let dir = std::env::temp_dir().join(format!("lkalert-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("serve.toml");
+        std::fs::write(&file, "workers = 3\nmax_batch_size = 4\n").unwrap();
+        let cli = Cli::parse_from([
+            "x",
+            "--config",
+            file.to_str().unwrap(),
+            "--max-batch-size",
+            "2",
+        ]);
+        let cfg = cli.args.resolve().unwrap();
+        assert_eq!((cfg.workers, cfg.max_batch_size), (3, 2));
+        assert_eq!(cfg.queue_capacity, ServerConfig::default().queue_capacity);
+
+        std::fs::write(&file, "wrokers = 3\n").unwrap();
+        let err = format!("{:#}", cli.args.resolve().unwrap_err());
+        assert!(err.contains("wrokers"), "{err}");
+    }
+
+    #[test]
+    fn invalid_settings_name_the_setting() {
+        let cfg = ServerConfig {
+            max_batch_size: 0,
+            ..ServerConfig::default()
+        };
+        assert!(cfg.validate().unwrap_err().to_string().contains("max_batch_size"));
+        let cfg = ServerConfig {
+            api_keys: vec!["short".into()],
+            ..ServerConfig::default()
+        };
+        assert!(cfg.validate().unwrap_err().to_string().contains("api_keys"));
+    }
+}

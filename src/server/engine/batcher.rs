@@ -1,0 +1,61 @@
+//! What happens to a popped batch before the model sees it: work whose deadline has passed is
+//! answered 504 without being started, and work nobody waits for any more (the client went
+//! away) is dropped. Expiry is checked first: the request's own deadline timer also drops the
+//! receiver, and that case is a deadline, not a cancellation.
+
+use std::time::Instant;
+
+use super::job::Job;
+
+/// A popped batch, sorted by what to do with each job.
+#[derive(Default)]
+pub struct Triage {
+    pub run: Vec<Job>,
+    pub expired: Vec<Job>,
+    pub abandoned: usize,
+}
+
+pub fn triage(jobs: Vec<Job>, now: Instant) -> Triage {
+    let mut t = Triage::default();
+    for job in jobs {
+        if job.deadline <= now {
+            t.expired.push(job);
+        } else if job.is_abandoned() {
+            t.abandoned += 1;
+        } else {
+            t.run.push(job);
+        }
+    }
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::server::pipeline::test_item;
+    use std::time::Duration;
+    use tokio::sync::oneshot;
+
+    fn job(deadline: Instant) -> (Job, oneshot::Receiver<super::super::job::JobResult>) {
+        let (reply, rx) = oneshot::channel();
+        let job = Job {
+            item: test_item(),
+            deadline,
+            enqueued: Instant::now(),
+            reply,
+        };
+        (job, rx)
+    }
+
+    #[test]
+    fn sorts_live_expired_and_abandoned_jobs() {
+        let now = Instant::now();
+        let later = now + Duration::from_secs(1);
+        let (live, _rx1) = job(later);
+        let (expired, _rx2) = job(now);
+        let (abandoned, rx3) = job(later);
+        drop(rx3);
+        let t = triage(vec![live, expired, abandoned], now);
+        assert_eq!((t.run.len(), t.expired.len(), t.abandoned), (1, 1, 1));
+    }
+}

@@ -1,0 +1,49 @@
+//! A queued unit of work and the answer it gets.
+
+use std::time::Instant;
+
+use tokio::sync::oneshot;
+use uuid::Uuid;
+
+use crate::server::pipeline::{ItemError, ItemOutput, PreparedItem};
+
+/// Why the engine answered without a model output.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum JobError {
+    #[error(transparent)]
+    Item(#[from] ItemError),
+    /// The deadline passed while the job waited; it was not started.
+    #[error("the deadline passed before a worker could start this request")]
+    DeadlineExceeded,
+    /// The model panicked on the batch this job was in.
+    #[error("the model failed on this request's batch")]
+    WorkerPanic {
+        /// Every request of the failed batch.
+        batch_request_ids: Vec<Uuid>,
+    },
+}
+
+/// A model answer with what the engine measured around it.
+#[derive(Debug, Clone)]
+pub struct JobOutput {
+    pub output: ItemOutput,
+    /// Time from enqueue to the batch start, ms.
+    pub queue_ms: f64,
+    pub batch_size: usize,
+}
+
+pub type JobResult = Result<JobOutput, JobError>;
+
+pub struct Job {
+    pub item: PreparedItem,
+    pub deadline: Instant,
+    pub enqueued: Instant,
+    pub reply: oneshot::Sender<JobResult>,
+}
+
+impl Job {
+    /// The requester went away (client disconnect, or its own deadline timer fired).
+    pub fn is_abandoned(&self) -> bool {
+        self.reply.is_closed()
+    }
+}

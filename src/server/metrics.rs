@@ -1,0 +1,215 @@
+//! Prometheus metrics of the service, one registry per server (tests run several at once).
+//!
+//! Latency buckets start at 1 ms and double up to ~16 s: the alert budget is 1–3 s end to end,
+//! so most of the resolution sits below a second.
+
+use std::collections::VecDeque;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use prometheus::{
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts,
+    Registry, TextEncoder,
+};
+
+/// How far back the recent samples-per-second gauge looks.
+const SPS_WINDOW: Duration = Duration::from_secs(10);
+
+/// Why a request was refused before the model answered it (the `reason` label).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    QueueFull,
+    Deadline,
+    Invalid,
+    Cancelled,
+    Unauthorized,
+    ShuttingDown,
+}
+
+impl Refusal {
+    pub fn label(self) -> &'static str {
+        match self {
+            Refusal::QueueFull => "queue_full",
+            Refusal::Deadline => "deadline",
+            Refusal::Invalid => "invalid",
+            Refusal::Cancelled => "cancelled",
+            Refusal::Unauthorized => "unauthorized",
+            Refusal::ShuttingDown => "shutting_down",
+        }
+    }
+}
+
+pub struct Metrics {
+    registry: Registry,
+    pub request_duration: HistogramVec,
+    pub stage_duration: HistogramVec,
+    pub batch_size: Histogram,
+    pub queue_depth: IntGauge,
+    pub in_flight: IntGauge,
+    pub samples: IntCounter,
+    samples_per_second: prometheus::Gauge,
+    pub alerts: IntCounterVec,
+    pub refusals: IntCounterVec,
+    pub worker_restarts: IntCounter,
+    recent_samples: Mutex<VecDeque<(Instant, usize)>>,
+}
+
+fn latency_buckets() -> Vec<f64> {
+    prometheus::exponential_buckets(0.001, 2.0, 15).expect("valid bucket layout")
+}
+
+impl Metrics {
+    pub fn new(max_batch_size: usize) -> Self {
+        let registry = Registry::new_custom(Some("lkalert".into()), None)
+            .expect("a valid metric prefix");
+        let request_duration = HistogramVec::new(
+            HistogramOpts::new(
+                "http_request_duration_seconds",
+                "HTTP request latency by route and status",
+            )
+            .buckets(latency_buckets()),
+            &["route", "status"],
+        )
+        .expect("valid metric");
+        let stage_duration = HistogramVec::new(
+            HistogramOpts::new(
+                "stage_duration_seconds",
+                "Latency of each stage: queue, decode, guidance, vision, prefill, generate",
+            )
+            .buckets(latency_buckets()),
+            &["stage"],
+        )
+        .expect("valid metric");
+        let batch_buckets = (1..=max_batch_size.max(1)).map(|b| b as f64).collect();
+        let batch_size = Histogram::with_opts(
+            HistogramOpts::new("batch_size", "Items per batch run by a worker").buckets(batch_buckets),
+        )
+        .expect("valid metric");
+        let queue_depth =
+            IntGauge::new("queue_depth", "Requests waiting for a worker").expect("valid metric");
+        let in_flight = IntGauge::new("in_flight_requests", "HTTP requests being handled")
+            .expect("valid metric");
+        let samples = IntCounter::new(
+            "samples_processed_total",
+            "Samples answered by the model; rate() gives samples/s",
+        )
+        .expect("valid metric");
+        let samples_per_second = prometheus::Gauge::new(
+            "samples_per_second",
+            "Samples answered per second over the last 10 s",
+        )
+        .expect("valid metric");
+        let alerts = IntCounterVec::new(
+            Opts::new("alerts_total", "Answers by outcome (alert, no_alert)"),
+            &["outcome"],
+        )
+        .expect("valid metric");
+        let refusals = IntCounterVec::new(
+            Opts::new("refusals_total", "Requests refused, by reason"),
+            &["reason"],
+        )
+        .expect("valid metric");
+        let worker_restarts = IntCounter::new(
+            "worker_restarts_total",
+            "Workers replaced after a panic in the model",
+        )
+        .expect("valid metric");
+        let metrics = Metrics {
+            registry,
+            request_duration,
+            stage_duration,
+            batch_size,
+            queue_depth,
+            in_flight,
+            samples,
+            samples_per_second,
+            alerts,
+            refusals,
+            worker_restarts,
+            recent_samples: Mutex::new(VecDeque::new()),
+        };
+        metrics.register_all();
+        metrics
+    }
+
+    fn register_all(&self) {
+        let collectors: [Box<dyn prometheus::core::Collector>; 10] = [
+            Box::new(self.request_duration.clone()),
+            Box::new(self.stage_duration.clone()),
+            Box::new(self.batch_size.clone()),
+            Box::new(self.queue_depth.clone()),
+            Box::new(self.in_flight.clone()),
+            Box::new(self.samples.clone()),
+            Box::new(self.samples_per_second.clone()),
+            Box::new(self.alerts.clone()),
+            Box::new(self.refusals.clone()),
+            Box::new(self.worker_restarts.clone()),
+        ];
+        for c in collectors {
+            self.registry.register(c).expect("metric names are unique");
+        }
+    }
+
+    pub fn refuse(&self, why: Refusal) {
+        self.refusals.with_label_values(&[why.label()]).inc();
+    }
+
+    pub fn observe_stage(&self, stage: &str, ms: f64) {
+        self.stage_duration
+            .with_label_values(&[stage])
+            .observe(ms / 1000.0);
+    }
+
+    /// Records `n` answered samples for the counter and the recent-rate gauge.
+    pub fn samples_done(&self, n: usize) {
+        self.samples.inc_by(n as u64);
+        let mut recent = self.recent_samples.lock().unwrap_or_else(|e| e.into_inner());
+        recent.push_back((Instant::now(), n));
+    }
+
+    fn refresh_samples_per_second(&self) {
+        let now = Instant::now();
+        let mut recent = self.recent_samples.lock().unwrap_or_else(|e| e.into_inner());
+        while recent
+            .front()
+            .is_some_and(|(t, _)| now.duration_since(*t) > SPS_WINDOW)
+        {
+            recent.pop_front();
+        }
+        let count: usize = recent.iter().map(|(_, n)| n).sum();
+        self.samples_per_second
+            .set(count as f64 / SPS_WINDOW.as_secs_f64());
+    }
+
+    /// The text exposition format.
+    pub fn render(&self) -> String {
+        self.refresh_samples_per_second();
+        let mut out = Vec::new();
+        TextEncoder::new()
+            .encode(&self.registry.gather(), &mut out)
+            .expect("encoding metrics into memory");
+        String::from_utf8(out).expect("metrics text is UTF-8")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn renders_counts_and_fine_buckets() {
+        let m = Metrics::new(8);
+        m.refuse(Refusal::QueueFull);
+        m.samples_done(3);
+        m.observe_stage("queue", 0.5);
+        let text = m.render();
+        assert!(text.contains("lkalert_refusals_total{reason=\"queue_full\"} 1"), "{text}");
+        assert!(text.contains("lkalert_samples_processed_total 3"), "{text}");
+        assert!(text.contains("lkalert_samples_per_second 0.3"), "{text}");
+        assert!(
+            text.contains("lkalert_stage_duration_seconds_bucket{stage=\"queue\",le=\"0.001\"} 1"),
+            "{text}"
+        );
+        assert!(text.contains("lkalert_batch_size_bucket{le=\"8\"}"), "{text}");
+    }
+}

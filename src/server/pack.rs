@@ -1,0 +1,352 @@
+//! Model packs: everything a pipeline needs to load one model, described by a small manifest.
+//!
+//! A pack is a directory holding `lkalert-pack.toml` and the files it names, or the same files
+//! embedded in the binary (`include_bytes!`) as `(relative path, bytes)` pairs. Paths in the
+//! manifest are relative to the pack and may not leave it, so a directory pack and its
+//! embedded twin read the same files.
+//!
+//! ```toml
+//! name = "lkalert-qwen2.5-vl-3b-lora"
+//! revision = "2026-01-20"
+//! untrained = false            # true for random/tiny weights: answers are flagged
+//!
+//! [vlm]
+//! checkpoint = "vlm"           # folder with config.json, *.safetensors, tokenizer.json
+//! adapter = "lora"             # optional PEFT LoRA folder (adapter_config.json, adapter_model.safetensors)
+//!
+//! [guidance]
+//! lanenet = "lanenet.safetensors"   # or "random:<seed>" for randomly initialised weights
+//! guided = true                # feed the lane masks to the VLM by default
+//!
+//! [prompt]
+//! template = "prompt.j2"       # optional; the built-in default when absent
+//!
+//! [alert]
+//! threshold = 0.5              # P("Yes") at or above which an answer is an alert
+//!
+//! [generation]
+//! max_new_tokens = 64          # the most a request may ask for
+//! ```
+
+use std::borrow::Cow;
+use std::path::{Component, Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+use crate::can::PromptTemplate;
+
+pub const MANIFEST_FILE: &str = "lkalert-pack.toml";
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PackManifest {
+    pub name: String,
+    pub revision: String,
+    #[serde(default)]
+    pub untrained: bool,
+    pub vlm: VlmSection,
+    pub guidance: GuidanceSection,
+    #[serde(default)]
+    pub prompt: PromptSection,
+    pub alert: AlertSection,
+    #[serde(default)]
+    pub generation: GenerationSection,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlmSection {
+    /// Folder of the checkpoint (config.json, safetensors, tokenizer).
+    pub checkpoint: String,
+    /// Optional LoRA adapter folder.
+    pub adapter: Option<String>,
+    /// Weight dtype to run in (`f32`, `bf16`, `f16`); the pipeline's default when absent.
+    pub dtype: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GuidanceSection {
+    /// LaneNet weights file, or `random:<seed>`.
+    pub lanenet: Option<String>,
+    pub guided: bool,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PromptSection {
+    pub template: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlertSection {
+    pub threshold: f32,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GenerationSection {
+    pub max_new_tokens: usize,
+}
+
+impl Default for GenerationSection {
+    fn default() -> Self {
+        GenerationSection { max_new_tokens: 64 }
+    }
+}
+
+/// Where the LaneNet weights come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LaneNetWeights {
+    File(String),
+    Random { seed: u64 },
+}
+
+impl GuidanceSection {
+    pub fn lanenet_weights(&self) -> Result<Option<LaneNetWeights>> {
+        let Some(spec) = &self.lanenet else {
+            return Ok(None);
+        };
+        match spec.strip_prefix("random:") {
+            Some(seed) => {
+                let seed = seed.parse().with_context(|| {
+                    format!("manifest `guidance.lanenet` = {spec:?}: the seed is not an unsigned integer")
+                })?;
+                Ok(Some(LaneNetWeights::Random { seed }))
+            }
+            None => Ok(Some(LaneNetWeights::File(spec.clone()))),
+        }
+    }
+}
+
+/// The bytes of a pack: a folder, or files compiled into the binary.
+#[derive(Debug, Clone)]
+pub enum PackSource {
+    Dir(PathBuf),
+    Embedded(&'static [(&'static str, &'static [u8])]),
+}
+
+/// A loaded, checked pack: the manifest, its compiled prompt, and access to its files.
+#[derive(Debug)]
+pub struct ModelPack {
+    pub manifest: PackManifest,
+    pub prompt: PromptTemplate,
+    pub source: PackSource,
+}
+
+impl ModelPack {
+    pub fn open_dir(dir: impl AsRef<Path>) -> Result<Self> {
+        Self::load(PackSource::Dir(dir.as_ref().to_path_buf()))
+    }
+
+    pub fn embedded(files: &'static [(&'static str, &'static [u8])]) -> Result<Self> {
+        Self::load(PackSource::Embedded(files))
+    }
+
+    fn load(source: PackSource) -> Result<Self> {
+        let describe = source.describe();
+        let manifest_bytes = source
+            .read(MANIFEST_FILE)
+            .with_context(|| format!("model pack {describe}"))?;
+        let text = std::str::from_utf8(&manifest_bytes)
+            .with_context(|| format!("model pack {describe}: {MANIFEST_FILE} is not UTF-8"))?;
+        let manifest: PackManifest = toml::from_str(text)
+            .with_context(|| format!("model pack {describe}: parsing {MANIFEST_FILE}"))?;
+        manifest
+            .check(&source)
+            .with_context(|| format!("model pack {describe}"))?;
+        let prompt = match &manifest.prompt.template {
+            Some(file) => {
+                let bytes = source.read(file)?;
+                let text = std::str::from_utf8(&bytes)
+                    .with_context(|| format!("model pack {describe}: {file} is not UTF-8"))?;
+                PromptTemplate::new(text)
+                    .with_context(|| format!("model pack {describe}: prompt template {file}"))?
+            }
+            None => PromptTemplate::default_template(),
+        };
+        Ok(ModelPack {
+            manifest,
+            prompt,
+            source,
+        })
+    }
+
+    /// The bytes of a file of the pack (a path relative to the pack).
+    pub fn read(&self, relative: &str) -> Result<Cow<'static, [u8]>> {
+        self.source.read(relative)
+    }
+
+    /// The on-disk path of a file or folder of a directory pack; `None` for an embedded pack.
+    pub fn path(&self, relative: &str) -> Option<PathBuf> {
+        match &self.source {
+            PackSource::Dir(dir) => Some(dir.join(relative)),
+            PackSource::Embedded(_) => None,
+        }
+    }
+}
+
+impl PackManifest {
+    /// Checks values and that every file the manifest names is in the pack.
+    fn check(&self, source: &PackSource) -> Result<()> {
+        if self.name.trim().is_empty() {
+            bail!("manifest `name` is empty");
+        }
+        if !(0.0..=1.0).contains(&self.alert.threshold) {
+            bail!(
+                "manifest `alert.threshold` = {} is not a probability in 0 to 1",
+                self.alert.threshold
+            );
+        }
+        if self.generation.max_new_tokens == 0 {
+            bail!("manifest `generation.max_new_tokens` must be at least 1");
+        }
+        source
+            .require(&format!("{}/config.json", self.vlm.checkpoint))
+            .context("manifest `vlm.checkpoint`")?;
+        if let Some(adapter) = &self.vlm.adapter {
+            source
+                .require(&format!("{adapter}/adapter_config.json"))
+                .context("manifest `vlm.adapter`")?;
+        }
+        match self.guidance.lanenet_weights()? {
+            Some(LaneNetWeights::File(file)) => {
+                source.require(&file).context("manifest `guidance.lanenet`")?
+            }
+            Some(LaneNetWeights::Random { .. }) => {}
+            None if self.guidance.guided => {
+                bail!("manifest `guidance.guided` is true but `guidance.lanenet` is not set")
+            }
+            None => {}
+        }
+        if let Some(template) = &self.prompt.template {
+            source.require(template).context("manifest `prompt.template`")?;
+        }
+        Ok(())
+    }
+}
+
+impl PackSource {
+    fn describe(&self) -> String {
+        match self {
+            PackSource::Dir(dir) => dir.display().to_string(),
+            PackSource::Embedded(_) => "(embedded)".to_string(),
+        }
+    }
+
+    fn read(&self, relative: &str) -> Result<Cow<'static, [u8]>> {
+        check_relative(relative)?;
+        match self {
+            PackSource::Dir(dir) => {
+                let path = dir.join(relative);
+                let bytes =
+                    std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+                Ok(Cow::Owned(bytes))
+            }
+            PackSource::Embedded(files) => files
+                .iter()
+                .find(|(name, _)| *name == relative)
+                .map(|(_, bytes)| Cow::Borrowed(*bytes))
+                .with_context(|| format!("the embedded pack has no file {relative}")),
+        }
+    }
+
+    fn require(&self, relative: &str) -> Result<()> {
+        check_relative(relative)?;
+        let present = match self {
+            PackSource::Dir(dir) => dir.join(relative).exists(),
+            PackSource::Embedded(files) => files.iter().any(|(name, _)| *name == relative),
+        };
+        if !present {
+            bail!("{relative} is not in the pack");
+        }
+        Ok(())
+    }
+}
+
+/// Pack paths stay inside the pack: relative, no `..`.
+fn check_relative(relative: &str) -> Result<()> {
+    let path = Path::new(relative);
+    let escapes = path
+        .components()
+        .any(|c| !matches!(c, Component::Normal(_) | Component::CurDir));
+    if relative.is_empty() || escapes {
+        bail!("pack path {relative:?} must be relative and stay inside the pack");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MANIFEST: &str = r#"
+name = "tiny"
+revision = "r1"
+untrained = true
+[vlm]
+checkpoint = "vlm"
+[guidance]
+lanenet = "random:7"
+guided = true
+[prompt]
+template = "prompt.j2"
+[alert]
+threshold = 0.5
+"#;
+
+    static FILES: &[(&str, &[u8])] = &[
+        (MANIFEST_FILE, MANIFEST.as_bytes()),
+        ("vlm/config.json", b"{}"),
+        ("prompt.j2", b"speed {{ vEgo }}"),
+    ];
+
+    #[test]
+    fn loads_an_embedded_pack_and_its_prompt() {
+        let pack = ModelPack::embedded(FILES).unwrap();
+        assert_eq!(pack.manifest.name, "tiny");
+        assert_eq!(
+            pack.manifest.guidance.lanenet_weights().unwrap(),
+            Some(LaneNetWeights::Random { seed: 7 })
+        );
+        assert_eq!(pack.manifest.generation.max_new_tokens, 64);
+        let text = pack
+            .prompt
+            .render(&crate::can::CanSnapshot::example(), true)
+            .unwrap();
+        assert_eq!(text, "speed 17.076");
+        assert_eq!(&*pack.read("vlm/config.json").unwrap(), b"{}");
+        assert!(pack.path("vlm").is_none());
+    }
+
+    #[test]
+    fn directory_pack_reports_missing_files_and_bad_values() {
+        let dir = std::env::temp_dir().join(format!("lkalert-pack-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("vlm")).unwrap();
+        std::fs::write(dir.join("vlm/config.json"), "{}").unwrap();
+        std::fs::write(dir.join(MANIFEST_FILE), MANIFEST).unwrap();
+        let err = format!("{:#}", ModelPack::open_dir(&dir).unwrap_err());
+        assert!(err.contains("prompt.template") && err.contains("prompt.j2"), "{err}");
+
+        std::fs::write(dir.join("prompt.j2"), "{{ vEgo }}").unwrap();
+        ModelPack::open_dir(&dir).unwrap();
+
+        let bad = MANIFEST.replace("threshold = 0.5", "threshold = 1.5");
+        std::fs::write(dir.join(MANIFEST_FILE), bad).unwrap();
+        let err = format!("{:#}", ModelPack::open_dir(&dir).unwrap_err());
+        assert!(err.contains("alert.threshold"), "{err}");
+
+        let bad = MANIFEST.replace("checkpoint = \"vlm\"", "checkpoint = \"../vlm\"");
+        std::fs::write(dir.join(MANIFEST_FILE), bad).unwrap();
+        let err = format!("{:#}", ModelPack::open_dir(&dir).unwrap_err());
+        assert!(err.contains("stay inside the pack"), "{err}");
+
+        let bad = MANIFEST.replace("random:7", "random:seven");
+        std::fs::write(dir.join(MANIFEST_FILE), bad).unwrap();
+        let err = format!("{:#}", ModelPack::open_dir(&dir).unwrap_err());
+        assert!(err.contains("guidance.lanenet"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

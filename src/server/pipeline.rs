@@ -1,0 +1,205 @@
+//! The seam between the service and the model: what a worker hands the model for one batch
+//! and what it gets back.
+//!
+//! The real pipeline (LaneNet guidance, then the VLM, on the whole batch) implements
+//! [`Pipeline`]; the engine only batches, times, and answers. A pipeline is shared by all
+//! workers (`Send + Sync`): candle weights are read-only after loading, so workers share one
+//! copy rather than each owning one.
+
+use std::sync::Arc;
+
+use image::RgbImage;
+use serde::Serialize;
+use utoipa::ToSchema;
+use uuid::Uuid;
+
+use crate::can::CanSnapshot;
+
+/// Per-request model options, after validation and defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ItemOptions {
+    /// Feed the LaneNet masks to the VLM (the pack's mode unless the request overrides it).
+    pub guided: bool,
+    /// Return the two guidance images as PNG.
+    pub return_guidance: bool,
+    /// Upper bound on generated tokens for the explanation.
+    pub max_new_tokens: usize,
+}
+
+/// One validated, decoded request, ready for the model.
+#[derive(Debug, Clone)]
+pub struct PreparedItem {
+    pub request_id: Uuid,
+    /// The dash-cam frame, decoded to RGB at its own size (the model resizes).
+    pub frame: Arc<RgbImage>,
+    pub can: CanSnapshot,
+    /// The CAN snapshot rendered by the pack's prompt template.
+    pub prompt: String,
+    pub options: ItemOptions,
+    pub vehicle_id: Option<String>,
+}
+
+/// Summary numbers of the LaneNet guidance for one frame.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct GuidanceSummary {
+    /// Fraction of mask pixels classified as lane line, 0 to 1.
+    pub lane_pixel_fraction: f32,
+    /// Number of lane instances found by clustering the embedding.
+    pub lane_count: u32,
+    /// Width and height of the masks, pixels.
+    pub mask_width: u32,
+    pub mask_height: u32,
+}
+
+/// What the guidance stage produced for one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GuidanceOutput {
+    pub summary: GuidanceSummary,
+    /// The binary and instance images as PNG bytes; only when `return_guidance` was asked.
+    pub binary_png: Option<Vec<u8>>,
+    pub instance_png: Option<Vec<u8>>,
+}
+
+/// Wall time of each model stage for the batch this item ran in, milliseconds. Stages run on
+/// the whole batch, so every item of a batch reports the batch's stage times.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, ToSchema)]
+pub struct StageTimings {
+    pub guidance: f64,
+    pub vision: f64,
+    pub prefill: f64,
+    pub generate: f64,
+}
+
+/// The model's answer for one item.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ItemOutput {
+    /// `probability >= alert_threshold` of the pack.
+    pub alert: bool,
+    /// Probability of "Yes" at the first answer token, 0 to 1.
+    pub probability: f32,
+    /// The reason after "Yes. ", if the model gave one.
+    pub explanation: Option<String>,
+    /// The generated text, verbatim.
+    pub raw_text: String,
+    /// `None` when the item ran unguided.
+    pub guidance: Option<GuidanceOutput>,
+    pub timings: StageTimings,
+}
+
+/// Why the model could not answer one item.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ItemError {
+    /// The input passed validation but the model cannot use it (answered 422).
+    #[error("{field}: {reason}")]
+    Invalid { field: String, reason: String },
+    /// The model failed (answered 500).
+    #[error("model failure: {0}")]
+    Model(String),
+}
+
+/// Describes what is loaded, for `GET /v1/model` and every answer.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct ModelInfo {
+    /// Model pack name.
+    pub name: String,
+    /// Pack revision or content digest.
+    pub revision: String,
+    /// True when the weights are not trained (the embedded default pack): answers are not
+    /// meaningful alerts.
+    pub untrained: bool,
+    /// VLM backbone, e.g. `Qwen2.5-VL-3B-Instruct`.
+    pub backbone: String,
+    /// Weight dtype, e.g. `bf16`.
+    pub dtype: String,
+    /// Device the model runs on, e.g. `cpu`, `cuda:0`.
+    pub device: String,
+    /// LoRA adapter merged into the decoder, if any.
+    pub adapter: Option<String>,
+    /// LaneNet weights (`random:<seed>` for random ones), or `None` for an unguided pack.
+    pub guidance: Option<String>,
+    /// The pack's default mode: lane masks are fed to the VLM.
+    pub guided: bool,
+    /// Probability at or above which an answer is an alert.
+    pub alert_threshold: f32,
+    /// The largest `max_new_tokens` a request may ask for.
+    pub max_new_tokens_limit: usize,
+}
+
+/// The model behind the service.
+pub trait Pipeline: Send + Sync + 'static {
+    fn info(&self) -> ModelInfo;
+
+    /// Runs one batch. Returns exactly one result per item, in order. A panic here is caught by
+    /// the engine, answers every item of the batch with 500, and the worker is replaced.
+    fn run_batch(&self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>>;
+}
+
+/// The parts of an answer text of the form `Yes. <reason>` / `No.`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ParsedAnswer {
+    /// `Some(true)` for "Yes", `Some(false)` for "No", `None` when the text is neither.
+    pub yes: Option<bool>,
+    pub explanation: Option<String>,
+}
+
+/// Splits a generated answer into its verdict and reason. Case and leading space are ignored;
+/// the reason is whatever follows "Yes" and its punctuation.
+pub fn parse_answer(raw_text: &str) -> ParsedAnswer {
+    let text = raw_text.trim();
+    let lower = text.to_ascii_lowercase();
+    let (yes, rest) = if lower.starts_with("yes") {
+        (Some(true), &text[3..])
+    } else if lower.starts_with("no") {
+        (Some(false), &text[2..])
+    } else {
+        return ParsedAnswer {
+            yes: None,
+            explanation: (!text.is_empty()).then(|| text.to_string()),
+        };
+    };
+    let reason = rest.trim_start_matches(['.', ',', ':', '!', ' ']).trim();
+    ParsedAnswer {
+        yes,
+        explanation: (!reason.is_empty()).then(|| reason.to_string()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_yes_with_reason_and_plain_no() {
+        let a = parse_answer(" Yes. Faded Laneline - the left marking is worn.");
+        assert_eq!(a.yes, Some(true));
+        assert_eq!(
+            a.explanation.as_deref(),
+            Some("Faded Laneline - the left marking is worn.")
+        );
+        assert_eq!(
+            parse_answer("No."),
+            ParsedAnswer {
+                yes: Some(false),
+                explanation: None
+            }
+        );
+        assert_eq!(parse_answer("maybe").yes, None);
+    }
+}
+
+/// A small valid item for unit tests of the engine.
+#[cfg(test)]
+pub(crate) fn test_item() -> PreparedItem {
+    PreparedItem {
+        request_id: Uuid::new_v4(),
+        frame: Arc::new(RgbImage::new(4, 4)),
+        can: CanSnapshot::example(),
+        prompt: String::from("prompt"),
+        options: ItemOptions {
+            guided: true,
+            return_guidance: false,
+            max_new_tokens: 8,
+        },
+        vehicle_id: None,
+    }
+}

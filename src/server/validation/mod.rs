@@ -1,0 +1,8 @@
+//! Decoding and validating requests before they take a worker's time: frame size and
+//! dimensions (from the header, before a full decode), CAN values, options and deadlines.
+
+mod image;
+mod request;
+
+pub use self::image::{decode_frame, ImageLimits};
+pub use request::{parse_json, raw_from_json, raw_from_multipart, Prepared, RawItem, Validator};

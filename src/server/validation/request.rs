@@ -1,0 +1,336 @@
+//! From request bodies to prepared model items: JSON or multipart parsing, then field checks.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::Multipart;
+use base64::Engine as _;
+use serde::de::DeserializeOwned;
+use uuid::Uuid;
+
+use super::image::{decode_frame, ImageLimits};
+use crate::can::{CanSnapshot, PromptTemplate};
+use crate::server::api::types::{PredictOptions, PredictRequest};
+use crate::server::api::ApiError;
+use crate::server::config::ServerConfig;
+use crate::server::pipeline::{ItemOptions, ModelInfo, PreparedItem};
+
+/// Longest accepted `vehicle_id`.
+const MAX_VEHICLE_ID_LEN: usize = 128;
+
+/// A request item whose frame is still encoded.
+#[derive(Debug, Clone)]
+pub struct RawItem {
+    pub frame: Vec<u8>,
+    pub can: CanSnapshot,
+    pub vehicle_id: Option<String>,
+    pub timestamp: Option<f64>,
+    pub deadline_ms: Option<u64>,
+    pub options: Option<PredictOptions>,
+}
+
+/// A prepared item with what the response echoes and the deadline it asked for.
+pub struct Prepared {
+    pub item: PreparedItem,
+    pub timestamp: Option<f64>,
+    pub deadline: Duration,
+}
+
+/// What validation needs to know about the server and the model.
+pub struct Validator {
+    pub limits: ImageLimits,
+    pub default_deadline_ms: u64,
+    pub max_deadline_ms: u64,
+    pub default_max_new_tokens: usize,
+    pub model: ModelInfo,
+    pub prompt: PromptTemplate,
+}
+
+impl Validator {
+    pub fn new(cfg: &ServerConfig, model: ModelInfo, prompt: PromptTemplate) -> Self {
+        Validator {
+            limits: ImageLimits {
+                max_bytes: cfg.max_image_bytes,
+                max_width: cfg.max_image_width,
+                max_height: cfg.max_image_height,
+                max_pixels: cfg.max_image_pixels,
+            },
+            default_deadline_ms: cfg.default_deadline_ms,
+            max_deadline_ms: cfg.max_deadline_ms,
+            default_max_new_tokens: cfg.default_max_new_tokens.min(model.max_new_tokens_limit),
+            model,
+            prompt,
+        }
+    }
+
+    /// Decodes the frame (CPU work: call off the async runtime) and checks every field.
+    pub fn prepare(&self, raw: RawItem, request_id: Uuid) -> Result<Prepared, ApiError> {
+        raw.can
+            .validate()
+            .map_err(|e| ApiError::invalid(format!("can.{}", e.field), e.to_string()))?;
+        if let Some(id) = &raw.vehicle_id {
+            if id.chars().count() > MAX_VEHICLE_ID_LEN {
+                return Err(ApiError::invalid(
+                    "vehicle_id",
+                    format!("longer than {MAX_VEHICLE_ID_LEN} characters"),
+                ));
+            }
+        }
+        if let Some(t) = raw.timestamp {
+            if !t.is_finite() {
+                return Err(ApiError::invalid("timestamp", "not a finite number"));
+            }
+        }
+        let deadline = self.deadline(raw.deadline_ms)?;
+        let options = self.options(raw.options.unwrap_or_default())?;
+        let prompt = self
+            .prompt
+            .render(&raw.can, options.guided)
+            .map_err(|e| ApiError::invalid("can", format!("the prompt cannot be rendered: {e:#}")))?;
+        let frame = decode_frame(&raw.frame, &self.limits, "frame")?;
+        Ok(Prepared {
+            item: PreparedItem {
+                request_id,
+                frame: Arc::new(frame),
+                can: raw.can,
+                prompt,
+                options,
+                vehicle_id: raw.vehicle_id,
+            },
+            timestamp: raw.timestamp,
+            deadline,
+        })
+    }
+
+    fn deadline(&self, asked_ms: Option<u64>) -> Result<Duration, ApiError> {
+        let ms = asked_ms.unwrap_or(self.default_deadline_ms);
+        if ms == 0 || ms > self.max_deadline_ms {
+            return Err(ApiError::invalid(
+                "deadline_ms",
+                format!("{ms} is outside 1 to {}", self.max_deadline_ms),
+            ));
+        }
+        Ok(Duration::from_millis(ms))
+    }
+
+    fn options(&self, asked: PredictOptions) -> Result<ItemOptions, ApiError> {
+        let has_guidance = self.model.guidance.is_some();
+        let guided = asked.guided.unwrap_or(self.model.guided);
+        if guided && !has_guidance {
+            return Err(ApiError::invalid(
+                "options.guided",
+                "this model pack has no LaneNet guidance",
+            ));
+        }
+        let return_guidance = asked.return_guidance.unwrap_or(false);
+        if return_guidance && !guided {
+            return Err(ApiError::invalid(
+                "options.return_guidance",
+                "guidance images exist only for a guided request",
+            ));
+        }
+        let limit = self.model.max_new_tokens_limit;
+        let max_new_tokens = asked.max_new_tokens.unwrap_or(self.default_max_new_tokens);
+        if max_new_tokens == 0 || max_new_tokens > limit {
+            return Err(ApiError::invalid(
+                "options.max_new_tokens",
+                format!("{max_new_tokens} is outside 1 to {limit}"),
+            ));
+        }
+        Ok(ItemOptions {
+            guided,
+            return_guidance,
+            max_new_tokens,
+        })
+    }
+}
+
+/// Parses JSON, telling syntax errors (400) from wrong or missing fields (422, with the path).
+pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        match inner.classify() {
+            serde_json::error::Category::Data => {
+                let message = inner.to_string();
+                ApiError::invalid(field_path(&path, &message), message)
+            }
+            _ => ApiError::Malformed {
+                detail: format!("malformed JSON: {inner}"),
+            },
+        }
+    })
+}
+
+/// serde reports a missing or unknown field at its parent's path; name the field itself.
+fn field_path(parent: &str, message: &str) -> String {
+    let named = ["missing field `", "unknown field `"]
+        .iter()
+        .find_map(|p| message.strip_prefix(p))
+        .and_then(|rest| rest.split('`').next());
+    match (parent, named) {
+        (".", Some(name)) => name.to_string(),
+        (parent, Some(name)) => format!("{parent}.{name}"),
+        (parent, None) => parent.to_string(),
+    }
+}
+
+/// The JSON body of one item, its frame base64-decoded (size checked before decoding).
+pub fn raw_from_json(req: PredictRequest, max_image_bytes: usize) -> Result<RawItem, ApiError> {
+    let encoded = strip_data_url(&req.frame);
+    if encoded.is_empty() {
+        return Err(ApiError::invalid("frame", "the frame is empty"));
+    }
+    // base64 grows 3 bytes to 4: refuse an oversized frame before decoding it.
+    let decoded_len = encoded.len() / 4 * 3;
+    if decoded_len > max_image_bytes + 3 {
+        return Err(ApiError::too_large(
+            "frame",
+            format!("the frame is about {decoded_len} bytes; the limit is {max_image_bytes}"),
+        ));
+    }
+    let frame = base64::engine::general_purpose::STANDARD
+        .decode(encoded)
+        .map_err(|e| ApiError::invalid("frame", format!("not valid base64: {e}")))?;
+    Ok(RawItem {
+        frame,
+        can: req.can,
+        vehicle_id: req.vehicle_id,
+        timestamp: req.timestamp,
+        deadline_ms: req.deadline_ms,
+        options: req.options,
+    })
+}
+
+fn strip_data_url(frame: &str) -> &str {
+    let frame = frame.trim();
+    match frame.strip_prefix("data:") {
+        Some(rest) => rest.split_once(";base64,").map_or(frame, |(_, data)| data),
+        None => frame,
+    }
+}
+
+/// Reads a `multipart/form-data` body: a `frame` file part, a `can` JSON part, and optional
+/// `vehicle_id`, `timestamp`, `deadline_ms`, `options` (JSON) parts.
+pub async fn raw_from_multipart(
+    mut form: Multipart,
+    max_image_bytes: usize,
+) -> Result<RawItem, ApiError> {
+    let malformed = |e: axum::extract::multipart::MultipartError| {
+        if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::too_large("body", e.body_text())
+        } else {
+            ApiError::Malformed {
+                detail: format!("malformed multipart body: {}", e.body_text()),
+            }
+        }
+    };
+    let mut frame = None;
+    let mut can = None;
+    let (mut vehicle_id, mut timestamp, mut deadline_ms, mut options) = (None, None, None, None);
+    while let Some(mut part) = form.next_field().await.map_err(malformed)? {
+        let name = part.name().unwrap_or_default().to_string();
+        match name.as_str() {
+            "frame" => {
+                // Read in chunks so an oversized frame is refused without buffering it all.
+                let mut bytes = Vec::new();
+                while let Some(chunk) = part.chunk().await.map_err(malformed)? {
+                    bytes.extend_from_slice(&chunk);
+                    if bytes.len() > max_image_bytes {
+                        return Err(ApiError::too_large(
+                            "frame",
+                            format!("the frame exceeds the limit of {max_image_bytes} bytes"),
+                        ));
+                    }
+                }
+                frame = Some(bytes);
+            }
+            "can" => {
+                let text = part.bytes().await.map_err(malformed)?;
+                can = Some(parse_json::<CanSnapshot>(&text).map_err(|e| prefix_field(e, "can"))?);
+            }
+            "options" => {
+                let text = part.bytes().await.map_err(malformed)?;
+                options = Some(
+                    parse_json::<PredictOptions>(&text).map_err(|e| prefix_field(e, "options"))?,
+                );
+            }
+            "vehicle_id" => vehicle_id = Some(part.text().await.map_err(malformed)?),
+            "timestamp" => timestamp = Some(parse_number(&part.text().await.map_err(malformed)?, "timestamp")?),
+            "deadline_ms" => {
+                deadline_ms = Some(parse_number(&part.text().await.map_err(malformed)?, "deadline_ms")?)
+            }
+            other => {
+                return Err(ApiError::invalid(
+                    other,
+                    "unknown part; expected frame, can, vehicle_id, timestamp, deadline_ms, options",
+                ))
+            }
+        }
+    }
+    Ok(RawItem {
+        frame: frame.ok_or_else(|| ApiError::invalid("frame", "the `frame` part is missing"))?,
+        can: can.ok_or_else(|| ApiError::invalid("can", "the `can` part is missing"))?,
+        vehicle_id,
+        timestamp,
+        deadline_ms,
+        options,
+    })
+}
+
+fn parse_number<T: std::str::FromStr>(text: &str, field: &str) -> Result<T, ApiError> {
+    text.trim()
+        .parse()
+        .map_err(|_| ApiError::invalid(field, format!("{text:?} is not a valid number")))
+}
+
+/// A field error inside a multipart JSON part, named from the form's root.
+fn prefix_field(e: ApiError, part: &str) -> ApiError {
+    match e {
+        ApiError::Invalid { field, detail } => ApiError::invalid(format!("{part}.{field}"), detail),
+        ApiError::Malformed { detail } => ApiError::invalid(part, detail),
+        other => other,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn json_errors_name_the_nested_field() {
+        let mut body = serde_json::json!({"frame": "AAAA", "can": CanSnapshot::example()});
+        body["can"].as_object_mut().unwrap().remove("vEgo");
+        let err = parse_json::<PredictRequest>(body.to_string().as_bytes()).unwrap_err();
+        assert!(matches!(&err, ApiError::Invalid { field, .. } if field == "can.vEgo"), "{err:?}");
+
+        body["can"] = serde_json::to_value(CanSnapshot::example()).unwrap();
+        body["can"]["aEgo"] = "fast".into();
+        let err = parse_json::<PredictRequest>(body.to_string().as_bytes()).unwrap_err();
+        assert!(matches!(&err, ApiError::Invalid { field, .. } if field == "can.aEgo"), "{err:?}");
+
+        let err = parse_json::<PredictRequest>(br#"{"frame": "#).unwrap_err();
+        assert!(matches!(err, ApiError::Malformed { .. }), "{err:?}");
+        let err = parse_json::<PredictRequest>(br#"{"can": {}}"#).unwrap_err();
+        assert!(matches!(&err, ApiError::Invalid { field, .. } if field.starts_with("can")), "{err:?}");
+    }
+
+    #[test]
+    fn base64_frames_are_size_checked_before_decoding() {
+        let req = |frame: &str| PredictRequest {
+            frame: frame.into(),
+            can: CanSnapshot::example(),
+            vehicle_id: None,
+            timestamp: None,
+            deadline_ms: None,
+            options: None,
+        };
+        let raw = raw_from_json(req("data:image/png;base64,AAECAw=="), 100).unwrap();
+        assert_eq!(raw.frame, vec![0, 1, 2, 3]);
+        let err = raw_from_json(req(&"A".repeat(400)), 100).unwrap_err();
+        assert!(matches!(err, ApiError::TooLarge { .. }), "{err:?}");
+        let err = raw_from_json(req("not base64!"), 100).unwrap_err();
+        assert!(matches!(&err, ApiError::Invalid { field, .. } if field == "frame"), "{err:?}");
+    }
+}
