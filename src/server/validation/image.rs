@@ -46,6 +46,14 @@ pub fn decode_frame(bytes: &[u8], limits: &ImageLimits, field: &str) -> Result<R
             ))
         }
     };
+    if format == ImageFormat::Jpeg && !has_jpeg_end(bytes) {
+        // The JPEG decoder fills a truncated scan with grey and succeeds; a cut-off upload
+        // would then be judged on half a frame.
+        return Err(ApiError::invalid(
+            field,
+            "the JPEG is truncated (no end-of-image marker)",
+        ));
+    }
     let (width, height) = ImageReader::with_format(Cursor::new(bytes), format)
         .into_dimensions()
         .map_err(|e| ApiError::invalid(field, format!("the frame header cannot be read: {e}")))?;
@@ -62,6 +70,12 @@ pub fn decode_frame(bytes: &[u8], limits: &ImageLimits, field: &str) -> Result<R
         .decode()
         .map_err(|e| ApiError::invalid(field, format!("the frame cannot be decoded: {e}")))?;
     Ok(image.to_rgb8())
+}
+
+/// JPEG ends with the EOI marker FF D9; a few bytes of padding after it are tolerated.
+fn has_jpeg_end(bytes: &[u8]) -> bool {
+    let tail = &bytes[bytes.len().saturating_sub(32)..];
+    tail.windows(2).any(|w| w == [0xFF, 0xD9])
 }
 
 fn check_dimensions(width: u32, height: u32, limits: &ImageLimits, field: &str) -> Result<(), ApiError> {

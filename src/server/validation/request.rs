@@ -163,16 +163,16 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
     })
 }
 
-/// serde reports a missing or unknown field at its parent's path; name the field itself.
-fn field_path(parent: &str, message: &str) -> String {
-    let named = ["missing field `", "unknown field `"]
-        .iter()
-        .find_map(|p| message.strip_prefix(p))
+/// serde reports a missing field at its parent's path (an unknown one at its own); name the
+/// field itself.
+fn field_path(path: &str, message: &str) -> String {
+    let missing = message
+        .strip_prefix("missing field `")
         .and_then(|rest| rest.split('`').next());
-    match (parent, named) {
+    match (path, missing) {
         (".", Some(name)) => name.to_string(),
         (parent, Some(name)) => format!("{parent}.{name}"),
-        (parent, None) => parent.to_string(),
+        (path, None) => path.to_string(),
     }
 }
 
