@@ -1,0 +1,230 @@
+//! The engine seen over HTTP: a full queue answers 503 + Retry-After before decoding, a passed
+//! deadline 504 without running the work, a model panic 500 with the batch's request ids while
+//! the service stays ready, a client that goes away has its queued work cancelled, and a
+//! shutdown under load answers every accepted request.
+
+mod server_support;
+
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use futures::future::join_all;
+use lkalert::server::config::ServerConfig;
+use serde_json::{json, Value};
+use server_support::*;
+
+/// One worker, batches of one: each request is its own batch, so holding the pipeline holds
+/// exactly one request and queues the rest behind it.
+fn one_at_a_time(queue_capacity: usize) -> ServerConfig {
+    ServerConfig {
+        workers: 1,
+        max_batch_size: 1,
+        queue_capacity,
+        queue_high_water: queue_capacity,
+        max_batch_items: queue_capacity.min(4),
+        ..test_config()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn full_queue_refuses_with_503_and_retry_after_before_decoding() {
+    let s = std::sync::Arc::new(TestServer::start(one_at_a_time(2)).await);
+    let sample = &samples(CLIP, 1)[0];
+    s.controls.hold();
+    let send = |vehicle: &str| {
+        let s = std::sync::Arc::clone(&s);
+        let body = json_body(sample, vehicle);
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+    let running = send("running");
+    s.controls.wait_batches_started(1).await;
+    let queued = [send("queued-1"), send("queued-2")];
+    wait_until(|| s.server.state.engine.queue_occupancy() == 2).await;
+
+    // Not ready at the high-water mark.
+    let ready = s.client.get(s.url("/readyz")).send().await.unwrap();
+    assert_eq!(ready.status(), 503);
+
+    // The frame is garbage: a 503 (not a 422) shows the refusal came before decoding.
+    let mut body = json_body(sample, "refused");
+    body["frame"] = json!("!!! not even base64 !!!");
+    let r = s.post_json("/v1/predict", &body).await;
+    assert_eq!(r.headers()["retry-after"], "1");
+    let problem = expect_problem(r, 503, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:queue-full");
+    assert_eq!(problem["retry_after_s"], 1);
+    // A batch that does not fit is refused whole.
+    let r = s
+        .post_json("/v1/predict/batch", &json!({"items": [json_body(sample, "b1"), json_body(sample, "b2")]}))
+        .await;
+    expect_problem(r, 503, None).await;
+
+    s.controls.release();
+    assert_eq!(running.await.unwrap(), 200);
+    for q in queued {
+        assert_eq!(q.await.unwrap(), 200);
+    }
+    let text = s.metrics().await;
+    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"queue_full\"}"), 2.0);
+    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"invalid\"}"), 0.0);
+    let run = s.controls.vehicles_run.lock().unwrap().clone();
+    assert!(!run.iter().any(|v| v.as_deref() == Some("refused")), "{run:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn passed_deadline_answers_504_and_the_work_is_not_started() {
+    let s = std::sync::Arc::new(TestServer::start(one_at_a_time(4)).await);
+    let sample = &samples(CLIP, 1)[0];
+    s.controls.hold();
+    let blocker = {
+        let s = std::sync::Arc::clone(&s);
+        let body = json_body(sample, "blocker");
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+    s.controls.wait_batches_started(1).await;
+    let mut late = json_body(sample, "too-late");
+    late["deadline_ms"] = json!(50);
+    let started = std::time::Instant::now();
+    let r = s.post_json("/v1/predict", &late).await;
+    let waited = started.elapsed();
+    let problem = expect_problem(r, 504, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:deadline-exceeded");
+    assert!(waited >= Duration::from_millis(50) && waited < Duration::from_secs(2), "{waited:?}");
+
+    s.controls.release();
+    assert_eq!(blocker.await.unwrap(), 200);
+    // Let the worker pop the expired job, then check it never reached the model.
+    assert_eq!(s.post_json("/v1/predict", &json_body(sample, "after")).await.status(), 200);
+    let run = s.controls.vehicles_run.lock().unwrap().clone();
+    assert_eq!(run, vec![Some("blocker".into()), Some("after".into())]);
+    let text = s.metrics().await;
+    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"deadline\"}"), 1.0);
+    assert_eq!(metric(&text, "lkalert_samples_processed_total"), 2.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn model_panic_answers_its_batch_with_500_and_the_worker_is_replaced() {
+    let config = ServerConfig {
+        workers: 1,
+        max_wait_ms: 100,
+        ..test_config()
+    };
+    let s = TestServer::start(config).await;
+    let sample = &samples(CLIP, 1)[0];
+    let items = vec![json_body(sample, "bystander"), json_body(sample, PANIC_VEHICLE)];
+    let r = s.post_json("/v1/predict/batch", &json!({ "items": items })).await;
+    assert_eq!(r.status(), 200);
+    let body: Value = r.json().await.unwrap();
+    let results = body["results"].as_array().unwrap();
+    let ids: Vec<&str> = results
+        .iter()
+        .map(|r| r["error"]["request_id"].as_str().unwrap())
+        .collect();
+    for r in results {
+        assert_eq!(r["status"], 500);
+        assert_eq!(r["error"]["type"], "urn:lkalert:problem:model-panic");
+        let batch_ids: Vec<&str> = r["error"]["batch_request_ids"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap())
+            .collect();
+        assert_eq!(batch_ids, ids);
+    }
+    // A single request that panics: 500 naming its own id.
+    let r = s.post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE)).await;
+    let header_id = r.headers()["x-request-id"].to_str().unwrap().to_string();
+    let problem = expect_problem(r, 500, None).await;
+    assert_eq!(problem["batch_request_ids"], json!([header_id]));
+
+    // The replacement worker serves, and the service is ready.
+    wait_until(|| s.server.state.engine.workers_alive() == 1).await;
+    assert_eq!(s.client.get(s.url("/readyz")).send().await.unwrap().status(), 200);
+    let r = s.post_json("/v1/predict", &json_body(sample, "after")).await;
+    assert_eq!(r.status(), 200);
+    let text = s.metrics().await;
+    assert_eq!(metric(&text, "lkalert_worker_restarts_total"), 2.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn client_that_goes_away_has_its_queued_work_cancelled() {
+    let s = std::sync::Arc::new(TestServer::start(one_at_a_time(4)).await);
+    let sample = &samples(CLIP, 1)[0];
+    s.controls.hold();
+    let blocker = {
+        let s = std::sync::Arc::clone(&s);
+        let body = json_body(sample, "blocker");
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+    s.controls.wait_batches_started(1).await;
+    let impatient = s
+        .client
+        .post(s.url("/v1/predict"))
+        .json(&json_body(sample, "gone"))
+        .timeout(Duration::from_millis(100))
+        .send()
+        .await;
+    assert!(impatient.unwrap_err().is_timeout());
+    // The request was queued; its handler is dropped with the connection.
+    s.controls.release();
+    assert_eq!(blocker.await.unwrap(), 200);
+    assert_eq!(s.post_json("/v1/predict", &json_body(sample, "after")).await.status(), 200);
+    let run = s.controls.vehicles_run.lock().unwrap().clone();
+    assert_eq!(run, vec![Some("blocker".into()), Some("after".into())]);
+    let text = s.metrics().await;
+    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"cancelled\"}"), 1.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_under_load_answers_every_accepted_request() {
+    let config = ServerConfig {
+        workers: 2,
+        max_batch_size: 4,
+        queue_capacity: 64,
+        queue_high_water: 64,
+        ..test_config()
+    };
+    let s = std::sync::Arc::new(TestServer::start(config).await);
+    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(20);
+    let samples = std::sync::Arc::new(samples(CLIP, 4));
+    s.controls.hold();
+    let requests: Vec<_> = (0..24)
+        .map(|i| {
+            let s = std::sync::Arc::clone(&s);
+            let body = json_body(&samples[i % 4], &format!("load-{i}"));
+            tokio::spawn(async move {
+                let r = s.post_json("/v1/predict", &body).await;
+                (r.status().as_u16(), r.json::<Value>().await.unwrap())
+            })
+        })
+        .collect();
+    // Every request is accepted: running (two held batches) or queued.
+    let controls = std::sync::Arc::clone(&s.controls);
+    let state = std::sync::Arc::clone(&s.server.state);
+    wait_until(move || {
+        let running: usize = controls.batch_sizes.lock().unwrap().iter().sum();
+        running + state.engine.queue_occupancy() == 24
+    })
+    .await;
+
+    s.server.shutdown();
+    wait_until(|| !s.server.state.readiness().ready).await;
+    assert_eq!(s.server.state.readiness().reason.as_deref(), Some("draining for shutdown"));
+    s.controls.release();
+
+    for (i, r) in join_all(requests).await.into_iter().enumerate() {
+        let (status, body) = r.unwrap();
+        assert_eq!(status, 200, "request {i}: {body}");
+        check_prediction(&body, &samples[i % 4].can);
+    }
+    let s = std::sync::Arc::into_inner(s).expect("no other handle to the server");
+    let addr = s.server.addr;
+    tokio::time::timeout(Duration::from_secs(10), s.server.wait())
+        .await
+        .expect("shutdown finishes within the grace period")
+        .unwrap();
+    assert_eq!(s.controls.vehicles_run.lock().unwrap().len(), 24);
+    assert_eq!(s.controls.batches_started.load(Ordering::SeqCst), s.controls.batch_sizes.lock().unwrap().len());
+    // The listener is closed.
+    assert!(tokio::net::TcpStream::connect(addr).await.is_err());
+}
