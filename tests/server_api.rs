@@ -15,7 +15,9 @@ use server_support::*;
 async fn json_predictions_on_real_frames_follow_the_csv() {
     let s = TestServer::start(test_config()).await;
     for (k, sample) in samples(CLIP, 4).iter().enumerate() {
-        let r = s.post_json("/v1/predict", &json_body(sample, &format!("veh-{k}"))).await;
+        let r = s
+            .post_json("/v1/predict", &json_body(sample, &format!("veh-{k}")))
+            .await;
         assert_eq!(r.status(), 200);
         let header_id = r.headers()["x-request-id"].to_str().unwrap().to_string();
         let body: Value = r.json().await.unwrap();
@@ -47,8 +49,17 @@ async fn multipart_prediction_and_guidance_images() {
         .text("can", serde_json::to_string(&sample.can).unwrap())
         .text("vehicle_id", "veh-mp")
         .text("deadline_ms", "1500")
-        .text("options", r#"{"return_guidance": true, "max_new_tokens": 16}"#);
-    let r = s.client.post(s.url("/v1/predict")).multipart(form).send().await.unwrap();
+        .text(
+            "options",
+            r#"{"return_guidance": true, "max_new_tokens": 16}"#,
+        );
+    let r = s
+        .client
+        .post(s.url("/v1/predict"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
     let body: Value = r.json().await.unwrap();
     check_prediction(&body, &sample.can);
@@ -72,7 +83,12 @@ async fn multipart_prediction_and_guidance_images() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn batch_answers_each_item_in_order() {
-    let s = TestServer::start(test_config()).await;
+    // A generous batching window, so a loaded machine still gathers the four items.
+    let config = lkalert::server::config::ServerConfig {
+        max_wait_ms: 50,
+        ..test_config()
+    };
+    let s = TestServer::start(config).await;
     let samples = samples(CLIP, 5);
     let mut items: Vec<Value> = samples
         .iter()
@@ -80,7 +96,9 @@ async fn batch_answers_each_item_in_order() {
         .map(|(k, smp)| json_body(smp, &format!("veh-{k}")))
         .collect();
     items[3]["can"]["vEgo"] = json!(-40.0);
-    let r = s.post_json("/v1/predict/batch", &json!({ "items": items })).await;
+    let r = s
+        .post_json("/v1/predict/batch", &json!({ "items": items }))
+        .await;
     assert_eq!(r.status(), 200);
     let body: Value = r.json().await.unwrap();
     let results = body["results"].as_array().unwrap();
@@ -99,12 +117,18 @@ async fn batch_answers_each_item_in_order() {
         }
     }
     // The four valid items were queued together, so the batcher ran them as one batch.
-    assert!(s.controls.batch_sizes.lock().unwrap().contains(&4), "{:?}", s.controls.batch_sizes);
+    assert!(
+        s.controls.batch_sizes.lock().unwrap().contains(&4),
+        "{:?}",
+        s.controls.batch_sizes
+    );
 }
 
 fn png_header_claiming(width: u32, height: u32) -> Vec<u8> {
     let mut out = Vec::new();
-    RgbImage::new(1, 1).write_to(&mut Cursor::new(&mut out), ImageFormat::Png).unwrap();
+    RgbImage::new(1, 1)
+        .write_to(&mut Cursor::new(&mut out), ImageFormat::Png)
+        .unwrap();
     out[16..20].copy_from_slice(&width.to_be_bytes());
     out[20..24].copy_from_slice(&height.to_be_bytes());
     let crc = crc32(&out[12..29]);
@@ -117,7 +141,11 @@ fn crc32(data: &[u8]) -> u32 {
     for &byte in data {
         crc ^= u32::from(byte);
         for _ in 0..8 {
-            crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
         }
     }
     !crc
@@ -149,30 +177,112 @@ async fn bad_input_gets_a_problem_naming_the_field() {
         req.send()
     };
 
-    expect_problem(post_raw(r#"{"frame": "#, Some("application/json")).await.unwrap(), 400, None).await;
-    expect_problem(post_raw("hello", Some("text/plain")).await.unwrap(), 415, None).await;
+    expect_problem(
+        post_raw(r#"{"frame": "#, Some("application/json"))
+            .await
+            .unwrap(),
+        400,
+        None,
+    )
+    .await;
+    expect_problem(
+        post_raw("hello", Some("text/plain")).await.unwrap(),
+        415,
+        None,
+    )
+    .await;
     expect_problem(post_raw("hello", None).await.unwrap(), 415, None).await;
 
     let cases: Vec<(Value, u16, &str)> = vec![
-        (with(&|v| { v.as_object_mut().unwrap().remove("frame"); }), 422, "frame"),
-        (with(&|v| { v.as_object_mut().unwrap().remove("can"); }), 422, "can"),
-        (with(&|v| v["frame"] = json!("%%% not base64 %%%")), 422, "frame"),
-        (with(&|v| v["frame"] = json!(b64(b"plain text, not an image"))), 422, "frame"),
-        (with(&|v| v["frame"] = json!(b64(&sample.frame_jpeg[..2000]))), 422, "frame"),
-        (with(&|v| v["frame"] = json!(b64(&vec![0xFF; 300_000]))), 413, "frame"),
-        (with(&|v| v["frame"] = json!(b64(&png_header_claiming(60_000, 60_000)))), 413, "frame"),
-        (with(&|v| v["can"]["op_lane_left_prob"] = json!(1.5)), 422, "can.op_lane_left_prob"),
+        (
+            with(&|v| {
+                v.as_object_mut().unwrap().remove("frame");
+            }),
+            422,
+            "frame",
+        ),
+        (
+            with(&|v| {
+                v.as_object_mut().unwrap().remove("can");
+            }),
+            422,
+            "can",
+        ),
+        (
+            with(&|v| v["frame"] = json!("%%% not base64 %%%")),
+            422,
+            "frame",
+        ),
+        (
+            with(&|v| v["frame"] = json!(b64(b"plain text, not an image"))),
+            422,
+            "frame",
+        ),
+        (
+            with(&|v| v["frame"] = json!(b64(&sample.frame_jpeg[..2000]))),
+            422,
+            "frame",
+        ),
+        (
+            with(&|v| v["frame"] = json!(b64(&vec![0xFF; 300_000]))),
+            413,
+            "frame",
+        ),
+        (
+            with(&|v| v["frame"] = json!(b64(&png_header_claiming(60_000, 60_000)))),
+            413,
+            "frame",
+        ),
+        (
+            with(&|v| v["can"]["op_lane_left_prob"] = json!(1.5)),
+            422,
+            "can.op_lane_left_prob",
+        ),
         (with(&|v| v["can"]["vEgo"] = json!("fast")), 422, "can.vEgo"),
         (with(&|v| v["can"]["vego"] = json!(3.0)), 422, "can.vego"),
-        (with(&|v| { v["can"].as_object_mut().unwrap().remove("op_lat_enable"); }), 422, "can.op_lat_enable"),
-        (with(&|v| v["can"]["op_lane_change_state"] = json!("sideways")), 422, "can.op_lane_change_state"),
-        (with(&|v| v["options"] = json!({"max_new_tokens": 0})), 422, "options.max_new_tokens"),
-        (with(&|v| v["options"] = json!({"max_new_tokens": 10_000})), 422, "options.max_new_tokens"),
-        (with(&|v| v["options"] = json!({"guided": false, "return_guidance": true})), 422, "options.return_guidance"),
-        (with(&|v| v["options"] = json!({"temperature": 0.7})), 422, "options.temperature"),
+        (
+            with(&|v| {
+                v["can"].as_object_mut().unwrap().remove("op_lat_enable");
+            }),
+            422,
+            "can.op_lat_enable",
+        ),
+        (
+            with(&|v| v["can"]["op_lane_change_state"] = json!("sideways")),
+            422,
+            "can.op_lane_change_state",
+        ),
+        (
+            with(&|v| v["options"] = json!({"max_new_tokens": 0})),
+            422,
+            "options.max_new_tokens",
+        ),
+        (
+            with(&|v| v["options"] = json!({"max_new_tokens": 10_000})),
+            422,
+            "options.max_new_tokens",
+        ),
+        (
+            with(&|v| v["options"] = json!({"guided": false, "return_guidance": true})),
+            422,
+            "options.return_guidance",
+        ),
+        (
+            with(&|v| v["options"] = json!({"temperature": 0.7})),
+            422,
+            "options.temperature",
+        ),
         (with(&|v| v["deadline_ms"] = json!(0)), 422, "deadline_ms"),
-        (with(&|v| v["deadline_ms"] = json!(10_000_000)), 422, "deadline_ms"),
-        (with(&|v| v["vehicle_id"] = json!("x".repeat(200))), 422, "vehicle_id"),
+        (
+            with(&|v| v["deadline_ms"] = json!(10_000_000)),
+            422,
+            "deadline_ms",
+        ),
+        (
+            with(&|v| v["vehicle_id"] = json!("x".repeat(200))),
+            422,
+            "vehicle_id",
+        ),
         (with(&|v| v["extra"] = json!(1)), 422, "extra"),
     ];
     for (body, status, field) in cases {
@@ -182,24 +292,57 @@ async fn bad_input_gets_a_problem_naming_the_field() {
     }
 
     // Multipart without a frame, and with an unknown part.
-    let form = reqwest::multipart::Form::new().text("can", serde_json::to_string(&sample.can).unwrap());
-    let r = s.client.post(s.url("/v1/predict")).multipart(form).send().await.unwrap();
+    let form =
+        reqwest::multipart::Form::new().text("can", serde_json::to_string(&sample.can).unwrap());
+    let r = s
+        .client
+        .post(s.url("/v1/predict"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     expect_problem(r, 422, Some("frame")).await;
     let form = reqwest::multipart::Form::new()
-        .part("frame", reqwest::multipart::Part::bytes(sample.frame_jpeg.clone()))
+        .part(
+            "frame",
+            reqwest::multipart::Part::bytes(sample.frame_jpeg.clone()),
+        )
         .text("can", r#"{"vEgo": 1}"#);
-    let r = s.client.post(s.url("/v1/predict")).multipart(form).send().await.unwrap();
+    let r = s
+        .client
+        .post(s.url("/v1/predict"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     expect_problem(r, 422, Some("can.aEgo")).await;
 
     // Batch-level errors.
-    let r = s.post_json("/v1/predict/batch", &json!({"items": []})).await;
+    let r = s
+        .post_json("/v1/predict/batch", &json!({"items": []}))
+        .await;
     expect_problem(r, 422, Some("items")).await;
-    let r = s.post_json("/v1/predict/batch", &json!({"items": vec![good.clone(); 17]})).await;
+    let r = s
+        .post_json(
+            "/v1/predict/batch",
+            &json!({"items": vec![good.clone(); 17]}),
+        )
+        .await;
     expect_problem(r, 422, Some("items")).await;
 
     // Unknown route and method.
-    expect_problem(s.client.get(s.url("/v2/nothing")).send().await.unwrap(), 404, None).await;
-    expect_problem(s.client.get(s.url("/v1/predict")).send().await.unwrap(), 405, None).await;
+    expect_problem(
+        s.client.get(s.url("/v2/nothing")).send().await.unwrap(),
+        404,
+        None,
+    )
+    .await;
+    expect_problem(
+        s.client.get(s.url("/v1/predict")).send().await.unwrap(),
+        405,
+        None,
+    )
+    .await;
 
     // None of it reached the model, and the service still answers.
     assert!(s.controls.vehicles_run.lock().unwrap().is_empty());
@@ -223,20 +366,53 @@ async fn metrics_count_what_was_sent() {
     }
     let text = s.metrics().await;
     assert_eq!(metric(&text, "lkalert_samples_processed_total"), 3.0);
-    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"invalid\"}"), 2.0);
     assert_eq!(
-        metric(&text, "lkalert_http_request_duration_seconds_count{route=\"/v1/predict\",status=\"200\"}"),
+        metric(&text, "lkalert_refusals_total{reason=\"invalid\"}"),
+        2.0
+    );
+    assert_eq!(
+        metric(
+            &text,
+            "lkalert_http_request_duration_seconds_count{route=\"/v1/predict\",status=\"200\"}"
+        ),
         3.0
     );
     assert_eq!(
-        metric(&text, "lkalert_http_request_duration_seconds_count{route=\"/v1/predict\",status=\"422\"}"),
+        metric(
+            &text,
+            "lkalert_http_request_duration_seconds_count{route=\"/v1/predict\",status=\"422\"}"
+        ),
         2.0
     );
-    assert_eq!(metric(&text, "lkalert_alerts_total{outcome=\"alert\"}"), alerts as f64);
-    assert_eq!(metric(&text, "lkalert_alerts_total{outcome=\"no_alert\"}"), (3 - alerts) as f64);
-    assert_eq!(metric(&text, "lkalert_stage_duration_seconds_count{stage=\"queue\"}"), 3.0);
-    assert_eq!(metric(&text, "lkalert_stage_duration_seconds_count{stage=\"decode\"}"), 3.0);
-    assert_eq!(metric(&text, "lkalert_stage_duration_seconds_count{stage=\"vision\"}"), 3.0);
+    assert_eq!(
+        metric(&text, "lkalert_alerts_total{outcome=\"alert\"}"),
+        alerts as f64
+    );
+    assert_eq!(
+        metric(&text, "lkalert_alerts_total{outcome=\"no_alert\"}"),
+        (3 - alerts) as f64
+    );
+    assert_eq!(
+        metric(
+            &text,
+            "lkalert_stage_duration_seconds_count{stage=\"queue\"}"
+        ),
+        3.0
+    );
+    assert_eq!(
+        metric(
+            &text,
+            "lkalert_stage_duration_seconds_count{stage=\"decode\"}"
+        ),
+        3.0
+    );
+    assert_eq!(
+        metric(
+            &text,
+            "lkalert_stage_duration_seconds_count{stage=\"vision\"}"
+        ),
+        3.0
+    );
     assert_eq!(metric(&text, "lkalert_batch_size_count"), 3.0);
     assert_eq!(metric(&text, "lkalert_batch_size_bucket{le=\"1\"}"), 3.0);
     assert!(metric(&text, "lkalert_samples_per_second") > 0.0);
@@ -248,7 +424,15 @@ async fn metrics_count_what_was_sent() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn model_health_and_readiness() {
     let s = TestServer::start(test_config()).await;
-    let body: Value = s.client.get(s.url("/v1/model")).send().await.unwrap().json().await.unwrap();
+    let body: Value = s
+        .client
+        .get(s.url("/v1/model"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(body["model"]["name"], "test-pipeline");
     assert_eq!(body["model"]["untrained"], true);
     assert_eq!(body["limits"]["max_batch_size"], 8);
@@ -258,7 +442,10 @@ async fn model_health_and_readiness() {
     let r = s.client.get(s.url("/readyz")).send().await.unwrap();
     assert_eq!(r.status(), 200);
     let body: Value = r.json().await.unwrap();
-    assert_eq!((body["ready"].as_bool(), body["workers_alive"].as_u64()), (Some(true), Some(2)));
+    assert_eq!(
+        (body["ready"].as_bool(), body["workers_alive"].as_u64()),
+        (Some(true), Some(2))
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -273,15 +460,36 @@ async fn api_keys_are_required_except_for_probes() {
     let r = s.post_json("/v1/predict", &body).await;
     assert_eq!(r.headers()["www-authenticate"], "Bearer");
     expect_problem(r, 401, None).await;
-    let r = s.client.post(s.url("/v1/predict")).bearer_auth("k-0123456789abcdeX").json(&body).send().await.unwrap();
+    let r = s
+        .client
+        .post(s.url("/v1/predict"))
+        .bearer_auth("k-0123456789abcdeX")
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     expect_problem(r, 401, None).await;
-    let r = s.client.post(s.url("/v1/predict")).bearer_auth(key).json(&body).send().await.unwrap();
+    let r = s
+        .client
+        .post(s.url("/v1/predict"))
+        .bearer_auth(key)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
     let r = s.client.get(s.url("/v1/model")).send().await.unwrap();
     expect_problem(r, 401, None).await;
     for probe in ["/healthz", "/readyz", "/metrics", "/openapi.json"] {
-        assert_eq!(s.client.get(s.url(probe)).send().await.unwrap().status(), 200, "{probe}");
+        assert_eq!(
+            s.client.get(s.url(probe)).send().await.unwrap().status(),
+            200,
+            "{probe}"
+        );
     }
     let text = s.metrics().await;
-    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"unauthorized\"}"), 3.0);
+    assert_eq!(
+        metric(&text, "lkalert_refusals_total{reason=\"unauthorized\"}"),
+        3.0
+    );
 }

@@ -55,7 +55,10 @@ async fn full_queue_refuses_with_503_and_retry_after_before_decoding() {
     assert_eq!(problem["retry_after_s"], 1);
     // A batch that does not fit is refused whole.
     let r = s
-        .post_json("/v1/predict/batch", &json!({"items": [json_body(sample, "b1"), json_body(sample, "b2")]}))
+        .post_json(
+            "/v1/predict/batch",
+            &json!({"items": [json_body(sample, "b1"), json_body(sample, "b2")]}),
+        )
         .await;
     expect_problem(r, 503, None).await;
 
@@ -65,10 +68,19 @@ async fn full_queue_refuses_with_503_and_retry_after_before_decoding() {
         assert_eq!(q.await.unwrap(), 200);
     }
     let text = s.metrics().await;
-    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"queue_full\"}"), 2.0);
-    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"invalid\"}"), 0.0);
+    assert_eq!(
+        metric(&text, "lkalert_refusals_total{reason=\"queue_full\"}"),
+        2.0
+    );
+    assert_eq!(
+        metric(&text, "lkalert_refusals_total{reason=\"invalid\"}"),
+        0.0
+    );
     let run = s.controls.vehicles_run.lock().unwrap().clone();
-    assert!(!run.iter().any(|v| v.as_deref() == Some("refused")), "{run:?}");
+    assert!(
+        !run.iter().any(|v| v.as_deref() == Some("refused")),
+        "{run:?}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -89,16 +101,27 @@ async fn passed_deadline_answers_504_and_the_work_is_not_started() {
     let waited = started.elapsed();
     let problem = expect_problem(r, 504, None).await;
     assert_eq!(problem["type"], "urn:lkalert:problem:deadline-exceeded");
-    assert!(waited >= Duration::from_millis(50) && waited < Duration::from_secs(2), "{waited:?}");
+    assert!(
+        waited >= Duration::from_millis(50) && waited < Duration::from_secs(2),
+        "{waited:?}"
+    );
 
     s.controls.release();
     assert_eq!(blocker.await.unwrap(), 200);
     // Let the worker pop the expired job, then check it never reached the model.
-    assert_eq!(s.post_json("/v1/predict", &json_body(sample, "after")).await.status(), 200);
+    assert_eq!(
+        s.post_json("/v1/predict", &json_body(sample, "after"))
+            .await
+            .status(),
+        200
+    );
     let run = s.controls.vehicles_run.lock().unwrap().clone();
     assert_eq!(run, vec![Some("blocker".into()), Some("after".into())]);
     let text = s.metrics().await;
-    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"deadline\"}"), 1.0);
+    assert_eq!(
+        metric(&text, "lkalert_refusals_total{reason=\"deadline\"}"),
+        1.0
+    );
     assert_eq!(metric(&text, "lkalert_samples_processed_total"), 2.0);
 }
 
@@ -111,8 +134,13 @@ async fn model_panic_answers_its_batch_with_500_and_the_worker_is_replaced() {
     };
     let s = TestServer::start(config).await;
     let sample = &samples(CLIP, 1)[0];
-    let items = vec![json_body(sample, "bystander"), json_body(sample, PANIC_VEHICLE)];
-    let r = s.post_json("/v1/predict/batch", &json!({ "items": items })).await;
+    let items = vec![
+        json_body(sample, "bystander"),
+        json_body(sample, PANIC_VEHICLE),
+    ];
+    let r = s
+        .post_json("/v1/predict/batch", &json!({ "items": items }))
+        .await;
     assert_eq!(r.status(), 200);
     let body: Value = r.json().await.unwrap();
     let results = body["results"].as_array().unwrap();
@@ -132,15 +160,27 @@ async fn model_panic_answers_its_batch_with_500_and_the_worker_is_replaced() {
         assert_eq!(batch_ids, ids);
     }
     // A single request that panics: 500 naming its own id.
-    let r = s.post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE)).await;
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE))
+        .await;
     let header_id = r.headers()["x-request-id"].to_str().unwrap().to_string();
     let problem = expect_problem(r, 500, None).await;
     assert_eq!(problem["batch_request_ids"], json!([header_id]));
 
     // The replacement worker serves, and the service is ready.
     wait_until(|| s.server.state.engine.workers_alive() == 1).await;
-    assert_eq!(s.client.get(s.url("/readyz")).send().await.unwrap().status(), 200);
-    let r = s.post_json("/v1/predict", &json_body(sample, "after")).await;
+    assert_eq!(
+        s.client
+            .get(s.url("/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, "after"))
+        .await;
     assert_eq!(r.status(), 200);
     let text = s.metrics().await;
     assert_eq!(metric(&text, "lkalert_worker_restarts_total"), 2.0);
@@ -165,14 +205,24 @@ async fn client_that_goes_away_has_its_queued_work_cancelled() {
         .send()
         .await;
     assert!(impatient.unwrap_err().is_timeout());
-    // The request was queued; its handler is dropped with the connection.
+    // The server notices the closed connection and drops the handler (in flight: blocker only);
+    // only then may the worker reach the queued job.
+    wait_until(|| s.server.state.metrics.in_flight.get() == 1).await;
     s.controls.release();
     assert_eq!(blocker.await.unwrap(), 200);
-    assert_eq!(s.post_json("/v1/predict", &json_body(sample, "after")).await.status(), 200);
+    assert_eq!(
+        s.post_json("/v1/predict", &json_body(sample, "after"))
+            .await
+            .status(),
+        200
+    );
     let run = s.controls.vehicles_run.lock().unwrap().clone();
     assert_eq!(run, vec![Some("blocker".into()), Some("after".into())]);
     let text = s.metrics().await;
-    assert_eq!(metric(&text, "lkalert_refusals_total{reason=\"cancelled\"}"), 1.0);
+    assert_eq!(
+        metric(&text, "lkalert_refusals_total{reason=\"cancelled\"}"),
+        1.0
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -209,7 +259,10 @@ async fn shutdown_under_load_answers_every_accepted_request() {
 
     s.server.shutdown();
     wait_until(|| !s.server.state.readiness().ready).await;
-    assert_eq!(s.server.state.readiness().reason.as_deref(), Some("draining for shutdown"));
+    assert_eq!(
+        s.server.state.readiness().reason.as_deref(),
+        Some("draining for shutdown")
+    );
     s.controls.release();
 
     for (i, r) in join_all(requests).await.into_iter().enumerate() {
@@ -224,7 +277,10 @@ async fn shutdown_under_load_answers_every_accepted_request() {
         .expect("shutdown finishes within the grace period")
         .unwrap();
     assert_eq!(s.controls.vehicles_run.lock().unwrap().len(), 24);
-    assert_eq!(s.controls.batches_started.load(Ordering::SeqCst), s.controls.batch_sizes.lock().unwrap().len());
+    assert_eq!(
+        s.controls.batches_started.load(Ordering::SeqCst),
+        s.controls.batch_sizes.lock().unwrap().len()
+    );
     // The listener is closed.
     assert!(tokio::net::TcpStream::connect(addr).await.is_err());
 }

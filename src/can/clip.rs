@@ -105,8 +105,9 @@ impl ClipCsv {
             op_right_laneline: self.optional(row, "op_right_laneline", Self::number)?,
             LKA_error: self.optional(row, "LKA_error", Self::number)?,
             latOutput: self.optional(row, "latOutput", Self::number)?,
-            op_lane_change_state: self
-                .optional(row, "op_lane_change_state", |c, r, n| Ok(c.cell(r, n)?.to_string()))?,
+            op_lane_change_state: self.optional(row, "op_lane_change_state", |c, r, n| {
+                Ok(c.cell(r, n)?.to_string())
+            })?,
             has_lead: self.optional(row, "has_lead", Self::boolean)?,
         };
         snap.validate()
@@ -136,7 +137,10 @@ impl ClipCsv {
     fn number(&self, row: usize, name: &str) -> Result<f64> {
         let text = self.cell(row, name)?;
         text.trim().parse().with_context(|| {
-            format!("{}: row {row}, `{name}` = {text:?} is not a number", self.path.display())
+            format!(
+                "{}: row {row}, `{name}` = {text:?} is not a number",
+                self.path.display()
+            )
         })
     }
 
@@ -227,7 +231,8 @@ mod tests {
 
     const SAMPLE: &str = "../shared/data/openlka-failure-sample";
     const CLIP_69: &str = "CHEVROLET_SILVERADO/dc7716b32bf25574/0000006c--f420f7aa12/1--2";
-    const CSV_68: &str = "CHEVROLET_SILVERADO_1500_2020/dc7716b32bf25574/2024-02-03--00-17-20/1--5.csv";
+    const CSV_68: &str =
+        "CHEVROLET_SILVERADO_1500_2020/dc7716b32bf25574/2024-02-03--00-17-20/1--5.csv";
 
     #[test]
     fn duplicate_time_column_is_read_as_time_dot_one() {

@@ -68,12 +68,17 @@ mod tests {
         assert!(text.contains("17.08 m/s"), "{text}");
         assert!(text.contains("left 0.922"), "{text}");
         assert!(text.contains("Lateral control (LKA) is active"), "{text}");
-        assert!(text.ends_with("Answer \"Yes. <reason>\" or \"No.\""), "{text}");
+        assert!(
+            text.ends_with("Answer \"Yes. <reason>\" or \"No.\""),
+            "{text}"
+        );
 
         let mut snap = CanSnapshot::example();
         snap.op_lat_enable = false;
         snap.op_state_steer_angle = None;
-        let text = PromptTemplate::default_template().render(&snap, false).unwrap();
+        let text = PromptTemplate::default_template()
+            .render(&snap, false)
+            .unwrap();
         assert!(!text.contains("lane-detection masks"), "{text}");
         assert!(text.contains("is not active"), "{text}");
         assert!(!text.contains("Steering-wheel angle"), "{text}");

@@ -102,7 +102,12 @@ impl CanSnapshot {
             ("op_ll_left_prob", self.op_ll_left_prob, 0.0, 1.0),
             ("op_ll_right_prob", self.op_ll_right_prob, 0.0, 1.0),
             ("op_curvature_desired", self.op_curvature_desired, -1.0, 1.0),
-            ("steer_angle_torque_sensor", self.steer_angle_torque_sensor, -1e5, 1e5),
+            (
+                "steer_angle_torque_sensor",
+                self.steer_angle_torque_sensor,
+                -1e5,
+                1e5,
+            ),
             ("steer_torque", self.steer_torque, -1e5, 1e5),
         ];
         for (field, value, lo, hi) in required {
@@ -110,8 +115,18 @@ impl CanSnapshot {
         }
         let optional = [
             ("op_curvature_actual", self.op_curvature_actual, -1.0, 1.0),
-            ("op_state_steer_angle", self.op_state_steer_angle, -1080.0, 1080.0),
-            ("op_state_steer_torque", self.op_state_steer_torque, -1e5, 1e5),
+            (
+                "op_state_steer_angle",
+                self.op_state_steer_angle,
+                -1080.0,
+                1080.0,
+            ),
+            (
+                "op_state_steer_torque",
+                self.op_state_steer_torque,
+                -1e5,
+                1e5,
+            ),
             ("steer_torque_driver", self.steer_torque_driver, -1e5, 1e5),
             ("steer_override", self.steer_override, 0.0, 1.0),
             ("op_left_laneline", self.op_left_laneline, -10.0, 10.0),

@@ -21,7 +21,7 @@ pub enum Command {
     /// Compute LaneNet guidance images for frames.
     Guidance(guidance::GuidanceArgs),
     /// Serve POST /predict.
-    Serve(serve::ServeArgs),
+    Serve(Box<serve::ServeArgs>),
 }
 
 /// Runs the parsed command line.
@@ -29,6 +29,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Vlm(cmd) => vlm::run(cmd),
         Command::Guidance(args) => guidance::run(args),
-        Command::Serve(args) => serve::run(args),
+        Command::Serve(args) => serve::run(*args),
     }
 }

@@ -269,7 +269,11 @@ mod tests {
             max_batch_size: 0,
             ..ServerConfig::default()
         };
-        assert!(cfg.validate().unwrap_err().to_string().contains("max_batch_size"));
+        assert!(cfg
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("max_batch_size"));
         let cfg = ServerConfig {
             api_keys: vec!["short".into()],
             ..ServerConfig::default()

@@ -60,8 +60,8 @@ fn latency_buckets() -> Vec<f64> {
 
 impl Metrics {
     pub fn new(max_batch_size: usize) -> Self {
-        let registry = Registry::new_custom(Some("lkalert".into()), None)
-            .expect("a valid metric prefix");
+        let registry =
+            Registry::new_custom(Some("lkalert".into()), None).expect("a valid metric prefix");
         let request_duration = HistogramVec::new(
             HistogramOpts::new(
                 "http_request_duration_seconds",
@@ -82,7 +82,8 @@ impl Metrics {
         .expect("valid metric");
         let batch_buckets = (1..=max_batch_size.max(1)).map(|b| b as f64).collect();
         let batch_size = Histogram::with_opts(
-            HistogramOpts::new("batch_size", "Items per batch run by a worker").buckets(batch_buckets),
+            HistogramOpts::new("batch_size", "Items per batch run by a worker")
+                .buckets(batch_buckets),
         )
         .expect("valid metric");
         let queue_depth =
@@ -163,13 +164,19 @@ impl Metrics {
     /// Records `n` answered samples for the counter and the recent-rate gauge.
     pub fn samples_done(&self, n: usize) {
         self.samples.inc_by(n as u64);
-        let mut recent = self.recent_samples.lock().unwrap_or_else(|e| e.into_inner());
+        let mut recent = self
+            .recent_samples
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         recent.push_back((Instant::now(), n));
     }
 
     fn refresh_samples_per_second(&self) {
         let now = Instant::now();
-        let mut recent = self.recent_samples.lock().unwrap_or_else(|e| e.into_inner());
+        let mut recent = self
+            .recent_samples
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         while recent
             .front()
             .is_some_and(|(t, _)| now.duration_since(*t) > SPS_WINDOW)
@@ -203,13 +210,19 @@ mod tests {
         m.samples_done(3);
         m.observe_stage("queue", 0.5);
         let text = m.render();
-        assert!(text.contains("lkalert_refusals_total{reason=\"queue_full\"} 1"), "{text}");
+        assert!(
+            text.contains("lkalert_refusals_total{reason=\"queue_full\"} 1"),
+            "{text}"
+        );
         assert!(text.contains("lkalert_samples_processed_total 3"), "{text}");
         assert!(text.contains("lkalert_samples_per_second 0.3"), "{text}");
         assert!(
             text.contains("lkalert_stage_duration_seconds_bucket{stage=\"queue\",le=\"0.001\"} 1"),
             "{text}"
         );
-        assert!(text.contains("lkalert_batch_size_bucket{le=\"8\"}"), "{text}");
+        assert!(
+            text.contains("lkalert_batch_size_bucket{le=\"8\"}"),
+            "{text}"
+        );
     }
 }

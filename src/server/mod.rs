@@ -42,7 +42,11 @@ pub struct AppState {
 }
 
 impl AppState {
-    pub fn new(config: ServerConfig, pipeline: Arc<dyn Pipeline>, prompt: PromptTemplate) -> Result<Self> {
+    pub fn new(
+        config: ServerConfig,
+        pipeline: Arc<dyn Pipeline>,
+        prompt: PromptTemplate,
+    ) -> Result<Self> {
         config.validate()?;
         let model = pipeline.info();
         let metrics = Arc::new(Metrics::new(config.max_batch_size));
@@ -77,9 +81,14 @@ impl AppState {
         let reason = if draining {
             Some("draining for shutdown".to_string())
         } else if workers_alive < self.config.workers {
-            Some(format!("{workers_alive} of {} workers are up", self.config.workers))
+            Some(format!(
+                "{workers_alive} of {} workers are up",
+                self.config.workers
+            ))
         } else if occupancy >= high_water {
-            Some(format!("{occupancy} requests queued, at the high-water mark {high_water}"))
+            Some(format!(
+                "{occupancy} requests queued, at the high-water mark {high_water}"
+            ))
         } else {
             None
         };
@@ -130,7 +139,11 @@ pub struct RunningServer {
 
 impl RunningServer {
     /// Binds `config.bind` (port 0 picks a free port) and starts serving.
-    pub async fn start(config: ServerConfig, pipeline: Arc<dyn Pipeline>, prompt: PromptTemplate) -> Result<Self> {
+    pub async fn start(
+        config: ServerConfig,
+        pipeline: Arc<dyn Pipeline>,
+        prompt: PromptTemplate,
+    ) -> Result<Self> {
         let listener = TcpListener::bind(config.bind)
             .await
             .with_context(|| format!("binding {}", config.bind))?;
@@ -160,7 +173,11 @@ impl RunningServer {
 
 /// Serves until `signal` turns true, then: readiness false, no new connections or queue
 /// entries, queued and running work finished (within the grace period), workers joined.
-async fn serve(listener: TcpListener, state: Arc<AppState>, signal: watch::Receiver<bool>) -> Result<()> {
+async fn serve(
+    listener: TcpListener,
+    state: Arc<AppState>,
+    signal: watch::Receiver<bool>,
+) -> Result<()> {
     let grace = Duration::from_secs(state.config.grace_period_s);
     let app = api::router(Arc::clone(&state));
     let mut on_signal = signal.clone();

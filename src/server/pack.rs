@@ -212,9 +212,9 @@ impl PackManifest {
                 .context("manifest `vlm.adapter`")?;
         }
         match self.guidance.lanenet_weights()? {
-            Some(LaneNetWeights::File(file)) => {
-                source.require(&file).context("manifest `guidance.lanenet`")?
-            }
+            Some(LaneNetWeights::File(file)) => source
+                .require(&file)
+                .context("manifest `guidance.lanenet`")?,
             Some(LaneNetWeights::Random { .. }) => {}
             None if self.guidance.guided => {
                 bail!("manifest `guidance.guided` is true but `guidance.lanenet` is not set")
@@ -222,7 +222,9 @@ impl PackManifest {
             None => {}
         }
         if let Some(template) = &self.prompt.template {
-            source.require(template).context("manifest `prompt.template`")?;
+            source
+                .require(template)
+                .context("manifest `prompt.template`")?;
         }
         Ok(())
     }
@@ -328,7 +330,10 @@ threshold = 0.5
         std::fs::write(dir.join("vlm/config.json"), "{}").unwrap();
         std::fs::write(dir.join(MANIFEST_FILE), MANIFEST).unwrap();
         let err = format!("{:#}", ModelPack::open_dir(&dir).unwrap_err());
-        assert!(err.contains("prompt.template") && err.contains("prompt.j2"), "{err}");
+        assert!(
+            err.contains("prompt.template") && err.contains("prompt.j2"),
+            "{err}"
+        );
 
         std::fs::write(dir.join("prompt.j2"), "{{ vEgo }}").unwrap();
         ModelPack::open_dir(&dir).unwrap();

@@ -164,6 +164,23 @@ pub fn parse_answer(raw_text: &str) -> ParsedAnswer {
     }
 }
 
+/// A small valid item for unit tests of the engine.
+#[cfg(test)]
+pub(crate) fn test_item() -> PreparedItem {
+    PreparedItem {
+        request_id: Uuid::new_v4(),
+        frame: Arc::new(RgbImage::new(4, 4)),
+        can: CanSnapshot::example(),
+        prompt: String::from("prompt"),
+        options: ItemOptions {
+            guided: true,
+            return_guidance: false,
+            max_new_tokens: 8,
+        },
+        vehicle_id: None,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -184,22 +201,5 @@ mod tests {
             }
         );
         assert_eq!(parse_answer("maybe").yes, None);
-    }
-}
-
-/// A small valid item for unit tests of the engine.
-#[cfg(test)]
-pub(crate) fn test_item() -> PreparedItem {
-    PreparedItem {
-        request_id: Uuid::new_v4(),
-        frame: Arc::new(RgbImage::new(4, 4)),
-        can: CanSnapshot::example(),
-        prompt: String::from("prompt"),
-        options: ItemOptions {
-            guided: true,
-            return_guidance: false,
-            max_new_tokens: 8,
-        },
-        vehicle_id: None,
     }
 }

@@ -108,7 +108,10 @@ impl Pipeline for TestPipeline {
         }
         drop(held);
         std::thread::sleep(*c.batch_delay.lock().unwrap());
-        if batch.iter().any(|i| i.vehicle_id.as_deref() == Some(PANIC_VEHICLE)) {
+        if batch
+            .iter()
+            .any(|i| i.vehicle_id.as_deref() == Some(PANIC_VEHICLE))
+        {
             panic!("test pipeline asked to panic");
         }
         batch.iter().map(answer).collect()
@@ -126,7 +129,10 @@ fn answer(item: &PreparedItem) -> Result<ItemOutput, ItemError> {
         "No.".to_string()
     };
     let parsed = lkalert::server::pipeline::parse_answer(&raw_text);
-    let guidance = item.options.guided.then(|| guidance(&item.frame, item.options.return_guidance));
+    let guidance = item
+        .options
+        .guided
+        .then(|| guidance(&item.frame, item.options.return_guidance));
     Ok(ItemOutput {
         alert: p >= THRESHOLD,
         probability: p,
@@ -150,7 +156,8 @@ fn guidance(frame: &RgbImage, with_images: bool) -> GuidanceOutput {
     let bright = mask.pixels().filter(|p| p.0[0] == 255).count();
     let png = |img: &image::GrayImage| {
         let mut out = Vec::new();
-        img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png).unwrap();
+        img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png)
+            .unwrap();
         out
     };
     GuidanceOutput {
@@ -211,7 +218,12 @@ impl TestServer {
     }
 
     pub async fn post_json(&self, path: &str, body: &Value) -> reqwest::Response {
-        self.client.post(self.url(path)).json(body).send().await.unwrap()
+        self.client
+            .post(self.url(path))
+            .json(body)
+            .send()
+            .await
+            .unwrap()
     }
 
     pub async fn metrics(&self) -> String {
@@ -224,7 +236,10 @@ impl TestServer {
 /// The value of one sample line of the Prometheus text (`name{labels}`), 0 when absent.
 pub fn metric(text: &str, series: &str) -> f64 {
     text.lines()
-        .find_map(|l| l.strip_prefix(series).and_then(|rest| rest.strip_prefix(' ')))
+        .find_map(|l| {
+            l.strip_prefix(series)
+                .and_then(|rest| rest.strip_prefix(' '))
+        })
         .map_or(0.0, |v| v.trim().parse().unwrap())
 }
 
@@ -258,13 +273,28 @@ pub fn json_body(sample: &Sample, vehicle_id: &str) -> Value {
 
 /// Checks a prediction against the API schema and the test pipeline's rule.
 pub fn check_prediction(body: &Value, can: &CanSnapshot) {
-    let p = body["probability"].as_f64().expect("probability is a number");
-    assert!((p - f64::from(expected_probability(can))).abs() < 1e-6, "{body}");
-    assert_eq!(body["alert"].as_bool(), Some(p >= f64::from(THRESHOLD)), "{body}");
+    let p = body["probability"]
+        .as_f64()
+        .expect("probability is a number");
+    assert!(
+        (p - f64::from(expected_probability(can))).abs() < 1e-6,
+        "{body}"
+    );
+    assert_eq!(
+        body["alert"].as_bool(),
+        Some(p >= f64::from(THRESHOLD)),
+        "{body}"
+    );
     let raw = body["raw_text"].as_str().expect("raw_text is a string");
     if p >= f64::from(THRESHOLD) {
         assert!(raw.starts_with("Yes. "), "{body}");
-        assert!(body["explanation"].as_str().unwrap().starts_with("Low lane-line"), "{body}");
+        assert!(
+            body["explanation"]
+                .as_str()
+                .unwrap()
+                .starts_with("Low lane-line"),
+            "{body}"
+        );
     } else {
         assert_eq!(raw, "No.");
         assert!(body["explanation"].is_null(), "{body}");
@@ -275,9 +305,14 @@ pub fn check_prediction(body: &Value, can: &CanSnapshot) {
     let g = &body["guidance"];
     let fraction = g["lane_pixel_fraction"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&fraction), "{body}");
-    assert_eq!((g["mask_width"].as_u64(), g["mask_height"].as_u64()), (Some(526), Some(330)));
+    assert_eq!(
+        (g["mask_width"].as_u64(), g["mask_height"].as_u64()),
+        (Some(526), Some(330))
+    );
     let t = &body["timings_ms"];
-    for stage in ["queue", "decode", "guidance", "vision", "prefill", "generate", "total"] {
+    for stage in [
+        "queue", "decode", "guidance", "vision", "prefill", "generate", "total",
+    ] {
         assert!(t[stage].as_f64().unwrap() >= 0.0, "{stage}: {body}");
     }
     assert_eq!(t["vision"].as_f64(), Some(2.0));
@@ -286,20 +321,37 @@ pub fn check_prediction(body: &Value, can: &CanSnapshot) {
 }
 
 /// Checks a problem+json answer and returns its body.
-pub async fn expect_problem(response: reqwest::Response, status: u16, field: Option<&str>) -> Value {
+pub async fn expect_problem(
+    response: reqwest::Response,
+    status: u16,
+    field: Option<&str>,
+) -> Value {
     assert_eq!(response.status().as_u16(), status);
     assert_eq!(
         response.headers()["content-type"],
         "application/problem+json",
         "problem content type"
     );
-    let header_id = response.headers()["x-request-id"].to_str().unwrap().to_string();
+    let header_id = response.headers()["x-request-id"]
+        .to_str()
+        .unwrap()
+        .to_string();
     let body: Value = response.json().await.unwrap();
     assert_eq!(body["status"].as_u64(), Some(u64::from(status)), "{body}");
-    assert!(body["type"].as_str().unwrap().starts_with("urn:lkalert:problem:"), "{body}");
+    assert!(
+        body["type"]
+            .as_str()
+            .unwrap()
+            .starts_with("urn:lkalert:problem:"),
+        "{body}"
+    );
     assert!(!body["title"].as_str().unwrap().is_empty());
     assert!(!body["detail"].as_str().unwrap().is_empty());
-    assert_eq!(body["request_id"].as_str(), Some(header_id.as_str()), "{body}");
+    assert_eq!(
+        body["request_id"].as_str(),
+        Some(header_id.as_str()),
+        "{body}"
+    );
     assert_eq!(body["field"].as_str(), field, "{body}");
     body
 }

@@ -70,7 +70,11 @@ const ROUTES: [&str; 8] = [
 
 pub async fn metrics(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
     let path = req.uri().path();
-    let route = ROUTES.iter().find(|r| **r == path).copied().unwrap_or("unmatched");
+    let route = ROUTES
+        .iter()
+        .find(|r| **r == path)
+        .copied()
+        .unwrap_or("unmatched");
     let started = Instant::now();
     state.metrics.in_flight.inc();
     // Decrement even when the client goes away and this future is dropped.
@@ -98,9 +102,8 @@ pub async fn auth(State(state): State<Arc<AppState>>, req: Request, next: Next) 
     let keys = &state.config.api_keys;
     let path = req.uri().path();
     let probe = matches!(path, "/healthz" | "/readyz" | "/metrics");
-    let open = keys.is_empty()
-        || path == "/openapi.json"
-        || (probe && state.config.auth_exempt_probes);
+    let open =
+        keys.is_empty() || path == "/openapi.json" || (probe && state.config.auth_exempt_probes);
     if open {
         return next.run(req).await;
     }
@@ -112,7 +115,9 @@ pub async fn auth(State(state): State<Arc<AppState>>, req: Request, next: Next) 
         .map(str::as_bytes);
     let accepted = presented.is_some_and(|p| {
         keys.iter()
-            .fold(subtle::Choice::from(0), |any, k| any | k.as_bytes().ct_eq(p))
+            .fold(subtle::Choice::from(0), |any, k| {
+                any | k.as_bytes().ct_eq(p)
+            })
             .into()
     });
     if accepted {

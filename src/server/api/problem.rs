@@ -197,8 +197,12 @@ impl From<JobError> for ApiError {
     fn from(e: JobError) -> Self {
         match e {
             JobError::DeadlineExceeded => ApiError::DeadlineExceeded,
-            JobError::WorkerPanic { batch_request_ids } => ApiError::WorkerPanic { batch_request_ids },
-            JobError::Item(ItemError::Invalid { field, reason }) => ApiError::invalid(field, reason),
+            JobError::WorkerPanic { batch_request_ids } => {
+                ApiError::WorkerPanic { batch_request_ids }
+            }
+            JobError::Item(ItemError::Invalid { field, reason }) => {
+                ApiError::invalid(field, reason)
+            }
             JobError::Item(ItemError::Model(detail)) => ApiError::Model { detail },
         }
     }

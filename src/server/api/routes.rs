@@ -35,8 +35,14 @@ pub fn router(state: Arc<AppState>) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
-        .layer(axum::middleware::from_fn_with_state(Arc::clone(&state), middleware::auth))
-        .layer(axum::middleware::from_fn_with_state(Arc::clone(&state), middleware::metrics))
+        .layer(axum::middleware::from_fn_with_state(
+            Arc::clone(&state),
+            middleware::auth,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            Arc::clone(&state),
+            middleware::metrics,
+        ))
         .layer(axum::middleware::from_fn(middleware::request_id))
         .with_state(state)
 }
@@ -47,7 +53,9 @@ fn fail(state: &AppState, id: RequestId, e: ApiError) -> Response {
         state.metrics.refuse(why);
     }
     if e == ApiError::DeadlineExceeded {
-        state.metrics.refuse(crate::server::metrics::Refusal::Deadline);
+        state
+            .metrics
+            .refuse(crate::server::metrics::Refusal::Deadline);
     }
     e.into_response_for(id.0)
 }
@@ -94,7 +102,11 @@ fn reserve(state: &AppState, slots: usize) -> Result<Slot, ApiError> {
     ),
     security((), ("bearer" = []))
 )]
-pub async fn predict(State(state): AppStateRef, Extension(id): Extension<RequestId>, req: Request) -> Response {
+pub async fn predict(
+    State(state): AppStateRef,
+    Extension(id): Extension<RequestId>,
+    req: Request,
+) -> Response {
     match predict_one(&state, id, req).await {
         Ok(answer) => Json(answer).into_response(),
         Err(e) => fail(&state, id, e),
@@ -119,7 +131,11 @@ pub async fn predict_alias(state: AppStateRef, id: Extension<RequestId>, req: Re
     predict(state, id, req).await
 }
 
-async fn predict_one(state: &Arc<AppState>, id: RequestId, req: Request) -> Result<PredictResponse, ApiError> {
+async fn predict_one(
+    state: &Arc<AppState>,
+    id: RequestId,
+    req: Request,
+) -> Result<PredictResponse, ApiError> {
     let received = Instant::now();
     let mut slot = reserve(state, 1)?;
     let raw = read_single(state, req).await?;
@@ -147,7 +163,10 @@ fn submit(
     slot: &mut Slot,
     prepared: Prepared,
     received: Instant,
-) -> (Echo, impl std::future::Future<Output = Result<JobOutput, ApiError>>) {
+) -> (
+    Echo,
+    impl std::future::Future<Output = Result<JobOutput, ApiError>>,
+) {
     let echo = Echo {
         request_id: prepared.item.request_id,
         vehicle_id: prepared.item.vehicle_id.clone(),
@@ -158,7 +177,10 @@ fn submit(
     (echo, wait_for(answer, deadline))
 }
 
-async fn wait_for(answer: oneshot::Receiver<JobResult>, deadline: Instant) -> Result<JobOutput, ApiError> {
+async fn wait_for(
+    answer: oneshot::Receiver<JobResult>,
+    deadline: Instant,
+) -> Result<JobOutput, ApiError> {
     match tokio::time::timeout_at(deadline.into(), answer).await {
         Ok(Ok(result)) => result.map_err(ApiError::from),
         Ok(Err(_)) => Err(ApiError::Model {
@@ -168,10 +190,17 @@ async fn wait_for(answer: oneshot::Receiver<JobResult>, deadline: Instant) -> Re
     }
 }
 
-fn respond(state: &AppState, echo: Echo, job: JobOutput, decode_ms: f64, received: Instant) -> PredictResponse {
+fn respond(
+    state: &AppState,
+    echo: Echo,
+    job: JobOutput,
+    decode_ms: f64,
+    received: Instant,
+) -> PredictResponse {
     state.metrics.observe_stage("decode", decode_ms);
     let out = job.output;
-    let b64 = |png: Option<Vec<u8>>| png.map(|p| base64::engine::general_purpose::STANDARD.encode(p));
+    let b64 =
+        |png: Option<Vec<u8>>| png.map(|p| base64::engine::general_purpose::STANDARD.encode(p));
     let guidance = out.guidance.map(|g| GuidanceReport {
         summary: g.summary,
         binary_png: b64(g.binary_png),
@@ -227,14 +256,23 @@ fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ApiError> {
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .unwrap_or("");
-    let mime = found.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+    let mime = found
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
     if mime == "application/json" || mime.ends_with("+json") {
         Ok(BodyKind::Json)
     } else if mime == "multipart/form-data" {
         Ok(BodyKind::Multipart)
     } else {
         Err(ApiError::UnsupportedMediaType {
-            found: if found.is_empty() { "(none)".into() } else { found.into() },
+            found: if found.is_empty() {
+                "(none)".into()
+            } else {
+                found.into()
+            },
         })
     }
 }
@@ -242,7 +280,10 @@ fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ApiError> {
 async fn read_json_body(state: &AppState, body: Body) -> Result<axum::body::Bytes, ApiError> {
     let limit = state.config.max_body_bytes;
     to_bytes(body, limit).await.map_err(|e| {
-        ApiError::too_large("body", format!("the body exceeds {limit} bytes or could not be read: {e}"))
+        ApiError::too_large(
+            "body",
+            format!("the body exceeds {limit} bytes or could not be read: {e}"),
+        )
     })
 }
 
@@ -254,9 +295,12 @@ async fn read_single(state: &AppState, req: Request) -> Result<RawItem, ApiError
             raw_from_json(parse_json::<PredictRequest>(&bytes)?, max_image)
         }
         BodyKind::Multipart => {
-            let form = Multipart::from_request(req, &()).await.map_err(|e| ApiError::Malformed {
-                detail: format!("malformed multipart body: {}", e.body_text()),
-            })?;
+            let form =
+                Multipart::from_request(req, &())
+                    .await
+                    .map_err(|e| ApiError::Malformed {
+                        detail: format!("malformed multipart body: {}", e.body_text()),
+                    })?;
             raw_from_multipart(form, max_image).await
         }
     }
@@ -282,14 +326,22 @@ async fn read_single(state: &AppState, req: Request) -> Result<RawItem, ApiError
     ),
     security((), ("bearer" = []))
 )]
-pub async fn predict_batch(State(state): AppStateRef, Extension(id): Extension<RequestId>, req: Request) -> Response {
+pub async fn predict_batch(
+    State(state): AppStateRef,
+    Extension(id): Extension<RequestId>,
+    req: Request,
+) -> Response {
     match predict_many(&state, id, req).await {
         Ok(answer) => Json(answer).into_response(),
         Err(e) => fail(&state, id, e),
     }
 }
 
-async fn predict_many(state: &Arc<AppState>, id: RequestId, req: Request) -> Result<BatchResponse, ApiError> {
+async fn predict_many(
+    state: &Arc<AppState>,
+    id: RequestId,
+    req: Request,
+) -> Result<BatchResponse, ApiError> {
     let received = Instant::now();
     if !matches!(body_kind(req.headers())?, BodyKind::Json) {
         return Err(ApiError::UnsupportedMediaType {
@@ -301,7 +353,10 @@ async fn predict_many(state: &Arc<AppState>, id: RequestId, req: Request) -> Res
     let n = batch.items.len();
     let max = state.config.max_batch_items;
     if n == 0 || n > max {
-        return Err(ApiError::invalid("items", format!("{n} items; 1 to {max} per call")));
+        return Err(ApiError::invalid(
+            "items",
+            format!("{n} items; 1 to {max} per call"),
+        ));
     }
     let mut slot = reserve(state, n)?;
     let max_image = state.config.max_image_bytes;
@@ -316,14 +371,19 @@ async fn predict_many(state: &Arc<AppState>, id: RequestId, req: Request) -> Res
                 .map_err(|e| e.in_item(i))
         })
         .collect();
-    let ok: Vec<(RawItem, uuid::Uuid)> = raws.iter().filter_map(|r| r.as_ref().ok().cloned()).collect();
+    let ok: Vec<(RawItem, uuid::Uuid)> = raws
+        .iter()
+        .filter_map(|r| r.as_ref().ok().cloned())
+        .collect();
     let mut prepared = prepare_blocking(state, ok).await?.into_iter();
     let decode_ms = ms_between(decode_started, Instant::now()) / n as f64;
 
     let mut pending = Vec::with_capacity(n);
     for (i, raw) in raws.into_iter().enumerate() {
         let item = match raw {
-            Ok(_) => prepared.next().expect("one prepared result per parsed item"),
+            Ok(_) => prepared
+                .next()
+                .expect("one prepared result per parsed item"),
             Err(e) => Err(e),
         };
         pending.push(match item {
@@ -335,21 +395,36 @@ async fn predict_many(state: &Arc<AppState>, id: RequestId, req: Request) -> Res
         });
     }
     drop(slot);
-    let results = futures::future::join_all(pending.into_iter().enumerate().map(|(index, p)| async move {
-        let (request_id, result) = match p {
-            Ok((echo, answer)) => {
-                let rid = echo.request_id;
-                (rid, answer.await.map(|job| respond(state, echo, job, decode_ms, received)))
-            }
-            Err(e) => (id.0, Err(e)),
-        };
-        item_result(state, index, request_id, result)
-    }))
+    let results = futures::future::join_all(pending.into_iter().enumerate().map(
+        |(index, p)| async move {
+            let (request_id, result) = match p {
+                Ok((echo, answer)) => {
+                    let rid = echo.request_id;
+                    (
+                        rid,
+                        answer
+                            .await
+                            .map(|job| respond(state, echo, job, decode_ms, received)),
+                    )
+                }
+                Err(e) => (id.0, Err(e)),
+            };
+            item_result(state, index, request_id, result)
+        },
+    ))
     .await;
-    Ok(BatchResponse { request_id: id.0, results })
+    Ok(BatchResponse {
+        request_id: id.0,
+        results,
+    })
 }
 
-fn item_result(state: &AppState, index: usize, request_id: uuid::Uuid, result: Result<PredictResponse, ApiError>) -> BatchItemResult {
+fn item_result(
+    state: &AppState,
+    index: usize,
+    request_id: uuid::Uuid,
+    result: Result<PredictResponse, ApiError>,
+) -> BatchItemResult {
     match result {
         Ok(prediction) => BatchItemResult {
             index,
@@ -362,7 +437,9 @@ fn item_result(state: &AppState, index: usize, request_id: uuid::Uuid, result: R
                 state.metrics.refuse(why);
             }
             if e == ApiError::DeadlineExceeded {
-                state.metrics.refuse(crate::server::metrics::Refusal::Deadline);
+                state
+                    .metrics
+                    .refuse(crate::server::metrics::Refusal::Deadline);
             }
             BatchItemResult {
                 index,
@@ -382,7 +459,9 @@ fn item_result(state: &AppState, index: usize, request_id: uuid::Uuid, result: R
     responses((status = 200, description = "Alive", body = Health))
 )]
 pub async fn healthz() -> Json<Health> {
-    Json(Health { status: "ok".into() })
+    Json(Health {
+        status: "ok".into(),
+    })
 }
 
 #[utoipa::path(
@@ -398,7 +477,11 @@ pub async fn healthz() -> Json<Health> {
 )]
 pub async fn readyz(State(state): AppStateRef) -> Response {
     let r = state.readiness();
-    let status = if r.ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    let status = if r.ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
     (status, Json(r)).into_response()
 }
 
@@ -428,7 +511,10 @@ pub async fn metrics(State(state): AppStateRef) -> Response {
 )]
 pub async fn openapi_json() -> Response {
     let mut response = super::ApiDoc::json().into_response();
-    response.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/json"));
+    response.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
     response
 }
 

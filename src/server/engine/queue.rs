@@ -193,7 +193,10 @@ mod tests {
             r.push(i);
         }
         let t = Instant::now();
-        assert_eq!(q.pop_batch(4, Duration::from_secs(5)).unwrap(), vec![0, 1, 2, 3]);
+        assert_eq!(
+            q.pop_batch(4, Duration::from_secs(5)).unwrap(),
+            vec![0, 1, 2, 3]
+        );
         assert!(t.elapsed() < Duration::from_secs(1));
         // One left and nothing reserved: waits max_wait, then returns the partial batch.
         drop(r);
@@ -224,7 +227,10 @@ mod tests {
         // A reservation taken before close is still accepted work.
         r.push(8);
         drop(r);
-        assert_eq!(q.pop_batch(8, Duration::from_millis(10)).unwrap(), vec![7, 8]);
+        assert_eq!(
+            q.pop_batch(8, Duration::from_millis(10)).unwrap(),
+            vec![7, 8]
+        );
         assert_eq!(q.pop_batch(8, Duration::from_millis(10)), None);
     }
 }

@@ -78,10 +78,18 @@ fn has_jpeg_end(bytes: &[u8]) -> bool {
     tail.windows(2).any(|w| w == [0xFF, 0xD9])
 }
 
-fn check_dimensions(width: u32, height: u32, limits: &ImageLimits, field: &str) -> Result<(), ApiError> {
+fn check_dimensions(
+    width: u32,
+    height: u32,
+    limits: &ImageLimits,
+    field: &str,
+) -> Result<(), ApiError> {
     let pixels = u64::from(width) * u64::from(height);
     if width == 0 || height == 0 {
-        return Err(ApiError::invalid(field, format!("the frame is {width}x{height}")));
+        return Err(ApiError::invalid(
+            field,
+            format!("the frame is {width}x{height}"),
+        ));
     }
     if width > limits.max_width || height > limits.max_height || pixels > limits.max_pixels {
         return Err(ApiError::too_large(
@@ -120,7 +128,11 @@ mod tests {
         for &byte in data {
             crc ^= u32::from(byte);
             for _ in 0..8 {
-                crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+                crc = if crc & 1 == 1 {
+                    (crc >> 1) ^ 0xEDB8_8320
+                } else {
+                    crc >> 1
+                };
             }
         }
         !crc
@@ -155,7 +167,10 @@ mod tests {
     fn refuses_big_small_empty_and_foreign_frames() {
         let err = decode_frame(&png(900, 900), &LIMITS, "frame").unwrap_err();
         assert!(err.to_string().contains("810000"), "{err}");
-        let small = ImageLimits { max_bytes: 10, ..LIMITS };
+        let small = ImageLimits {
+            max_bytes: 10,
+            ..LIMITS
+        };
         assert!(matches!(
             decode_frame(&png(8, 8), &small, "frame").unwrap_err(),
             ApiError::TooLarge { .. }
@@ -165,7 +180,10 @@ mod tests {
             ApiError::Invalid { .. }
         ));
         let gif = b"GIF89a\x01\x00\x01\x00\x00\x00\x00;";
-        assert!(decode_frame(gif, &LIMITS, "frame").unwrap_err().to_string().contains("Gif"));
+        assert!(decode_frame(gif, &LIMITS, "frame")
+            .unwrap_err()
+            .to_string()
+            .contains("Gif"));
         let mut truncated = png(64, 64);
         truncated.truncate(60);
         let err = decode_frame(&truncated, &LIMITS, "frame").unwrap_err();

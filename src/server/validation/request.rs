@@ -83,10 +83,9 @@ impl Validator {
         }
         let deadline = self.deadline(raw.deadline_ms)?;
         let options = self.options(raw.options.unwrap_or_default())?;
-        let prompt = self
-            .prompt
-            .render(&raw.can, options.guided)
-            .map_err(|e| ApiError::invalid("can", format!("the prompt cannot be rendered: {e:#}")))?;
+        let prompt = self.prompt.render(&raw.can, options.guided).map_err(|e| {
+            ApiError::invalid("can", format!("the prompt cannot be rendered: {e:#}"))
+        })?;
         let frame = decode_frame(&raw.frame, &self.limits, "frame")?;
         Ok(Prepared {
             item: PreparedItem {
@@ -257,16 +256,22 @@ pub async fn raw_from_multipart(
                 );
             }
             "vehicle_id" => vehicle_id = Some(part.text().await.map_err(malformed)?),
-            "timestamp" => timestamp = Some(parse_number(&part.text().await.map_err(malformed)?, "timestamp")?),
+            "timestamp" => {
+                timestamp = Some(parse_number(
+                    &part.text().await.map_err(malformed)?,
+                    "timestamp",
+                )?)
+            }
             "deadline_ms" => {
-                deadline_ms = Some(parse_number(&part.text().await.map_err(malformed)?, "deadline_ms")?)
+                deadline_ms = Some(parse_number(
+                    &part.text().await.map_err(malformed)?,
+                    "deadline_ms",
+                )?)
             }
-            other => {
-                return Err(ApiError::invalid(
-                    other,
-                    "unknown part; expected frame, can, vehicle_id, timestamp, deadline_ms, options",
-                ))
-            }
+            other => return Err(ApiError::invalid(
+                other,
+                "unknown part; expected frame, can, vehicle_id, timestamp, deadline_ms, options",
+            )),
         }
     }
     Ok(RawItem {
@@ -303,17 +308,26 @@ mod tests {
         let mut body = serde_json::json!({"frame": "AAAA", "can": CanSnapshot::example()});
         body["can"].as_object_mut().unwrap().remove("vEgo");
         let err = parse_json::<PredictRequest>(body.to_string().as_bytes()).unwrap_err();
-        assert!(matches!(&err, ApiError::Invalid { field, .. } if field == "can.vEgo"), "{err:?}");
+        assert!(
+            matches!(&err, ApiError::Invalid { field, .. } if field == "can.vEgo"),
+            "{err:?}"
+        );
 
         body["can"] = serde_json::to_value(CanSnapshot::example()).unwrap();
         body["can"]["aEgo"] = "fast".into();
         let err = parse_json::<PredictRequest>(body.to_string().as_bytes()).unwrap_err();
-        assert!(matches!(&err, ApiError::Invalid { field, .. } if field == "can.aEgo"), "{err:?}");
+        assert!(
+            matches!(&err, ApiError::Invalid { field, .. } if field == "can.aEgo"),
+            "{err:?}"
+        );
 
         let err = parse_json::<PredictRequest>(br#"{"frame": "#).unwrap_err();
         assert!(matches!(err, ApiError::Malformed { .. }), "{err:?}");
         let err = parse_json::<PredictRequest>(br#"{"can": {}}"#).unwrap_err();
-        assert!(matches!(&err, ApiError::Invalid { field, .. } if field.starts_with("can")), "{err:?}");
+        assert!(
+            matches!(&err, ApiError::Invalid { field, .. } if field.starts_with("can")),
+            "{err:?}"
+        );
     }
 
     #[test]
@@ -331,6 +345,9 @@ mod tests {
         let err = raw_from_json(req(&"A".repeat(400)), 100).unwrap_err();
         assert!(matches!(err, ApiError::TooLarge { .. }), "{err:?}");
         let err = raw_from_json(req("not base64!"), 100).unwrap_err();
-        assert!(matches!(&err, ApiError::Invalid { field, .. } if field == "frame"), "{err:?}");
+        assert!(
+            matches!(&err, ApiError::Invalid { field, .. } if field == "frame"),
+            "{err:?}"
+        );
     }
 }
