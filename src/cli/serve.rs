@@ -84,3 +84,41 @@ fn init_logging(json: bool) {
         builder.try_init()
     };
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::server::pack::MANIFEST_FILE;
+
+    fn args(model_pack: Option<PathBuf>) -> ServeArgs {
+        ServeArgs {
+            config: ConfigArgs::default(),
+            model_pack,
+        }
+    }
+
+    #[test]
+    fn refuses_to_serve_until_the_model_pipeline_exists() {
+        let err = run(args(None)).unwrap_err().to_string();
+        assert!(err.contains("embedded default model pack"), "{err}");
+
+        let dir = std::env::temp_dir().join(format!("lkalert-serve-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("vlm")).unwrap();
+        std::fs::write(dir.join("vlm/config.json"), "{}").unwrap();
+        std::fs::write(
+            dir.join(MANIFEST_FILE),
+            "name = \"p\"\nrevision = \"1\"\n[vlm]\ncheckpoint = \"vlm\"\n\
+             [guidance]\nlanenet = \"random:1\"\nguided = true\n[alert]\nthreshold = 0.5\n",
+        )
+        .unwrap();
+        let err = run(args(Some(dir.clone()))).unwrap_err().to_string();
+        assert!(err.contains("model pipeline"), "{err}");
+        assert!(err.contains("not built"), "{err}");
+
+        // A broken pack is reported as such, before the pipeline question.
+        std::fs::remove_file(dir.join("vlm/config.json")).unwrap();
+        let err = format!("{:#}", run(args(Some(dir.clone()))).unwrap_err());
+        assert!(err.contains("vlm.checkpoint"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
