@@ -159,6 +159,7 @@ fn b64(bytes: &[u8]) -> String {
 async fn bad_input_gets_a_problem_naming_the_field() {
     let config = lkalert::server::config::ServerConfig {
         max_image_bytes: 200_000,
+        max_body_bytes: 1_000_000,
         ..test_config()
     };
     let s = TestServer::start(config).await;
@@ -316,6 +317,36 @@ async fn bad_input_gets_a_problem_naming_the_field() {
         .await
         .unwrap();
     expect_problem(r, 422, Some("can.aEgo")).await;
+
+    // Multipart: a frame part over the image limit, a body over the body limit.
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "frame",
+            reqwest::multipart::Part::bytes(vec![0xFF; 300_000]),
+        )
+        .text("can", serde_json::to_string(&sample.can).unwrap());
+    let r = s
+        .client
+        .post(s.url("/v1/predict"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    expect_problem(r, 413, Some("frame")).await;
+    let form = reqwest::multipart::Form::new()
+        .text("vehicle_id", "v".repeat(1_200_000))
+        .part(
+            "frame",
+            reqwest::multipart::Part::bytes(sample.frame_jpeg.clone()),
+        );
+    let r = s
+        .client
+        .post(s.url("/v1/predict"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    expect_problem(r, 413, Some("body")).await;
 
     // Batch-level errors.
     let r = s

@@ -39,12 +39,24 @@ pub fn router(state: Arc<AppState>) -> Router {
             Arc::clone(&state),
             middleware::auth,
         ))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+            handler_panicked,
+        ))
         .layer(axum::middleware::from_fn_with_state(
             Arc::clone(&state),
             middleware::metrics,
         ))
         .layer(axum::middleware::from_fn(middleware::request_id))
         .with_state(state)
+}
+
+/// A bug in a handler answers 500 as a problem document instead of dropping the connection.
+fn handler_panicked(_: Box<dyn std::any::Any + Send + 'static>) -> Response {
+    tracing::error!("a request handler panicked");
+    ApiError::Model {
+        detail: "internal error while handling the request".into(),
+    }
+    .into_response()
 }
 
 /// Answers an error, counting it as a refusal where it is one.
