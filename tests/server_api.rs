@@ -124,6 +124,68 @@ async fn batch_answers_each_item_in_order() {
     );
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn multipart_batch_answers_each_item() {
+    let s = TestServer::start(test_config()).await;
+    let samples = samples(CLIP, 3);
+    let mut form = reqwest::multipart::Form::new();
+    for (k, smp) in samples.iter().enumerate() {
+        form = form
+            .part(
+                format!("items[{k}].frame"),
+                reqwest::multipart::Part::bytes(smp.frame_jpeg.clone()),
+            )
+            .text(
+                format!("items[{k}].can"),
+                serde_json::to_string(&smp.can).unwrap(),
+            )
+            .text(format!("items[{k}].vehicle_id"), format!("veh-{k}"));
+    }
+    let r = s
+        .client
+        .post(s.url("/v1/predict/batch"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let body: Value = r.json().await.unwrap();
+    let results = body["results"].as_array().unwrap();
+    assert_eq!(results.len(), 3);
+    for (k, result) in results.iter().enumerate() {
+        assert_eq!(result["status"], 200, "{result}");
+        check_prediction(&result["prediction"], &samples[k].can);
+        assert_eq!(result["prediction"]["vehicle_id"], format!("veh-{k}"));
+    }
+
+    // A gap in the indices, and a field error inside an item's JSON part.
+    let one = |k: usize, can: String| {
+        reqwest::multipart::Form::new()
+            .part(
+                format!("items[{k}].frame"),
+                reqwest::multipart::Part::bytes(samples[0].frame_jpeg.clone()),
+            )
+            .text(format!("items[{k}].can"), can)
+    };
+    let can = serde_json::to_string(&samples[0].can).unwrap();
+    let r = s
+        .client
+        .post(s.url("/v1/predict/batch"))
+        .multipart(one(1, can))
+        .send()
+        .await
+        .unwrap();
+    expect_problem(r, 422, Some("items[0]")).await;
+    let r = s
+        .client
+        .post(s.url("/v1/predict/batch"))
+        .multipart(one(0, "{}".into()))
+        .send()
+        .await
+        .unwrap();
+    expect_problem(r, 422, Some("items[0].can.vEgo")).await;
+}
+
 fn png_header_claiming(width: u32, height: u32) -> Vec<u8> {
     let mut out = Vec::new();
     RgbImage::new(1, 1)

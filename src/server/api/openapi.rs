@@ -33,6 +33,7 @@ use crate::server::pipeline::{GuidanceSummary, ModelInfo};
         PredictOptions,
         CanSnapshot,
         BatchRequest,
+        BatchMultipart,
         PredictResponse,
         BatchResponse,
         BatchItemResult,

@@ -17,7 +17,9 @@ use super::middleware::{self, RequestId};
 use super::problem::{ApiError, Problem};
 use super::types::*;
 use crate::server::engine::{ms_between, JobOutput, JobResult, Refused, Slot};
-use crate::server::validation::{parse_json, raw_from_json, raw_from_multipart, Prepared, RawItem};
+use crate::server::validation::{
+    parse_json, raw_from_json, raw_from_multipart, raws_from_multipart_batch, Prepared, RawItem,
+};
 use crate::server::AppState;
 
 type AppStateRef = State<Arc<AppState>>;
@@ -324,13 +326,13 @@ async fn read_single(state: &AppState, req: Request) -> Result<RawItem, ApiError
     tag = "predict",
     summary = "Predict for many frames in one call",
     description = "All items are queued together or the call is refused (503). Each item gets its own result: a prediction, or the problem it would have had on its own.",
-    request_body(content = BatchRequest, content_type = "application/json"),
+    request_body(content((BatchRequest = "application/json"), (BatchMultipart = "multipart/form-data"))),
     responses(
         (status = 200, description = "One result per item, in order", body = BatchResponse),
         (status = 400, description = "The body cannot be parsed", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or unknown API key", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "The body is over the limit", body = Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Neither JSON nor multipart", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "No items, too many items, or an item that is not an object of the right shape", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:invalid-field", "title": "A field is invalid", "status": 422, "detail": "40 items; at most 32 per call", "field": "items", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
         (status = 503, description = "The queue cannot take all items, or the service is shutting down", body = Problem, content_type = "application/problem+json",
@@ -355,39 +357,57 @@ async fn predict_many(
     req: Request,
 ) -> Result<BatchResponse, ApiError> {
     let received = Instant::now();
-    if !matches!(body_kind(req.headers())?, BodyKind::Json) {
-        return Err(ApiError::UnsupportedMediaType {
-            found: "multipart/form-data (batches are JSON only)".into(),
-        });
-    }
-    let bytes = read_json_body(state, req.into_body()).await?;
-    let batch: BatchRequest = parse_json(&bytes)?;
-    let n = batch.items.len();
     let max = state.config.max_batch_items;
-    if n == 0 || n > max {
-        return Err(ApiError::invalid(
-            "items",
-            format!("{n} items; 1 to {max} per call"),
-        ));
-    }
-    let mut slot = reserve(state, n)?;
     let max_image = state.config.max_image_bytes;
+    let check_count = |n: usize| {
+        if n == 0 || n > max {
+            return Err(ApiError::invalid(
+                "items",
+                format!("{n} items; 1 to {max} per call"),
+            ));
+        }
+        Ok(())
+    };
+    // JSON: the queue places are reserved before any frame is base64-decoded. Multipart: the
+    // item count is known only once the form is read; frames are still not decoded.
+    let (mut slot, raws): (Slot, Vec<Result<RawItem, ApiError>>) = match body_kind(req.headers())? {
+        BodyKind::Json => {
+            let bytes = read_json_body(state, req.into_body()).await?;
+            let batch: BatchRequest = parse_json(&bytes)?;
+            check_count(batch.items.len())?;
+            let slot = reserve(state, batch.items.len())?;
+            let raws = batch
+                .items
+                .into_iter()
+                .enumerate()
+                .map(|(i, item)| raw_from_json(item, max_image).map_err(|e| e.in_item(i)))
+                .collect();
+            (slot, raws)
+        }
+        BodyKind::Multipart => {
+            let form =
+                Multipart::from_request(req, &())
+                    .await
+                    .map_err(|e| ApiError::Malformed {
+                        detail: format!("malformed multipart body: {}", e.body_text()),
+                    })?;
+            let items = raws_from_multipart_batch(form, max_image, max).await?;
+            check_count(items.len())?;
+            (
+                reserve(state, items.len())?,
+                items.into_iter().map(Ok).collect(),
+            )
+        }
+    };
+    let n = raws.len();
     let decode_started = Instant::now();
-    let raws: Vec<Result<(RawItem, uuid::Uuid), ApiError>> = batch
-        .items
+    // Decode the well-formed items together; an item's parse error stays at its index.
+    let mut to_prepare = Vec::with_capacity(n);
+    let raws: Vec<Result<(), ApiError>> = raws
         .into_iter()
-        .enumerate()
-        .map(|(i, item)| {
-            raw_from_json(item, max_image)
-                .map(|raw| (raw, uuid::Uuid::new_v4()))
-                .map_err(|e| e.in_item(i))
-        })
+        .map(|r| r.map(|raw| to_prepare.push((raw, uuid::Uuid::new_v4()))))
         .collect();
-    let ok: Vec<(RawItem, uuid::Uuid)> = raws
-        .iter()
-        .filter_map(|r| r.as_ref().ok().cloned())
-        .collect();
-    let mut prepared = prepare_blocking(state, ok).await?.into_iter();
+    let mut prepared = prepare_blocking(state, to_prepare).await?.into_iter();
     let decode_ms = ms_between(decode_started, Instant::now()) / n as f64;
 
     let mut pending = Vec::with_capacity(n);

@@ -64,6 +64,25 @@ pub struct PredictMultipart {
     pub options: Option<String>,
 }
 
+/// The multipart form of a batch (documentation of `multipart/form-data`): each item's parts
+/// are those of `PredictMultipart`, named `items[N].<part>` with N = 0, 1, 2, … without gaps.
+#[derive(Debug, ToSchema)]
+#[allow(dead_code)]
+pub struct BatchMultipart {
+    /// The first item's frame file (JPEG or PNG).
+    #[schema(rename = "items[0].frame", value_type = String, format = Binary)]
+    pub frame_0: Vec<u8>,
+    /// The first item's CAN snapshot as JSON text.
+    #[schema(rename = "items[0].can")]
+    pub can_0: String,
+    /// The second item's frame file, and so on for `items[N].frame`, `items[N].can`,
+    /// `items[N].vehicle_id`, `items[N].timestamp`, `items[N].deadline_ms`, `items[N].options`.
+    #[schema(rename = "items[1].frame", value_type = Option<String>, format = Binary)]
+    pub frame_1: Option<Vec<u8>>,
+    #[schema(rename = "items[1].can")]
+    pub can_1: Option<String>,
+}
+
 /// Many frames in one call (a fleet back end flushing its buffer).
 #[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]

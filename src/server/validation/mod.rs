@@ -2,7 +2,9 @@
 //! dimensions (from the header, before a full decode), CAN values, options and deadlines.
 
 mod image;
+mod multipart;
 mod request;
 
 pub use self::image::{decode_frame, ImageLimits};
-pub use request::{parse_json, raw_from_json, raw_from_multipart, Prepared, RawItem, Validator};
+pub use multipart::{raw_from_multipart, raws_from_multipart_batch};
+pub use request::{parse_json, raw_from_json, Prepared, RawItem, Validator};

@@ -3,7 +3,6 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use axum::extract::Multipart;
 use base64::Engine as _;
 use serde::de::DeserializeOwned;
 use uuid::Uuid;
@@ -207,95 +206,6 @@ fn strip_data_url(frame: &str) -> &str {
     match frame.strip_prefix("data:") {
         Some(rest) => rest.split_once(";base64,").map_or(frame, |(_, data)| data),
         None => frame,
-    }
-}
-
-/// Reads a `multipart/form-data` body: a `frame` file part, a `can` JSON part, and optional
-/// `vehicle_id`, `timestamp`, `deadline_ms`, `options` (JSON) parts.
-pub async fn raw_from_multipart(
-    mut form: Multipart,
-    max_image_bytes: usize,
-) -> Result<RawItem, ApiError> {
-    let malformed = |e: axum::extract::multipart::MultipartError| {
-        if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
-            ApiError::too_large("body", e.body_text())
-        } else {
-            ApiError::Malformed {
-                detail: format!("malformed multipart body: {}", e.body_text()),
-            }
-        }
-    };
-    let mut frame = None;
-    let mut can = None;
-    let (mut vehicle_id, mut timestamp, mut deadline_ms, mut options) = (None, None, None, None);
-    while let Some(mut part) = form.next_field().await.map_err(malformed)? {
-        let name = part.name().unwrap_or_default().to_string();
-        match name.as_str() {
-            "frame" => {
-                // Read in chunks so an oversized frame is refused without buffering it all.
-                let mut bytes = Vec::new();
-                while let Some(chunk) = part.chunk().await.map_err(malformed)? {
-                    bytes.extend_from_slice(&chunk);
-                    if bytes.len() > max_image_bytes {
-                        return Err(ApiError::too_large(
-                            "frame",
-                            format!("the frame exceeds the limit of {max_image_bytes} bytes"),
-                        ));
-                    }
-                }
-                frame = Some(bytes);
-            }
-            "can" => {
-                let text = part.bytes().await.map_err(malformed)?;
-                can = Some(parse_json::<CanSnapshot>(&text).map_err(|e| prefix_field(e, "can"))?);
-            }
-            "options" => {
-                let text = part.bytes().await.map_err(malformed)?;
-                options = Some(
-                    parse_json::<PredictOptions>(&text).map_err(|e| prefix_field(e, "options"))?,
-                );
-            }
-            "vehicle_id" => vehicle_id = Some(part.text().await.map_err(malformed)?),
-            "timestamp" => {
-                timestamp = Some(parse_number(
-                    &part.text().await.map_err(malformed)?,
-                    "timestamp",
-                )?)
-            }
-            "deadline_ms" => {
-                deadline_ms = Some(parse_number(
-                    &part.text().await.map_err(malformed)?,
-                    "deadline_ms",
-                )?)
-            }
-            other => return Err(ApiError::invalid(
-                other,
-                "unknown part; expected frame, can, vehicle_id, timestamp, deadline_ms, options",
-            )),
-        }
-    }
-    Ok(RawItem {
-        frame: frame.ok_or_else(|| ApiError::invalid("frame", "the `frame` part is missing"))?,
-        can: can.ok_or_else(|| ApiError::invalid("can", "the `can` part is missing"))?,
-        vehicle_id,
-        timestamp,
-        deadline_ms,
-        options,
-    })
-}
-
-fn parse_number<T: std::str::FromStr>(text: &str, field: &str) -> Result<T, ApiError> {
-    text.trim()
-        .parse()
-        .map_err(|_| ApiError::invalid(field, format!("{text:?} is not a valid number")))
-}
-
-/// A field error inside a multipart JSON part, named from the form's root.
-fn prefix_field(e: ApiError, part: &str) -> ApiError {
-    match e {
-        ApiError::Invalid { field, detail } => ApiError::invalid(format!("{part}.{field}"), detail),
-        ApiError::Malformed { detail } => ApiError::invalid(part, detail),
-        other => other,
     }
 }
 
