@@ -1,7 +1,10 @@
 //! The HTTP API: routes, wire types, problem documents, middleware and the OpenAPI document.
 
+mod batch;
 mod middleware;
 mod openapi;
+mod ops;
+mod predict;
 mod problem;
 mod routes;
 pub mod types;

@@ -6,8 +6,8 @@ use utoipa::openapi::security::{Http, HttpAuthScheme, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
 use super::problem::Problem;
-use super::routes;
 use super::types::*;
+use super::{batch, ops, predict};
 use crate::can::CanSnapshot;
 use crate::server::pipeline::{GuidanceSummary, ModelInfo};
 
@@ -18,14 +18,14 @@ use crate::server::pipeline::{GuidanceSummary, ModelInfo};
         description = "Warns 1–3 s ahead that Lane Keeping Assist is about to fail, and says why, from one dash-cam frame and the vehicle's CAN/openpilot signals. Every error is an RFC 9457 problem document (application/problem+json)."
     ),
     paths(
-        routes::predict,
-        routes::predict_alias,
-        routes::predict_batch,
-        routes::model,
-        routes::healthz,
-        routes::readyz,
-        routes::metrics,
-        routes::openapi_json,
+        predict::predict,
+        predict::predict_alias,
+        batch::predict_batch,
+        ops::model,
+        ops::healthz,
+        ops::readyz,
+        ops::metrics,
+        ops::openapi_json,
     ),
     components(schemas(
         PredictRequest,

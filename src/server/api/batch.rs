@@ -1,0 +1,183 @@
+//! `POST /v1/predict/batch`: many frames in one call, queued together or refused together.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::extract::{FromRequest, Multipart, Request, State};
+use axum::response::{IntoResponse, Response};
+use axum::{Extension, Json};
+
+use super::middleware::RequestId;
+use super::predict::{
+    body_kind, fail, prepare_blocking, read_json_body, reserve, respond, submit, BodyKind,
+};
+use super::problem::{ApiError, Problem};
+use super::types::*;
+use crate::server::engine::{ms_between, Slot};
+use crate::server::validation::{parse_json, raw_from_json, raws_from_multipart_batch, RawItem};
+use crate::server::AppState;
+
+type AppStateRef = State<Arc<AppState>>;
+
+#[utoipa::path(
+    post,
+    path = "/v1/predict/batch",
+    tag = "predict",
+    summary = "Predict for many frames in one call",
+    description = "All items are queued together or the call is refused (503). Each item gets its own result: a prediction, or the problem it would have had on its own.",
+    request_body(content((BatchRequest = "application/json"), (BatchMultipart = "multipart/form-data"))),
+    responses(
+        (status = 200, description = "One result per item, in order", body = BatchResponse),
+        (status = 400, description = "The body cannot be parsed", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or unknown API key", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "The body is over the limit", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Neither JSON nor multipart", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "No items, too many items, or an item that is not an object of the right shape", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:invalid-field", "title": "A field is invalid", "status": 422, "detail": "40 items; at most 32 per call", "field": "items", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+        (status = 503, description = "The queue cannot take all items, or the service is shutting down", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn predict_batch(
+    State(state): AppStateRef,
+    Extension(id): Extension<RequestId>,
+    req: Request,
+) -> Response {
+    match predict_many(&state, id, req).await {
+        Ok(answer) => Json(answer).into_response(),
+        Err(e) => fail(&state, id, e),
+    }
+}
+
+async fn predict_many(
+    state: &Arc<AppState>,
+    id: RequestId,
+    req: Request,
+) -> Result<BatchResponse, ApiError> {
+    let received = Instant::now();
+    let max = state.config.max_batch_items;
+    let max_image = state.config.max_image_bytes;
+    let check_count = |n: usize| {
+        if n == 0 || n > max {
+            return Err(ApiError::invalid(
+                "items",
+                format!("{n} items; 1 to {max} per call"),
+            ));
+        }
+        Ok(())
+    };
+    // JSON: the queue places are reserved before any frame is base64-decoded. Multipart: the
+    // item count is known only once the form is read; frames are still not decoded.
+    let (mut slot, raws): (Slot, Vec<Result<RawItem, ApiError>>) = match body_kind(req.headers())? {
+        BodyKind::Json => {
+            let bytes = read_json_body(state, req.into_body()).await?;
+            let batch: BatchRequest = parse_json(&bytes)?;
+            check_count(batch.items.len())?;
+            let slot = reserve(state, batch.items.len())?;
+            let raws = batch
+                .items
+                .into_iter()
+                .enumerate()
+                .map(|(i, item)| raw_from_json(item, max_image).map_err(|e| e.in_item(i)))
+                .collect();
+            (slot, raws)
+        }
+        BodyKind::Multipart => {
+            let form =
+                Multipart::from_request(req, &())
+                    .await
+                    .map_err(|e| ApiError::Malformed {
+                        detail: format!("malformed multipart body: {}", e.body_text()),
+                    })?;
+            let items = raws_from_multipart_batch(form, max_image, max).await?;
+            check_count(items.len())?;
+            (
+                reserve(state, items.len())?,
+                items.into_iter().map(Ok).collect(),
+            )
+        }
+    };
+    let n = raws.len();
+    let decode_started = Instant::now();
+    // Decode the well-formed items together; an item's parse error stays at its index.
+    let mut to_prepare = Vec::with_capacity(n);
+    let raws: Vec<Result<(), ApiError>> = raws
+        .into_iter()
+        .map(|r| r.map(|raw| to_prepare.push((raw, uuid::Uuid::new_v4()))))
+        .collect();
+    let mut prepared = prepare_blocking(state, to_prepare).await?.into_iter();
+    let decode_ms = ms_between(decode_started, Instant::now()) / n as f64;
+
+    let mut pending = Vec::with_capacity(n);
+    for (i, raw) in raws.into_iter().enumerate() {
+        let item = match raw {
+            Ok(_) => prepared
+                .next()
+                .expect("one prepared result per parsed item"),
+            Err(e) => Err(e),
+        };
+        pending.push(match item {
+            Ok(p) => {
+                let (echo, answer) = submit(state, &mut slot, p, received);
+                Ok((echo, answer))
+            }
+            Err(e) => Err(e.in_item(i)),
+        });
+    }
+    drop(slot);
+    let results = futures::future::join_all(pending.into_iter().enumerate().map(
+        |(index, p)| async move {
+            let (request_id, result) = match p {
+                Ok((echo, answer)) => {
+                    let rid = echo.request_id;
+                    (
+                        rid,
+                        answer
+                            .await
+                            .map(|job| respond(state, echo, job, decode_ms, received)),
+                    )
+                }
+                Err(e) => (id.0, Err(e)),
+            };
+            item_result(state, index, request_id, result)
+        },
+    ))
+    .await;
+    Ok(BatchResponse {
+        request_id: id.0,
+        results,
+    })
+}
+
+fn item_result(
+    state: &AppState,
+    index: usize,
+    request_id: uuid::Uuid,
+    result: Result<PredictResponse, ApiError>,
+) -> BatchItemResult {
+    match result {
+        Ok(prediction) => BatchItemResult {
+            index,
+            status: 200,
+            prediction: Some(prediction),
+            error: None,
+        },
+        Err(e) => {
+            if let Some(why) = e.refusal() {
+                state.metrics.refuse(why);
+            }
+            if e == ApiError::DeadlineExceeded {
+                state
+                    .metrics
+                    .refuse(crate::server::metrics::Refusal::Deadline);
+            }
+            BatchItemResult {
+                index,
+                status: e.status().as_u16(),
+                prediction: None,
+                error: Some(e.to_problem(Some(request_id))),
+            }
+        }
+    }
+}

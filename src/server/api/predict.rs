@@ -1,0 +1,285 @@
+//! `POST /v1/predict` (and `/predict`): one frame. The handler reserves its queue place first,
+//! so a full queue refuses the request before its body is read or its frame decoded. The
+//! helpers here are shared with the batch route.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::body::{to_bytes, Body};
+use axum::extract::{FromRequest, Multipart, Request, State};
+use axum::http::{header, HeaderMap};
+use axum::response::{IntoResponse, Response};
+use axum::{Extension, Json};
+use base64::Engine as _;
+use tokio::sync::oneshot;
+
+use super::middleware::RequestId;
+use super::problem::{ApiError, Problem};
+use super::types::*;
+use crate::server::engine::{ms_between, JobOutput, JobResult, Refused, Slot};
+use crate::server::validation::{parse_json, raw_from_json, raw_from_multipart, Prepared, RawItem};
+use crate::server::AppState;
+
+type AppStateRef = State<Arc<AppState>>;
+
+/// Answers an error, counting it as a refusal where it is one.
+pub(super) fn fail(state: &AppState, id: RequestId, e: ApiError) -> Response {
+    if let Some(why) = e.refusal() {
+        state.metrics.refuse(why);
+    }
+    if e == ApiError::DeadlineExceeded {
+        state
+            .metrics
+            .refuse(crate::server::metrics::Refusal::Deadline);
+    }
+    e.into_response_for(id.0)
+}
+
+pub(super) fn reserve(state: &AppState, slots: usize) -> Result<Slot, ApiError> {
+    let retry_after_s = state.config.retry_after_s;
+    state.engine.reserve(slots).map_err(|e| match e {
+        Refused::Full => ApiError::QueueFull { retry_after_s },
+        Refused::Closed => ApiError::ShuttingDown { retry_after_s },
+    })
+}
+
+#[utoipa::path(
+    post,
+    path = "/v1/predict",
+    tag = "predict",
+    summary = "Predict whether LKA fails within the alert horizon, for one frame",
+    request_body(
+        description = "A frame and its CAN snapshot, as JSON (frame in base64) or multipart/form-data",
+        content(
+            (PredictRequest = "application/json"),
+            (PredictMultipart = "multipart/form-data")
+        )
+    ),
+    responses(
+        (status = 200, description = "The model's answer", body = PredictResponse),
+        (status = 400, description = "The body cannot be parsed", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:malformed-body", "title": "The body cannot be parsed", "status": 400, "detail": "malformed JSON: EOF while parsing an object at line 1 column 10", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+        (status = 401, description = "Missing or unknown API key", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:unauthorized", "title": "Unauthorized", "status": 401, "detail": "missing or unknown API key", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+        (status = 413, description = "Body, frame bytes or frame dimensions over the limits", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:too-large", "title": "Too large", "status": 413, "detail": "the frame is 100000x100000 pixels; the limits are 4096x4096 and 8847360 pixels", "field": "frame", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+        (status = 415, description = "Neither JSON nor multipart", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:unsupported-media-type", "title": "Unsupported content type", "status": 415, "detail": "unsupported content type \"text/plain\"", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+        (status = 422, description = "A field is missing or invalid: frame, CAN value, options, deadline", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:invalid-field", "title": "A field is invalid", "status": 422, "detail": "CAN field `op_lane_left_prob`: 1.5 is outside the valid range 0 to 1", "field": "can.op_lane_left_prob", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+        (status = 500, description = "The model failed on this request's batch", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:model-panic", "title": "The model failed", "status": 500, "detail": "the model failed on this request's batch", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11", "batch_request_ids": ["7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11", "0b3c3c7e-5f0e-4b8e-9a7e-2f7c9d8e1a22"]})),
+        (status = 503, description = "The queue is full, or the service is shutting down", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait before retrying")),
+            example = json!({"type": "urn:lkalert:problem:queue-full", "title": "The queue is full", "status": 503, "detail": "the queue is full", "retry_after_s": 1, "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+        (status = 504, description = "The deadline passed before a worker could start the request", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:deadline-exceeded", "title": "Deadline exceeded", "status": 504, "detail": "the deadline passed before a worker could start this request", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn predict(
+    State(state): AppStateRef,
+    Extension(id): Extension<RequestId>,
+    req: Request,
+) -> Response {
+    match predict_one(&state, id, req).await {
+        Ok(answer) => Json(answer).into_response(),
+        Err(e) => fail(&state, id, e),
+    }
+}
+
+/// `/predict`: the same as `/v1/predict`.
+#[utoipa::path(
+    post,
+    path = "/predict",
+    tag = "predict",
+    summary = "Alias of /v1/predict",
+    request_body(content((PredictRequest = "application/json"), (PredictMultipart = "multipart/form-data"))),
+    responses(
+        (status = 200, description = "The model's answer", body = PredictResponse),
+        (status = "4XX", description = "Invalid request, as for /v1/predict", body = Problem, content_type = "application/problem+json"),
+        (status = "5XX", description = "Refused or failed, as for /v1/predict", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn predict_alias(state: AppStateRef, id: Extension<RequestId>, req: Request) -> Response {
+    predict(state, id, req).await
+}
+
+async fn predict_one(
+    state: &Arc<AppState>,
+    id: RequestId,
+    req: Request,
+) -> Result<PredictResponse, ApiError> {
+    let received = Instant::now();
+    let mut slot = reserve(state, 1)?;
+    let raw = read_single(state, req).await?;
+    let decode_started = Instant::now();
+    let mut prepared = prepare_blocking(state, vec![(raw, id.0)]).await?;
+    let prepared = prepared.remove(0)?;
+    let decode_ms = ms_between(decode_started, Instant::now());
+    let (echo, answer) = submit(state, &mut slot, prepared, received);
+    drop(slot);
+    let output = answer.await?;
+    Ok(respond(state, echo, output, decode_ms, received))
+}
+
+/// What the response repeats from the request.
+pub(super) struct Echo {
+    pub(super) request_id: uuid::Uuid,
+    vehicle_id: Option<String>,
+    timestamp: Option<f64>,
+}
+
+/// Queues a prepared item; the returned future resolves to its answer or to 504 at its
+/// deadline (dropping the receiver, which cancels the item if no worker has started it).
+pub(super) fn submit(
+    state: &Arc<AppState>,
+    slot: &mut Slot,
+    prepared: Prepared,
+    received: Instant,
+) -> (
+    Echo,
+    impl std::future::Future<Output = Result<JobOutput, ApiError>>,
+) {
+    let echo = Echo {
+        request_id: prepared.item.request_id,
+        vehicle_id: prepared.item.vehicle_id.clone(),
+        timestamp: prepared.timestamp,
+    };
+    let deadline = received + prepared.deadline;
+    let answer = state.engine.submit(slot, prepared.item, deadline);
+    (echo, wait_for(answer, deadline))
+}
+
+pub(super) async fn wait_for(
+    answer: oneshot::Receiver<JobResult>,
+    deadline: Instant,
+) -> Result<JobOutput, ApiError> {
+    match tokio::time::timeout_at(deadline.into(), answer).await {
+        Ok(Ok(result)) => result.map_err(ApiError::from),
+        Ok(Err(_)) => Err(ApiError::Model {
+            detail: "the worker stopped before answering".into(),
+        }),
+        Err(_) => Err(ApiError::DeadlineExceeded),
+    }
+}
+
+pub(super) fn respond(
+    state: &AppState,
+    echo: Echo,
+    job: JobOutput,
+    decode_ms: f64,
+    received: Instant,
+) -> PredictResponse {
+    state.metrics.observe_stage("decode", decode_ms);
+    let out = job.output;
+    let b64 =
+        |png: Option<Vec<u8>>| png.map(|p| base64::engine::general_purpose::STANDARD.encode(p));
+    let guidance = out.guidance.map(|g| GuidanceReport {
+        summary: g.summary,
+        binary_png: b64(g.binary_png),
+        instance_png: b64(g.instance_png),
+    });
+    PredictResponse {
+        request_id: echo.request_id,
+        vehicle_id: echo.vehicle_id,
+        timestamp: echo.timestamp,
+        alert: out.alert,
+        probability: out.probability,
+        explanation: out.explanation,
+        raw_text: out.raw_text,
+        guidance,
+        model: ModelRef::from(&state.model),
+        batch_size: job.batch_size,
+        timings_ms: TimingsMs {
+            queue: job.queue_ms,
+            decode: decode_ms,
+            guidance: out.timings.guidance,
+            vision: out.timings.vision,
+            prefill: out.timings.prefill,
+            generate: out.timings.generate,
+            total: ms_between(received, Instant::now()),
+        },
+    }
+}
+
+/// Decodes and validates items on the blocking pool (image decoding is CPU work).
+pub(super) async fn prepare_blocking(
+    state: &Arc<AppState>,
+    raws: Vec<(RawItem, uuid::Uuid)>,
+) -> Result<Vec<Result<Prepared, ApiError>>, ApiError> {
+    let state = Arc::clone(state);
+    tokio::task::spawn_blocking(move || {
+        raws.into_iter()
+            .map(|(raw, id)| state.validator.prepare(raw, id))
+            .collect()
+    })
+    .await
+    .map_err(|e| ApiError::Model {
+        detail: format!("request decoding failed: {e}"),
+    })
+}
+
+pub(super) enum BodyKind {
+    Json,
+    Multipart,
+}
+
+pub(super) fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ApiError> {
+    let found = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    let mime = found
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    if mime == "application/json" || mime.ends_with("+json") {
+        Ok(BodyKind::Json)
+    } else if mime == "multipart/form-data" {
+        Ok(BodyKind::Multipart)
+    } else {
+        Err(ApiError::UnsupportedMediaType {
+            found: if found.is_empty() {
+                "(none)".into()
+            } else {
+                found.into()
+            },
+        })
+    }
+}
+
+pub(super) async fn read_json_body(
+    state: &AppState,
+    body: Body,
+) -> Result<axum::body::Bytes, ApiError> {
+    let limit = state.config.max_body_bytes;
+    to_bytes(body, limit).await.map_err(|e| {
+        ApiError::too_large(
+            "body",
+            format!("the body exceeds {limit} bytes or could not be read: {e}"),
+        )
+    })
+}
+
+pub(super) async fn read_single(state: &AppState, req: Request) -> Result<RawItem, ApiError> {
+    let max_image = state.config.max_image_bytes;
+    match body_kind(req.headers())? {
+        BodyKind::Json => {
+            let bytes = read_json_body(state, req.into_body()).await?;
+            raw_from_json(parse_json::<PredictRequest>(&bytes)?, max_image)
+        }
+        BodyKind::Multipart => {
+            let form =
+                Multipart::from_request(req, &())
+                    .await
+                    .map_err(|e| ApiError::Malformed {
+                        detail: format!("malformed multipart body: {}", e.body_text()),
+                    })?;
+            raw_from_multipart(form, max_image).await
+        }
+    }
+}
