@@ -174,7 +174,12 @@ pub struct ConfigArgs {
     #[arg(long, env = "LKALERT_DEFAULT_MAX_NEW_TOKENS")]
     pub default_max_new_tokens: Option<usize>,
     /// Bearer API keys, comma-separated (none: no authentication).
-    #[arg(long, env = "LKALERT_API_KEYS", value_delimiter = ',')]
+    #[arg(
+        long,
+        env = "LKALERT_API_KEYS",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
     pub api_keys: Option<Vec<String>>,
     /// Whether /healthz, /readyz and /metrics are open without a key.
     #[arg(long, env = "LKALERT_AUTH_EXEMPT_PROBES")]

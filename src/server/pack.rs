@@ -35,6 +35,7 @@ use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
 use crate::can::PromptTemplate;
+use crate::server::pipeline::ModelInfo;
 
 pub const MANIFEST_FILE: &str = "lkalert-pack.toml";
 
@@ -179,6 +180,25 @@ impl ModelPack {
         self.source.read(relative)
     }
 
+    /// What `/v1/model` and every answer report, from the manifest plus what only the loaded
+    /// pipeline knows (backbone name, dtype, device).
+    pub fn model_info(&self, backbone: &str, dtype: &str, device: &str) -> ModelInfo {
+        let m = &self.manifest;
+        ModelInfo {
+            name: m.name.clone(),
+            revision: m.revision.clone(),
+            untrained: m.untrained,
+            backbone: backbone.to_string(),
+            dtype: dtype.to_string(),
+            device: device.to_string(),
+            adapter: m.vlm.adapter.clone(),
+            guidance: m.guidance.lanenet.clone(),
+            guided: m.guidance.guided,
+            alert_threshold: m.alert.threshold,
+            max_new_tokens_limit: m.generation.max_new_tokens,
+        }
+    }
+
     /// The on-disk path of a file or folder of a directory pack; `None` for an embedded pack.
     pub fn path(&self, relative: &str) -> Option<PathBuf> {
         match &self.source {
@@ -320,6 +340,10 @@ threshold = 0.5
             .unwrap();
         assert_eq!(text, "speed 17.076");
         assert_eq!(&*pack.read("vlm/config.json").unwrap(), b"{}");
+        let info = pack.model_info("Qwen2-VL-2B", "f32", "cpu");
+        assert!(info.untrained && info.guided);
+        assert_eq!(info.guidance.as_deref(), Some("random:7"));
+        assert_eq!((info.alert_threshold, info.max_new_tokens_limit), (0.5, 64));
         assert!(pack.path("vlm").is_none());
     }
 
