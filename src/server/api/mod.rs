@@ -1,0 +1,15 @@
+//! The HTTP API: routes, wire types, problem documents, middleware and the OpenAPI document.
+
+mod batch;
+mod middleware;
+mod openapi;
+mod ops;
+mod predict;
+mod problem;
+mod routes;
+pub mod types;
+
+pub use middleware::{RequestId, REQUEST_ID_HEADER};
+pub use openapi::ApiDoc;
+pub use problem::{ApiError, Problem, PROBLEM_JSON};
+pub use routes::router;
