@@ -131,6 +131,33 @@ fn pixel_values_match_where_no_resampling_happens() {
 }
 
 #[test]
+fn alpha_is_composited_onto_white_like_transformers() {
+    for ckpt in CHECKPOINTS {
+        let processor = ImageProcessor::from_dir(fixtures().join(ckpt)).unwrap();
+        let expected = Tensors::load(
+            &fixtures()
+                .join("expected")
+                .join(ckpt)
+                .join("images.safetensors"),
+        );
+        let img = open_image(image_path("alpha")).unwrap();
+        assert!(img.color().has_alpha());
+        let resized = processor.resize(&img).unwrap();
+        let (max, count) = u8_diff(&resized, &expected.rgb("alpha.resized_u8"));
+        assert_eq!(
+            (max, count),
+            (0, 0),
+            "{ckpt}: alpha image differs by {max} levels"
+        );
+        let out = processor.preprocess(&img).unwrap();
+        let grid: Vec<i64> = out.grid_thw.iter().map(|&g| g as i64).collect();
+        assert_eq!(grid, expected.i64("alpha.image_grid_thw"), "{ckpt}");
+        let diff = max_abs_diff(&out.pixel_values, &expected.f32("alpha.pixel_values"));
+        assert!(diff <= 1e-5, "{ckpt}: alpha pixel_values differ by {diff}");
+    }
+}
+
+#[test]
 fn pil_bicubic_resize_is_bit_exact_on_a_lossless_image() {
     let expected = Tensors::load(&fixtures().join("expected/resize_checks.safetensors"));
     let img = open_image(image_path("synthetic")).unwrap().to_rgb8();
@@ -256,7 +283,7 @@ fn grids_and_token_counts_match_the_processor() {
                 .join(ckpt)
                 .join("images.safetensors"),
         );
-        for name in ["frame", "binary", "instance", "synthetic"] {
+        for name in ["frame", "binary", "instance", "synthetic", "alpha"] {
             let img = open_image(image_path(name)).unwrap();
             let (h, w) = processor
                 .target_size(img.height() as usize, img.width() as usize)

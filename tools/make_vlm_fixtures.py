@@ -59,6 +59,8 @@ IMAGES = {
     "binary": str(CLIP / "binary_0004.jpg"),  # 640x480 LaneNet binary mask figure
     "instance": str(CLIP / "instance_0004.jpg"),  # 640x480 LaneNet instance-embedding figure
     "synthetic": "tests/fixtures/vlm/images/synthetic_84x140.png",  # multiples of 28: no resampling
+    # RGBA: transformers 5 composites alpha onto white; 142 % 4 != 0 exercises PIL's scalar tail.
+    "alpha": "tests/fixtures/vlm/images/alpha_70x142.png",
 }
 
 CAN_TEXT = (
@@ -456,7 +458,8 @@ def image_fixtures(proc, images) -> dict[str, np.ndarray]:
         # The uint8 image after PIL's bicubic resize, for a one-grey-level comparison.
         _, gh, gw = bf["image_grid_thw"][0]
         h, w = int(gh) * ip.patch_size, int(gw) * ip.patch_size
-        resized = np.asarray(img.convert("RGB").resize((w, h), resample=Image.BICUBIC), dtype=np.uint8)
+        rgb = Image.fromarray(ip.convert_to_rgb(img))  # alpha composited onto white (transformers 5)
+        resized = np.asarray(rgb.resize((w, h), resample=Image.BICUBIC), dtype=np.uint8)
         tensors[f"{name}.resized_u8"] = np.ascontiguousarray(resized)
         # Check the processor really did that: normalise our resized image and compare.
         mean = np.array(ip.image_mean, dtype=np.float32)
@@ -619,6 +622,20 @@ def make_synthetic(path: Path) -> None:
     Image.fromarray(img, "RGB").save(path, optimize=True)
 
 
+def make_alpha(path: Path) -> None:
+    """70x142 (h x w) RGBA: colour gradients under an alpha ramp with fully transparent and fully
+    opaque bands."""
+    h, w = 70, 142
+    y, x = np.mgrid[0:h, 0:w]
+    r = (255 - x * 255 // (w - 1)).astype(np.uint8)
+    g = (y * 255 // (h - 1)).astype(np.uint8)
+    b = ((x * 3 + y * 5) % 256).astype(np.uint8)
+    a = np.clip((x - 10) * 2, 0, 255).astype(np.uint8)
+    a[:, -12:] = 255
+    a[::7, :] = 0
+    Image.fromarray(np.stack([r, g, b, a], -1), "RGBA").save(path, optimize=True)
+
+
 def build_checkpoint(kind: str, tok: Tokenizer, ids: dict[str, int], seed: int):
     if kind == "qwen2_5_vl_tiny":
         model = build_qwen25(ids, seed)
@@ -671,7 +688,9 @@ def build_checkpoint(kind: str, tok: Tokenizer, ids: dict[str, int], seed: int):
     return loaded, model_cls, proc
 
 
-RESIZE_CHECKS = [(50, 90), (130, 200), (84, 61), (23, 140)]  # (h, w): down, up, mixed, one axis
+# (h, w) from 84x140: down, up, one axis each, then sizes for which Pillow 13 runs the vertical
+# pass first (height shrinks by more than twice the width: 54 > 4, and a wider, shorter image).
+RESIZE_CHECKS = [(50, 90), (130, 200), (84, 61), (23, 140), (30, 138), (60, 150), (41, 120)]
 
 
 def write_resize_checks(img: Image.Image) -> None:
@@ -719,6 +738,7 @@ def main() -> None:
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     os.chdir(REPO)  # image paths are relative to the repository root
     make_synthetic(REPO / IMAGES["synthetic"])
+    make_alpha(REPO / IMAGES["alpha"])
     tok = build_tokenizer()
     ids = token_ids(tok)
     images = load_images()

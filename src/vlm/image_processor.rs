@@ -421,8 +421,9 @@ fn to_rgb(img: &DynamicImage, convert: bool) -> Result<RgbImage> {
     Ok(out)
 }
 
-/// PIL `alpha_composite(white, src)` for one channel, in the 8-bit fixed point of its SIMD path
-/// (`(src*a + 255*(255-a) + 128) / 255` with the shift-divide).
+/// PIL `alpha_composite(white, src)` for one channel: `(src*a + 255*(255-a) + 128) / 255` with
+/// PIL's shift-divide. Over an opaque white background PIL's SIMD and scalar paths give the same
+/// result for every (value, alpha) pair, and so does this.
 fn over_white(value: u32, alpha: u32) -> u8 {
     let v = value * alpha + 255 * (255 - alpha) + 128;
     ((v + (v >> 8)) >> 8) as u8
@@ -506,57 +507,72 @@ fn convolve(samples: impl Iterator<Item = u8>, weights: &[i32]) -> u8 {
     clip8(acc)
 }
 
-/// `PIL.Image.resize((width, height), BICUBIC)` on an RGB uint8 image, bit for bit: horizontal
-/// pass first (only over the rows the vertical pass reads), then vertical; a pass whose size is
-/// unchanged is skipped, and an unchanged image is copied.
+/// `PIL.Image.resize((width, height), BICUBIC)` on an RGB uint8 image, bit for bit. Two separable
+/// passes, each rounding to uint8; a pass whose size is unchanged is skipped, and an unchanged
+/// image is copied.
 pub fn resize_bicubic(img: &RgbImage, width: usize, height: usize) -> RgbImage {
     let (in_w, in_h) = (img.width() as usize, img.height() as usize);
-    if (in_w, in_h) == (width, height) {
-        return img.clone();
-    }
-    let vertical = coefficients(in_h, height);
-    let (first_row, last_row) = if in_h != height {
-        let last = vertical.starts[height - 1] + vertical.weights[height - 1].len();
-        (vertical.starts[0], last)
-    } else {
-        (0, in_h)
+    let horizontal = |im: &RgbImage| {
+        if im.width() as usize == width {
+            im.clone()
+        } else {
+            resample_horizontal(im, width)
+        }
     };
+    let vertical = |im: &RgbImage| {
+        if im.height() as usize == height {
+            im.clone()
+        } else {
+            resample_vertical(im, height)
+        }
+    };
+    // The intermediate image is rounded to uint8, so the pass order changes the result. Pillow
+    // 13 (the reference) runs the vertical pass first when it shrinks the height by more than
+    // twice what the horizontal pass takes off the width, and horizontally first otherwise (as
+    // Pillow <= 12 always does). Rule measured against Pillow 13.0.0 on random sizes, including
+    // the boundary, with no mismatch.
+    let shrinks_height_more =
+        height < in_h && (in_h - height) as i64 > 2 * (in_w as i64 - width as i64);
+    if shrinks_height_more {
+        horizontal(&vertical(img))
+    } else {
+        vertical(&horizontal(img))
+    }
+}
+
+fn resample_horizontal(img: &RgbImage, width: usize) -> RgbImage {
+    let (in_w, rows) = (img.width() as usize, img.height() as usize);
+    let coeffs = coefficients(in_w, width);
     let src = img.as_raw();
-    // Horizontal pass into rows first_row..last_row.
-    let (mid, mid_w, mid_first) = if in_w != width {
-        let horizontal = coefficients(in_w, width);
-        let rows = last_row - first_row;
-        let mut mid = vec![0u8; rows * width * 3];
-        for y in 0..rows {
-            let src_row = &src[(y + first_row) * in_w * 3..(y + first_row + 1) * in_w * 3];
-            for xx in 0..width {
-                let (start, w) = (horizontal.starts[xx], &horizontal.weights[xx]);
-                for c in 0..3 {
-                    let samples = (0..w.len()).map(|k| src_row[(start + k) * 3 + c]);
-                    mid[(y * width + xx) * 3 + c] = convolve(samples, w);
-                }
-            }
-        }
-        (mid, width, first_row)
-    } else {
-        (src.clone(), in_w, 0)
-    };
-    if in_h == height {
-        return RgbImage::from_raw(width as u32, height as u32, mid)
-            .expect("buffer size matches the image size");
-    }
-    let mut out = vec![0u8; height * mid_w * 3];
-    for yy in 0..height {
-        let (start, w) = (vertical.starts[yy] - mid_first, &vertical.weights[yy]);
-        for x in 0..mid_w {
+    let mut out = vec![0u8; rows * width * 3];
+    for y in 0..rows {
+        let src_row = &src[y * in_w * 3..(y + 1) * in_w * 3];
+        for xx in 0..width {
+            let (start, w) = (coeffs.starts[xx], &coeffs.weights[xx]);
             for c in 0..3 {
-                let samples = (0..w.len()).map(|k| mid[((start + k) * mid_w + x) * 3 + c]);
-                out[(yy * mid_w + x) * 3 + c] = convolve(samples, w);
+                let samples = (0..w.len()).map(|k| src_row[(start + k) * 3 + c]);
+                out[(y * width + xx) * 3 + c] = convolve(samples, w);
             }
         }
     }
-    RgbImage::from_raw(mid_w as u32, height as u32, out)
-        .expect("buffer size matches the image size")
+    RgbImage::from_raw(width as u32, rows as u32, out).expect("buffer size matches the image size")
+}
+
+fn resample_vertical(img: &RgbImage, height: usize) -> RgbImage {
+    let (cols, in_h) = (img.width() as usize, img.height() as usize);
+    let coeffs = coefficients(in_h, height);
+    let src = img.as_raw();
+    let mut out = vec![0u8; height * cols * 3];
+    for yy in 0..height {
+        let (start, w) = (coeffs.starts[yy], &coeffs.weights[yy]);
+        for x in 0..cols {
+            for c in 0..3 {
+                let samples = (0..w.len()).map(|k| src[((start + k) * cols + x) * 3 + c]);
+                out[(yy * cols + x) * 3 + c] = convolve(samples, w);
+            }
+        }
+    }
+    RgbImage::from_raw(cols as u32, height as u32, out).expect("buffer size matches the image size")
 }
 
 #[cfg(test)]
