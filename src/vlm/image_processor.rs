@@ -305,19 +305,35 @@ impl ImageProcessor {
         let (p, m, t) = (cfg.patch_size, cfg.merge_size, cfg.temporal_patch_size);
         let (width, height) = (img.width() as usize, img.height() as usize);
         let (grid_h, grid_w) = (height / p, width / p);
-        let normalised = self.normalise(img);
+        let table = self.normalisation_table();
+        let pixels = img.as_raw();
         let row_len = 3 * t * p * p;
         let mut out = vec![0f32; grid_h * grid_w * row_len];
-        let mut row = 0;
-        // Rows: merge blocks in raster order, then the m×m patches inside a block.
+        let mut rows = out.chunks_exact_mut(row_len);
+        // Rows: merge blocks in raster order, then the m×m patches inside a block. Columns:
+        // [c][t][py][px]; the temporal slices are copies (one image is one frame, repeated to
+        // fill temporal_patch_size).
         for bh in 0..grid_h / m {
             for bw in 0..grid_w / m {
                 for ih in 0..m {
                     for iw in 0..m {
                         let (y0, x0) = ((bh * m + ih) * p, (bw * m + iw) * p);
-                        let dst = &mut out[row * row_len..(row + 1) * row_len];
-                        write_patch(dst, &normalised, width, height, (y0, x0), p, t);
-                        row += 1;
+                        let dst = rows.next().expect("one row per patch");
+                        let slice = p * p;
+                        for c in 0..3 {
+                            let first = &mut dst[c * t * slice..(c * t + 1) * slice];
+                            for (py, line) in first.chunks_exact_mut(p).enumerate() {
+                                let src = ((y0 + py) * width + x0) * 3 + c;
+                                for (px, v) in line.iter_mut().enumerate() {
+                                    *v = table[c][pixels[src + px * 3] as usize];
+                                }
+                            }
+                            for ti in 1..t {
+                                let (done, rest) = dst.split_at_mut((c * t + ti) * slice);
+                                rest[..slice]
+                                    .copy_from_slice(&done[c * t * slice..(c * t + 1) * slice]);
+                            }
+                        }
                     }
                 }
             }
@@ -328,15 +344,13 @@ impl ImageProcessor {
         }
     }
 
-    /// Channel-first f32 planes, computed as transformers does: `f32(u8 as f64 * factor)`, then
-    /// `(x - mean) / std` in f32.
-    fn normalise(&self, img: &RgbImage) -> Vec<f32> {
+    /// The normalised value of every uint8 level, per channel, computed as transformers does:
+    /// `f32(u8 as f64 * rescale_factor)`, then `(x - mean) / std` in f32.
+    fn normalisation_table(&self) -> [[f32; 256]; 3] {
         let cfg = &self.cfg;
-        let plane = img.width() as usize * img.height() as usize;
-        let mut planes = vec![0f32; 3 * plane];
-        for (i, px) in img.pixels().enumerate() {
-            for c in 0..3 {
-                let v = px.0[c];
+        let mut table = [[0f32; 256]; 3];
+        for (c, row) in table.iter_mut().enumerate() {
+            for (v, out) in row.iter_mut().enumerate() {
                 let mut x = if cfg.do_rescale {
                     (v as f64 * cfg.rescale_factor) as f32
                 } else {
@@ -345,34 +359,10 @@ impl ImageProcessor {
                 if cfg.do_normalize {
                     x = (x - cfg.image_mean[c]) / cfg.image_std[c];
                 }
-                planes[c * plane + i] = x;
+                *out = x;
             }
         }
-        planes
-    }
-}
-
-/// One flattened patch: `[c][t][py][px]`; the temporal slices are copies (one image = one frame,
-/// padded to `temporal_patch_size` by repeating it).
-fn write_patch(
-    dst: &mut [f32],
-    planes: &[f32],
-    width: usize,
-    height: usize,
-    (y0, x0): (usize, usize),
-    p: usize,
-    t: usize,
-) {
-    let plane = width * height;
-    let mut k = 0;
-    for c in 0..3 {
-        for _ in 0..t {
-            for py in 0..p {
-                let start = c * plane + (y0 + py) * width + x0;
-                dst[k..k + p].copy_from_slice(&planes[start..start + p]);
-                k += p;
-            }
-        }
+        table
     }
 }
 
@@ -494,17 +484,12 @@ fn to_fixed(w: f64) -> i32 {
     }
 }
 
-/// Rounds (the accumulator starts at one half) and clips to 0..=255.
+/// The accumulators start at one half, so the final shift rounds.
+const HALF: i32 = 1 << (PRECISION_BITS - 1);
+
+/// Drops the fixed-point fraction and clips to 0..=255.
 fn clip8(acc: i32) -> u8 {
     (acc >> PRECISION_BITS).clamp(0, 255) as u8
-}
-
-fn convolve(samples: impl Iterator<Item = u8>, weights: &[i32]) -> u8 {
-    let mut acc: i32 = 1 << (PRECISION_BITS - 1);
-    for (s, w) in samples.zip(weights) {
-        acc += s as i32 * w;
-    }
-    clip8(acc)
 }
 
 /// `PIL.Image.resize((width, height), BICUBIC)` on an RGB uint8 image, bit for bit. Two separable
@@ -543,15 +528,23 @@ pub fn resize_bicubic(img: &RgbImage, width: usize, height: usize) -> RgbImage {
 fn resample_horizontal(img: &RgbImage, width: usize) -> RgbImage {
     let (in_w, rows) = (img.width() as usize, img.height() as usize);
     let coeffs = coefficients(in_w, width);
-    let src = img.as_raw();
     let mut out = vec![0u8; rows * width * 3];
-    for y in 0..rows {
-        let src_row = &src[y * in_w * 3..(y + 1) * in_w * 3];
-        for xx in 0..width {
-            let (start, w) = (coeffs.starts[xx], &coeffs.weights[xx]);
+    for (src_row, out_row) in img
+        .as_raw()
+        .chunks_exact(in_w * 3)
+        .zip(out.chunks_exact_mut(width * 3))
+    {
+        for (xx, px) in out_row.chunks_exact_mut(3).enumerate() {
+            let (start, weights) = (coeffs.starts[xx], &coeffs.weights[xx]);
+            let taps = &src_row[start * 3..(start + weights.len()) * 3];
+            let mut acc = [HALF; 3];
+            for (tap, &w) in taps.chunks_exact(3).zip(weights) {
+                for c in 0..3 {
+                    acc[c] += tap[c] as i32 * w;
+                }
+            }
             for c in 0..3 {
-                let samples = (0..w.len()).map(|k| src_row[(start + k) * 3 + c]);
-                out[(y * width + xx) * 3 + c] = convolve(samples, w);
+                px[c] = clip8(acc[c]);
             }
         }
     }
@@ -562,14 +555,22 @@ fn resample_vertical(img: &RgbImage, height: usize) -> RgbImage {
     let (cols, in_h) = (img.width() as usize, img.height() as usize);
     let coeffs = coefficients(in_h, height);
     let src = img.as_raw();
-    let mut out = vec![0u8; height * cols * 3];
-    for yy in 0..height {
-        let (start, w) = (coeffs.starts[yy], &coeffs.weights[yy]);
-        for x in 0..cols {
-            for c in 0..3 {
-                let samples = (0..w.len()).map(|k| src[((start + k) * cols + x) * 3 + c]);
-                out[(yy * cols + x) * 3 + c] = convolve(samples, w);
+    let line = cols * 3;
+    let mut out = vec![0u8; height * line];
+    // Whole input rows times one weight each, accumulated: same integer sums as PIL's
+    // per-pixel loop, in memory order.
+    let mut acc = vec![0i32; line];
+    for (yy, out_row) in out.chunks_exact_mut(line).enumerate() {
+        let (start, weights) = (coeffs.starts[yy], &coeffs.weights[yy]);
+        acc.fill(HALF);
+        for (k, &w) in weights.iter().enumerate() {
+            let row = &src[(start + k) * line..(start + k + 1) * line];
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += v as i32 * w;
             }
+        }
+        for (o, &a) in out_row.iter_mut().zip(&acc) {
+            *o = clip8(a);
         }
     }
     RgbImage::from_raw(cols as u32, height as u32, out).expect("buffer size matches the image size")
