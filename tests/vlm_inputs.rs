@@ -346,6 +346,9 @@ fn bad_images_are_errors() {
     let err = processor.preprocess(&sliver).unwrap_err();
     assert!(format!("{err:#}").contains("aspect ratio"), "{err:#}");
     assert!(PreprocessorConfig::from_file("tests/fixtures/vlm/no_such_checkpoint").is_err());
+    // patchify takes only sizes smart_resize can produce.
+    let err = processor.patchify(&RgbImage::new(30, 28)).unwrap_err();
+    assert!(format!("{err:#}").contains("multiples of 28"), "{err:#}");
 }
 
 // ------------------------------------------------------------------------------------------------

@@ -296,14 +296,20 @@ impl ImageProcessor {
 
     pub fn preprocess(&self, img: &DynamicImage) -> Result<ProcessedImage> {
         let resized = self.resize(img)?;
-        Ok(self.patchify(&resized))
+        self.patchify(&resized)
     }
 
-    /// Rescale, normalise and flatten an image already at its target size.
-    pub fn patchify(&self, img: &RgbImage) -> ProcessedImage {
+    /// Rescale, normalise and flatten an image already at its target size (both sides multiples
+    /// of `patch_size * merge_size`, as `resize` returns them).
+    pub fn patchify(&self, img: &RgbImage) -> Result<ProcessedImage> {
         let cfg = &self.cfg;
         let (p, m, t) = (cfg.patch_size, cfg.merge_size, cfg.temporal_patch_size);
         let (width, height) = (img.width() as usize, img.height() as usize);
+        let f = cfg.factor();
+        ensure!(
+            width > 0 && height > 0 && width.is_multiple_of(f) && height.is_multiple_of(f),
+            "cannot patchify a {width}x{height} image: both sides must be positive multiples of {f}"
+        );
         let (grid_h, grid_w) = (height / p, width / p);
         let table = self.normalisation_table();
         let pixels = img.as_raw();
@@ -338,10 +344,10 @@ impl ImageProcessor {
                 }
             }
         }
-        ProcessedImage {
+        Ok(ProcessedImage {
             pixel_values: out,
             grid_thw: [1, grid_h, grid_w],
-        }
+        })
     }
 
     /// The normalised value of every uint8 level, per channel, computed as transformers does:
