@@ -9,6 +9,10 @@
 //!   LLM tokens, and the text is tokenised without adding special tokens (the template already has
 //!   them; Qwen tokenizers add none anyway).
 //! - Special-token ids are looked up in the tokenizer, never hard-coded.
+//!
+//! Known differences from Jinja2 that Qwen-style templates do not hit: maps iterate in key order
+//! (Python dicts keep insertion order), booleans print as `true`/`false` (Python: `True`/`False`),
+//! and `strftime_now` is not provided.
 
 use std::path::{Path, PathBuf};
 
