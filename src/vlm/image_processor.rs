@@ -296,47 +296,67 @@ impl ImageProcessor {
 
     pub fn preprocess(&self, img: &DynamicImage) -> Result<ProcessedImage> {
         let resized = self.resize(img)?;
-        Ok(self.patchify(&resized))
+        self.patchify(&resized)
     }
 
-    /// Rescale, normalise and flatten an image already at its target size.
-    pub fn patchify(&self, img: &RgbImage) -> ProcessedImage {
+    /// Rescale, normalise and flatten an image already at its target size (both sides multiples
+    /// of `patch_size * merge_size`, as `resize` returns them).
+    pub fn patchify(&self, img: &RgbImage) -> Result<ProcessedImage> {
         let cfg = &self.cfg;
         let (p, m, t) = (cfg.patch_size, cfg.merge_size, cfg.temporal_patch_size);
         let (width, height) = (img.width() as usize, img.height() as usize);
+        let f = cfg.factor();
+        ensure!(
+            width > 0 && height > 0 && width.is_multiple_of(f) && height.is_multiple_of(f),
+            "cannot patchify a {width}x{height} image: both sides must be positive multiples of {f}"
+        );
         let (grid_h, grid_w) = (height / p, width / p);
-        let normalised = self.normalise(img);
+        let table = self.normalisation_table();
+        let pixels = img.as_raw();
         let row_len = 3 * t * p * p;
         let mut out = vec![0f32; grid_h * grid_w * row_len];
-        let mut row = 0;
-        // Rows: merge blocks in raster order, then the m×m patches inside a block.
+        let mut rows = out.chunks_exact_mut(row_len);
+        // Rows: merge blocks in raster order, then the m×m patches inside a block. Columns:
+        // [c][t][py][px]; the temporal slices are copies (one image is one frame, repeated to
+        // fill temporal_patch_size).
         for bh in 0..grid_h / m {
             for bw in 0..grid_w / m {
                 for ih in 0..m {
                     for iw in 0..m {
                         let (y0, x0) = ((bh * m + ih) * p, (bw * m + iw) * p);
-                        let dst = &mut out[row * row_len..(row + 1) * row_len];
-                        write_patch(dst, &normalised, width, height, (y0, x0), p, t);
-                        row += 1;
+                        let dst = rows.next().expect("one row per patch");
+                        let slice = p * p;
+                        for c in 0..3 {
+                            let first = &mut dst[c * t * slice..(c * t + 1) * slice];
+                            for (py, line) in first.chunks_exact_mut(p).enumerate() {
+                                let src = ((y0 + py) * width + x0) * 3 + c;
+                                for (px, v) in line.iter_mut().enumerate() {
+                                    *v = table[c][pixels[src + px * 3] as usize];
+                                }
+                            }
+                            for ti in 1..t {
+                                let (done, rest) = dst.split_at_mut((c * t + ti) * slice);
+                                rest[..slice]
+                                    .copy_from_slice(&done[c * t * slice..(c * t + 1) * slice]);
+                            }
+                        }
                     }
                 }
             }
         }
-        ProcessedImage {
+        Ok(ProcessedImage {
             pixel_values: out,
             grid_thw: [1, grid_h, grid_w],
-        }
+        })
     }
 
-    /// Channel-first f32 planes, computed as transformers does: `f32(u8 as f64 * factor)`, then
-    /// `(x - mean) / std` in f32.
-    fn normalise(&self, img: &RgbImage) -> Vec<f32> {
+    /// The normalised value of every uint8 level, per channel, computed as transformers does:
+    /// `f32(u8 as f64 * rescale_factor)`, then `(x - mean) / std` in f32.
+    fn normalisation_table(&self) -> [[f32; 256]; 3] {
         let cfg = &self.cfg;
-        let plane = img.width() as usize * img.height() as usize;
-        let mut planes = vec![0f32; 3 * plane];
-        for (i, px) in img.pixels().enumerate() {
-            for c in 0..3 {
-                let v = px.0[c];
+        let mut table = [[0f32; 256]; 3];
+        for (c, row) in table.iter_mut().enumerate() {
+            for (v, out) in row.iter_mut().enumerate() {
                 let mut x = if cfg.do_rescale {
                     (v as f64 * cfg.rescale_factor) as f32
                 } else {
@@ -345,34 +365,10 @@ impl ImageProcessor {
                 if cfg.do_normalize {
                     x = (x - cfg.image_mean[c]) / cfg.image_std[c];
                 }
-                planes[c * plane + i] = x;
+                *out = x;
             }
         }
-        planes
-    }
-}
-
-/// One flattened patch: `[c][t][py][px]`; the temporal slices are copies (one image = one frame,
-/// padded to `temporal_patch_size` by repeating it).
-fn write_patch(
-    dst: &mut [f32],
-    planes: &[f32],
-    width: usize,
-    height: usize,
-    (y0, x0): (usize, usize),
-    p: usize,
-    t: usize,
-) {
-    let plane = width * height;
-    let mut k = 0;
-    for c in 0..3 {
-        for _ in 0..t {
-            for py in 0..p {
-                let start = c * plane + (y0 + py) * width + x0;
-                dst[k..k + p].copy_from_slice(&planes[start..start + p]);
-                k += p;
-            }
-        }
+        table
     }
 }
 
@@ -421,8 +417,9 @@ fn to_rgb(img: &DynamicImage, convert: bool) -> Result<RgbImage> {
     Ok(out)
 }
 
-/// PIL `alpha_composite(white, src)` for one channel, in the 8-bit fixed point of its SIMD path
-/// (`(src*a + 255*(255-a) + 128) / 255` with the shift-divide).
+/// PIL `alpha_composite(white, src)` for one channel: `(src*a + 255*(255-a) + 128) / 255` with
+/// PIL's shift-divide. Over an opaque white background PIL's SIMD and scalar paths give the same
+/// result for every (value, alpha) pair, and so does this.
 fn over_white(value: u32, alpha: u32) -> u8 {
     let v = value * alpha + 255 * (255 - alpha) + 128;
     ((v + (v >> 8)) >> 8) as u8
@@ -493,70 +490,96 @@ fn to_fixed(w: f64) -> i32 {
     }
 }
 
-/// Rounds (the accumulator starts at one half) and clips to 0..=255.
+/// The accumulators start at one half, so the final shift rounds.
+const HALF: i32 = 1 << (PRECISION_BITS - 1);
+
+/// Drops the fixed-point fraction and clips to 0..=255.
 fn clip8(acc: i32) -> u8 {
     (acc >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
-fn convolve(samples: impl Iterator<Item = u8>, weights: &[i32]) -> u8 {
-    let mut acc: i32 = 1 << (PRECISION_BITS - 1);
-    for (s, w) in samples.zip(weights) {
-        acc += s as i32 * w;
-    }
-    clip8(acc)
-}
-
-/// `PIL.Image.resize((width, height), BICUBIC)` on an RGB uint8 image, bit for bit: horizontal
-/// pass first (only over the rows the vertical pass reads), then vertical; a pass whose size is
-/// unchanged is skipped, and an unchanged image is copied.
+/// `PIL.Image.resize((width, height), BICUBIC)` on an RGB uint8 image, bit for bit. Two separable
+/// passes, each rounding to uint8; a pass whose size is unchanged is skipped, and an unchanged
+/// image is copied.
 pub fn resize_bicubic(img: &RgbImage, width: usize, height: usize) -> RgbImage {
     let (in_w, in_h) = (img.width() as usize, img.height() as usize);
-    if (in_w, in_h) == (width, height) {
-        return img.clone();
-    }
-    let vertical = coefficients(in_h, height);
-    let (first_row, last_row) = if in_h != height {
-        let last = vertical.starts[height - 1] + vertical.weights[height - 1].len();
-        (vertical.starts[0], last)
-    } else {
-        (0, in_h)
+    let horizontal = |im: &RgbImage| {
+        if im.width() as usize == width {
+            im.clone()
+        } else {
+            resample_horizontal(im, width)
+        }
     };
-    let src = img.as_raw();
-    // Horizontal pass into rows first_row..last_row.
-    let (mid, mid_w, mid_first) = if in_w != width {
-        let horizontal = coefficients(in_w, width);
-        let rows = last_row - first_row;
-        let mut mid = vec![0u8; rows * width * 3];
-        for y in 0..rows {
-            let src_row = &src[(y + first_row) * in_w * 3..(y + first_row + 1) * in_w * 3];
-            for xx in 0..width {
-                let (start, w) = (horizontal.starts[xx], &horizontal.weights[xx]);
+    let vertical = |im: &RgbImage| {
+        if im.height() as usize == height {
+            im.clone()
+        } else {
+            resample_vertical(im, height)
+        }
+    };
+    // The intermediate image is rounded to uint8, so the pass order changes the result. Pillow
+    // 13 (the reference) runs the vertical pass first when it shrinks the height by more than
+    // twice what the horizontal pass takes off the width, and horizontally first otherwise (as
+    // Pillow <= 12 always does). Rule measured against Pillow 13.0.0 on random sizes, including
+    // the boundary, with no mismatch.
+    let shrinks_height_more =
+        height < in_h && (in_h - height) as i64 > 2 * (in_w as i64 - width as i64);
+    if shrinks_height_more {
+        horizontal(&vertical(img))
+    } else {
+        vertical(&horizontal(img))
+    }
+}
+
+fn resample_horizontal(img: &RgbImage, width: usize) -> RgbImage {
+    let (in_w, rows) = (img.width() as usize, img.height() as usize);
+    let coeffs = coefficients(in_w, width);
+    let mut out = vec![0u8; rows * width * 3];
+    for (src_row, out_row) in img
+        .as_raw()
+        .chunks_exact(in_w * 3)
+        .zip(out.chunks_exact_mut(width * 3))
+    {
+        for (xx, px) in out_row.chunks_exact_mut(3).enumerate() {
+            let (start, weights) = (coeffs.starts[xx], &coeffs.weights[xx]);
+            let taps = &src_row[start * 3..(start + weights.len()) * 3];
+            let mut acc = [HALF; 3];
+            for (tap, &w) in taps.chunks_exact(3).zip(weights) {
                 for c in 0..3 {
-                    let samples = (0..w.len()).map(|k| src_row[(start + k) * 3 + c]);
-                    mid[(y * width + xx) * 3 + c] = convolve(samples, w);
+                    acc[c] += tap[c] as i32 * w;
                 }
             }
-        }
-        (mid, width, first_row)
-    } else {
-        (src.clone(), in_w, 0)
-    };
-    if in_h == height {
-        return RgbImage::from_raw(width as u32, height as u32, mid)
-            .expect("buffer size matches the image size");
-    }
-    let mut out = vec![0u8; height * mid_w * 3];
-    for yy in 0..height {
-        let (start, w) = (vertical.starts[yy] - mid_first, &vertical.weights[yy]);
-        for x in 0..mid_w {
             for c in 0..3 {
-                let samples = (0..w.len()).map(|k| mid[((start + k) * mid_w + x) * 3 + c]);
-                out[(yy * mid_w + x) * 3 + c] = convolve(samples, w);
+                px[c] = clip8(acc[c]);
             }
         }
     }
-    RgbImage::from_raw(mid_w as u32, height as u32, out)
-        .expect("buffer size matches the image size")
+    RgbImage::from_raw(width as u32, rows as u32, out).expect("buffer size matches the image size")
+}
+
+fn resample_vertical(img: &RgbImage, height: usize) -> RgbImage {
+    let (cols, in_h) = (img.width() as usize, img.height() as usize);
+    let coeffs = coefficients(in_h, height);
+    let src = img.as_raw();
+    let line = cols * 3;
+    let mut out = vec![0u8; height * line];
+    // Whole input rows times one weight each, accumulated: same integer sums as PIL's
+    // per-pixel loop, in memory order.
+    let mut acc = vec![0i32; line];
+    for (yy, out_row) in out.chunks_exact_mut(line).enumerate() {
+        let (start, weights) = (coeffs.starts[yy], &coeffs.weights[yy]);
+        acc.fill(HALF);
+        for (k, &w) in weights.iter().enumerate() {
+            let row = &src[(start + k) * line..(start + k + 1) * line];
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += v as i32 * w;
+            }
+        }
+        for (o, &a) in out_row.iter_mut().zip(&acc) {
+            *o = clip8(a);
+        }
+    }
+    RgbImage::from_raw(cols as u32, height as u32, out).expect("buffer size matches the image size")
 }
 
 #[cfg(test)]
