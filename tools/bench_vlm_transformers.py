@@ -8,8 +8,9 @@ vision layers, with random weights from a fixed seed, is written once to --check
 shape: a 526x330 frame and two 640x480 masks (grids 24x38, 34x46, 34x46: 1010 image tokens)
 plus 174 text tokens, 1190 prompt tokens.
 
-Reported per dtype and batch size: vision seconds, prefill seconds (vision + decoder over the
-prompt, logits at the last position only, as generate does) and decode seconds per step.
+Reported per dtype and batch size, from one generate call each: vision seconds, prefill seconds
+(vision + decoder over the prompt, logits at the last position only, as generate computes them)
+and decode seconds per step (the mean over the following steps).
 
     python tools/bench_vlm_transformers.py --checkpoint /tmp/qwen25vl_3b_4l \
         --candle-bin target/debug/bench_vlm
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+from transformers import LogitsProcessor, LogitsProcessorList, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
 GRIDS = [[1, 24, 38], [1, 34, 46], [1, 34, 46]]
 PREFIX_TEXT_TOKENS = 20
@@ -51,16 +52,17 @@ def build_checkpoint(path: Path) -> None:
     model.save_pretrained(str(path), safe_serialization=True)
 
 
-def lkalert_inputs(cfg, batch: int) -> dict:
+def lkalert_inputs(cfg, batch: int, grids=None) -> dict:
     """The token layout bench_vlm builds: text, each image in vision_start/end, text."""
+    grids = grids or GRIDS
     def text_token(i: int) -> int:
         return 1000 + (i * 7919) % 100_000
 
     ids = [text_token(i) for i in range(PREFIX_TEXT_TOKENS)]
-    for t, h, w in GRIDS:
+    for t, h, w in grids:
         ids += [cfg.vision_start_token_id] + [cfg.image_token_id] * (t * h * w // 4) + [cfg.vision_end_token_id]
     ids += [text_token(PREFIX_TEXT_TOKENS + i) for i in range(SUFFIX_TEXT_TOKENS)]
-    patches = sum(t * h * w for t, h, w in GRIDS)
+    patches = sum(t * h * w for t, h, w in grids)
     i = np.arange(patches * 1176, dtype=np.int64)
     pixels = ((i * 2654435761) % 1000).astype(np.float32) / 500.0 - 1.0
     input_ids = torch.tensor([ids] * batch)
@@ -69,14 +71,19 @@ def lkalert_inputs(cfg, batch: int) -> dict:
         attention_mask=torch.ones_like(input_ids),
         mm_token_type_ids=(input_ids == cfg.image_token_id).int(),
         pixel_values=torch.from_numpy(pixels.reshape(patches, 1176)).repeat(batch, 1),
-        image_grid_thw=torch.tensor(GRIDS * batch),
+        image_grid_thw=torch.tensor(grids * batch),
     )
 
 
-def timed(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
+class StepClock(LogitsProcessor):
+    """Called once per generated token: the gaps between calls are the decode steps."""
+
+    def __init__(self):
+        self.times = []
+
+    def __call__(self, input_ids, scores):
+        self.times.append(time.perf_counter())
+        return scores
 
 
 def bench_transformers(path: Path, dtype: str, batches: list[int], steps: int, repeats: int) -> list[dict]:
@@ -84,33 +91,34 @@ def bench_transformers(path: Path, dtype: str, batches: list[int], steps: int, r
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
         str(path), dtype=torch_dtype, attn_implementation="eager").eval()
     inner = model.model
+    vision_times = []
+    vision_start = []
+    inner.visual.register_forward_pre_hook(lambda *_: vision_start.append(time.perf_counter()))
+    inner.visual.register_forward_hook(lambda *_: vision_times.append(time.perf_counter() - vision_start[-1]))
     rows = []
     with torch.inference_mode():
-        for n, batch in enumerate(batches):
+        # Warm-up on a small input that still touches every weight.
+        warm = lkalert_inputs(model.config, 1, [[1, 4, 4]])
+        warm["pixel_values"] = warm["pixel_values"].to(torch_dtype)
+        model.generate(**warm, do_sample=False, max_new_tokens=2, min_new_tokens=2)
+        for batch in batches:
             inputs = lkalert_inputs(model.config, batch)
-            pv = inputs["pixel_values"].to(torch_dtype)
-            common = dict(inputs, pixel_values=pv)
-
-            def vision():
-                inner.get_image_features(pv, inputs["image_grid_thw"])
-
-            def prefill():
+            inputs["pixel_values"] = inputs["pixel_values"].to(torch_dtype)
+            best = None
+            for _ in range(repeats):
+                # One generate call: prompt forward (vision + decoder, last-position logits),
+                # then `steps` decode steps, each timed by the logits-processor clock.
                 inner.rope_deltas = None
-                model(**common, logits_to_keep=1)
-
-            def generate(new: int):
-                inner.rope_deltas = None
-                model.generate(**common, do_sample=False, max_new_tokens=new, min_new_tokens=new)
-
-            if n == 0:
-                prefill()  # warm-up
-            vision_s = min(timed(vision) for _ in range(repeats))
-            prefill_s = min(timed(prefill) for _ in range(repeats))
-            one = min(timed(lambda: generate(1)) for _ in range(repeats))
-            many = min(timed(lambda: generate(1 + steps)) for _ in range(repeats))
+                clock = StepClock()
+                start = time.perf_counter()
+                model.generate(**inputs, do_sample=False, max_new_tokens=1 + steps, min_new_tokens=1 + steps,
+                               logits_processor=LogitsProcessorList([clock]))
+                t = clock.times
+                run = dict(vision_s=vision_times[-1], prefill_s=t[0] - start,
+                           decode_s_per_step=(t[-1] - t[0]) / (len(t) - 1))
+                best = run if best is None else {k: min(best[k], run[k]) for k in run}
             rows.append(dict(impl="transformers", dtype=dtype, batch=batch,
-                             prompt_tokens=int(inputs["input_ids"].shape[1]), vision_s=vision_s,
-                             prefill_s=prefill_s, decode_s_per_step=(many - one) / steps))
+                             prompt_tokens=int(inputs["input_ids"].shape[1]), **best))
             print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -122,7 +130,7 @@ def main() -> None:
     ap.add_argument("--dtype", action="append", choices=["f32", "bf16"])
     ap.add_argument("--batch", action="append", type=int)
     ap.add_argument("--steps", type=int, default=8)
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -131,16 +139,16 @@ def main() -> None:
     build_checkpoint(args.checkpoint)
     rows = []
     for dtype in dtypes:
-        rows += bench_transformers(args.checkpoint, dtype, batches, args.steps, args.repeats)
-        if args.candle_bin:
-            cmd = [str(args.candle_bin), "--model", str(args.checkpoint), "--dtype", dtype,
-                   "--steps", str(args.steps), "--repeats", str(args.repeats)]
-            for b in batches:
-                cmd += ["--batch", str(b)]
-            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-            for line in out.splitlines():
-                rows.append(json.loads(line))
-                print(line, flush=True)
+        for b in batches:
+            # Interleaved per setting, so both see the same machine load.
+            rows += bench_transformers(args.checkpoint, dtype, [b], args.steps, args.repeats)
+            if args.candle_bin:
+                cmd = [str(args.candle_bin), "--model", str(args.checkpoint), "--dtype", dtype,
+                       "--batch", str(b), "--steps", str(args.steps), "--repeats", str(args.repeats)]
+                out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+                for line in out.splitlines():
+                    rows.append(json.loads(line))
+                    print(line, flush=True)
     print("\n| dtype | batch | stage | transformers (s) | candle (s) | candle / transformers |")
     print("|---|---|---|---|---|---|")
     for dtype in dtypes:

@@ -33,7 +33,7 @@ fn parse_args() -> Result<Args> {
         dtypes: Vec::new(),
         batches: Vec::new(),
         steps: 8,
-        repeats: 2,
+        repeats: 1,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -66,11 +66,11 @@ fn parse_args() -> Result<Args> {
 
 /// The same token layout the transformers script builds: text, then each image wrapped in
 /// vision_start/end, then text. Text ids are arbitrary ordinary tokens.
-fn lkalert_prompt(model: &Qwen2Vl) -> PromptInput {
+fn lkalert_prompt(model: &Qwen2Vl, grids: &[[usize; 3]]) -> PromptInput {
     let cfg = &model.config;
     let text_token = |i: usize| (1000 + (i * 7919) % 100_000) as u32;
     let mut ids: Vec<u32> = (0..PREFIX_TEXT_TOKENS).map(text_token).collect();
-    for grid in GRIDS {
+    for &grid in grids {
         ids.push(cfg.vision_start_token_id);
         ids.extend(std::iter::repeat_n(
             cfg.image_token_id,
@@ -81,7 +81,7 @@ fn lkalert_prompt(model: &Qwen2Vl) -> PromptInput {
     ids.extend((0..SUFFIX_TEXT_TOKENS).map(|i| text_token(PREFIX_TEXT_TOKENS + i)));
     let patch_dim =
         cfg.vision.in_channels * cfg.vision.temporal_patch_size * cfg.vision.patch_size.pow(2);
-    let patches: usize = GRIDS.iter().map(|[t, h, w]| t * h * w).sum();
+    let patches: usize = grids.iter().map(|[t, h, w]| t * h * w).sum();
     // Deterministic values in the range of normalised pixels.
     let pixel_values = (0..patches * patch_dim)
         .map(|i| ((i * 2654435761usize) % 1000) as f32 / 500.0 - 1.0)
@@ -89,7 +89,7 @@ fn lkalert_prompt(model: &Qwen2Vl) -> PromptInput {
     PromptInput {
         input_ids: ids,
         pixel_values,
-        grids: GRIDS.to_vec(),
+        grids: grids.to_vec(),
     }
 }
 
@@ -98,21 +98,19 @@ fn main() -> Result<()> {
     let device = Device::Cpu;
     for &dtype in &args.dtypes {
         let model = Qwen2Vl::load(&args.model, None, dtype, &device)?;
-        let prompt = lkalert_prompt(&model);
+        let prompt = lkalert_prompt(&model, &GRIDS);
         // No stop tokens: every row decodes exactly `steps` more tokens.
         let tokens = DecodeTokens {
             stop: Vec::new(),
             yes: 0,
             no: 1,
         };
-        let mut warmed = false;
+        // Warm-up on a small input that still touches every weight.
+        let warm = lkalert_prompt(&model, &[[1, 4, 4]]);
+        greedy_batch(&model, &[warm], &[2], &tokens)?;
         for &batch in &args.batches {
             let prompts = vec![prompt.clone(); batch];
             let budgets = vec![args.steps + 1; batch];
-            if !warmed {
-                greedy_batch(&model, &prompts[..1], &[2], &tokens)?;
-                warmed = true;
-            }
             let (mut vision, mut prefill, mut decode) = (f64::MAX, f64::MAX, f64::MAX);
             for _ in 0..args.repeats {
                 let (_, t) = greedy_batch(&model, &prompts, &budgets, &tokens)?;

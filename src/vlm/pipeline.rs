@@ -216,3 +216,17 @@ impl Vlm {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The server shares one loaded model between its worker threads.
+    #[test]
+    fn vlm_can_be_shared_between_threads() {
+        fn shareable<T: Send + Sync>() {}
+        shareable::<Vlm>();
+        shareable::<Request>();
+        shareable::<Generation>();
+    }
+}
