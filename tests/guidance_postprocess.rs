@@ -120,6 +120,18 @@ fn empty_mask_has_no_lanes_and_bad_sizes_error() {
     );
     assert_eq!((s.lane_count, s.lane_pixels), (0, 0));
     assert_eq!(s.nearest_left_offset, None);
+    // Past max_cluster_pixels the mask is reported but not clustered.
+    let cfg = PostprocessConfig {
+        max_cluster_pixels: 3,
+        min_area: 0,
+        ..Default::default()
+    };
+    let c = cluster_lanes(&[1; 8], &[0.0; 32], 4, 4, 2, &cfg).unwrap();
+    let s = summarise(&c, 4, 2);
+    assert!(
+        s.clustering_skipped && s.lane_count == 0 && s.noise_pixels == 8,
+        "{s:?}"
+    );
     let err = cluster_lanes(&[0; 8], &[0.0; 31], 4, 4, 2, &Default::default())
         .err()
         .unwrap()

@@ -179,5 +179,6 @@ fn empty_summary() -> LaneSummary {
         nearest_left_offset: None,
         nearest_right_offset: None,
         lanes: vec![],
+        clustering_skipped: false,
     }
 }

@@ -15,6 +15,10 @@ pub struct PostprocessConfig {
     pub min_area: usize,
     pub dbscan_eps: f64,
     pub dbscan_min_samples: usize,
+    /// Masks with more lane pixels than this are not clustered (lane count 0, every pixel
+    /// noise, `clustering_skipped`): exact DBSCAN is superlinear and such masks are not lane
+    /// images (the OpenLKA sample's largest has ~10k of 131k pixels).
+    pub max_cluster_pixels: usize,
 }
 
 impl Default for PostprocessConfig {
@@ -23,6 +27,7 @@ impl Default for PostprocessConfig {
             min_area: 100,
             dbscan_eps: 0.35,
             dbscan_min_samples: 1000,
+            max_cluster_pixels: 30_000,
         }
     }
 }
@@ -189,35 +194,50 @@ pub fn dbscan(points: &[f32], dims: usize, eps: f64, min_samples: usize) -> Resu
         })
         .collect();
     let grid = Grid::new(&points, dims, eps);
+    let n = points.len();
     let eps2 = eps * eps;
-    // The core test is most of the work and independent per point: split it across threads.
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(8);
-    let chunk = points.len().div_ceil(threads).max(1);
-    let core: Vec<bool> = std::thread::scope(|scope| {
-        let (grid, points) = (&grid, &points);
-        let jobs: Vec<_> = (0..points.len())
-            .step_by(chunk)
-            .map(|start| {
-                scope.spawn(move || {
-                    (start..(start + chunk).min(points.len()))
-                        .map(|p| grid.count_within(points, p, eps2, min_samples) >= min_samples)
-                        .collect::<Vec<_>>()
+    // Per point, independent and most of the work, so split across threads: whether it is core
+    // (a cell of diagonal eps holding min_samples points makes all of them core at once) and,
+    // for the others, whether any core point can reach them (border) or none (noise).
+    let parallel = |f: &(dyn Fn(usize) -> bool + Sync)| -> Vec<bool> {
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |t| t.get())
+            .min(8);
+        let chunk = n.div_ceil(threads).max(1);
+        std::thread::scope(|scope| {
+            let jobs: Vec<_> = (0..n)
+                .step_by(chunk)
+                .map(|start| {
+                    scope.spawn(move || (start..(start + chunk).min(n)).map(f).collect::<Vec<_>>())
                 })
-            })
-            .collect();
-        jobs.into_iter()
-            .flat_map(|j| j.join().expect("core-point worker panicked"))
-            .collect()
+                .collect();
+            jobs.into_iter()
+                .flat_map(|j| j.join().expect("DBSCAN worker panicked"))
+                .collect()
+        })
+    };
+    let core = parallel(&|p| {
+        grid.members[grid.cell_of[p]].len() >= min_samples
+            || grid.count_within(&points, p, eps2, min_samples) >= min_samples
     });
+    let reachable = parallel(&|p| core[p] || grid.any_core_within(&points, &core, p, eps2));
 
-    let mut labels = vec![NOISE; points.len()];
-    // Per cell, the points no cluster has claimed yet: expansion only ever looks at these.
-    let mut pending = grid.members.clone();
+    let mut labels = vec![NOISE; n];
+    // Per cell, the points no cluster has claimed yet that some cluster will: expansion only
+    // ever looks at these, so noise is never revisited.
+    let mut pending: Vec<Vec<u32>> = grid
+        .members
+        .iter()
+        .map(|m| {
+            m.iter()
+                .copied()
+                .filter(|&q| reachable[q as usize])
+                .collect()
+        })
+        .collect();
     let mut stack = Vec::new();
     let mut cluster = 0;
-    for seed in 0..points.len() {
+    for seed in 0..n {
         if labels[seed] != NOISE || !core[seed] {
             continue;
         }
@@ -226,12 +246,16 @@ pub fn dbscan(points: &[f32], dims: usize, eps: f64, min_samples: usize) -> Resu
         stack.push(seed);
         while let Some(p) = stack.pop() {
             for &cell in &grid.neighbours[grid.cell_of[p]] {
-                if pending[cell].is_empty() || grid.reach(&points[p], cell, eps2) == Reach::None {
+                if pending[cell].is_empty() {
+                    continue;
+                }
+                let reach = grid.reach(&points[p], cell, eps2);
+                if reach == Reach::None {
                     continue;
                 }
                 pending[cell].retain(|&q| {
                     let q = q as usize;
-                    if distance2(&points[p], &points[q]) > eps2 {
+                    if reach == Reach::Some && distance2(&points[p], &points[q]) > eps2 {
                         return true;
                     }
                     labels[q] = cluster;
@@ -341,6 +365,19 @@ impl Grid {
         }
     }
 
+    /// Whether a core point lies within `eps` of point `p`.
+    fn any_core_within(&self, points: &[Point], core: &[bool], p: usize, eps2: f64) -> bool {
+        self.neighbours[self.cell_of[p]].iter().any(|&cell| {
+            match self.reach(&points[p], cell, eps2) {
+                Reach::None => false,
+                Reach::All => self.members[cell].iter().any(|&q| core[q as usize]),
+                Reach::Some => self.members[cell].iter().any(|&q| {
+                    core[q as usize] && distance2(&points[p], &points[q as usize]) <= eps2
+                }),
+            }
+        })
+    }
+
     /// Points within `eps` of point `p` (itself included), counting stops at `enough`.
     fn count_within(&self, points: &[Point], p: usize, eps2: f64, enough: usize) -> usize {
         let mut count = 0;
@@ -387,12 +424,16 @@ pub struct LaneSummary {
     pub nearest_left_offset: Option<f32>,
     pub nearest_right_offset: Option<f32>,
     pub lanes: Vec<Lane>,
+    /// The mask had more than `max_cluster_pixels` lane pixels and was not clustered.
+    pub clustering_skipped: bool,
 }
 
 /// The cleaned mask (0/1) and per-pixel lane labels (`-2` not a lane pixel, `-1` noise, `k`).
 pub struct Clustering {
     pub cleaned: Vec<u8>,
     pub labels: Vec<i32>,
+    /// See [`PostprocessConfig::max_cluster_pixels`].
+    pub skipped: bool,
 }
 
 /// Not a lane pixel, in [`Clustering::labels`].
@@ -418,7 +459,10 @@ pub fn cluster_lanes(
         remove_small_components(&close(binary, width, height), width, height, cfg.min_area);
     let lane: Vec<usize> = (0..cleaned.len()).filter(|&i| cleaned[i] != 0).collect();
     let mut labels = vec![BACKGROUND; cleaned.len()];
-    if !lane.is_empty() {
+    let skipped = lane.len() > cfg.max_cluster_pixels;
+    if skipped {
+        lane.iter().for_each(|&i| labels[i] = NOISE);
+    } else if !lane.is_empty() {
         let feats: Vec<f32> = lane
             .iter()
             .flat_map(|&i| embedding[i * dims..(i + 1) * dims].iter().copied())
@@ -431,7 +475,11 @@ pub fn cluster_lanes(
         )?;
         lane.iter().zip(clusters).for_each(|(&i, c)| labels[i] = c);
     }
-    Ok(Clustering { cleaned, labels })
+    Ok(Clustering {
+        cleaned,
+        labels,
+        skipped,
+    })
 }
 
 /// Lane count and per-side numbers from a clustering.
@@ -490,5 +538,6 @@ pub fn summarise(clustering: &Clustering, width: usize, height: usize) -> LaneSu
         nearest_left_offset: offsets(true),
         nearest_right_offset: offsets(false),
         lanes,
+        clustering_skipped: clustering.skipped,
     }
 }
