@@ -14,13 +14,14 @@ use base64::Engine as _;
 use lkalert::can::{Clip, PromptTemplate};
 use lkalert::server::config::ServerConfig;
 use lkalert::server::pipeline::{
-    ItemError, ItemOutput, ModelInfo, Pipeline, PreparedItem, StageTimings,
+    ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings,
 };
 use lkalert::server::RunningServer;
 use serde_json::{json, Value};
 
 const CLIP: &str = "../shared/data/openlka-failure-sample/CHEVROLET_SILVERADO/dc7716b32bf25574/0000006c--f420f7aa12/1--2";
 
+#[derive(Clone, Copy)]
 struct FixedCost {
     per_batch: Duration,
     per_item: Duration,
@@ -32,7 +33,11 @@ impl FixedCost {
     }
 }
 
-impl Pipeline for FixedCost {
+impl PipelineFactory for FixedCost {
+    fn build(&self, _worker: usize) -> anyhow::Result<Box<dyn Pipeline>> {
+        Ok(Box::new(*self))
+    }
+
     fn info(&self) -> ModelInfo {
         ModelInfo {
             name: "fixed-cost".into(),
@@ -48,8 +53,10 @@ impl Pipeline for FixedCost {
             max_new_tokens_limit: 64,
         }
     }
+}
 
-    fn run_batch(&self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+impl Pipeline for FixedCost {
+    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
         std::thread::sleep(self.cost(batch.len()));
         batch
             .iter()

@@ -10,6 +10,7 @@ use std::time::Duration;
 
 use futures::future::join_all;
 use lkalert::server::config::ServerConfig;
+use lkalert::server::pipeline::PipelineFactory as _;
 use serde_json::{json, Value};
 use server_support::*;
 
@@ -184,6 +185,8 @@ async fn model_panic_answers_its_batch_with_500_and_the_worker_is_replaced() {
     assert_eq!(r.status(), 200);
     let text = s.metrics().await;
     assert_eq!(metric(&text, "lkalert_worker_restarts_total"), 2.0);
+    // Each replacement got a fresh pipeline.
+    assert_eq!(s.controls.pipelines_built.load(Ordering::SeqCst), 3);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -283,4 +286,40 @@ async fn shutdown_under_load_answers_every_accepted_request() {
     );
     // The listener is closed.
     assert!(tokio::net::TcpStream::connect(addr).await.is_err());
+}
+
+/// A model that cannot load.
+struct Unloadable;
+
+impl lkalert::server::pipeline::PipelineFactory for Unloadable {
+    fn info(&self) -> lkalert::server::pipeline::ModelInfo {
+        TestFactory {
+            controls: Default::default(),
+        }
+        .info()
+    }
+
+    fn build(
+        &self,
+        _worker: usize,
+    ) -> anyhow::Result<Box<dyn lkalert::server::pipeline::Pipeline>> {
+        anyhow::bail!("weights file vlm/model.safetensors is truncated")
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pipeline_that_cannot_be_built_stops_the_start() {
+    let err = lkalert::server::RunningServer::start(
+        test_config(),
+        std::sync::Arc::new(Unloadable),
+        lkalert::can::PromptTemplate::default_template(),
+    )
+    .await
+    .err()
+    .expect("the server does not start");
+    let err = format!("{err:#}");
+    assert!(
+        err.contains("worker 0") && err.contains("truncated"),
+        "{err}"
+    );
 }

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 
 use crate::server::config::{ConfigArgs, ServerConfig};
 use crate::server::pack::ModelPack;
-use crate::server::pipeline::Pipeline;
+use crate::server::pipeline::PipelineFactory;
 use crate::server::RunningServer;
 
 #[derive(Debug, clap::Args)]
@@ -28,13 +28,14 @@ pub fn run(args: ServeArgs) -> Result<()> {
             "the embedded default model pack is not built into this binary yet; pass --model-pack DIR"
         ),
     };
-    let pipeline = build_pipeline(&pack, &config)?;
+    let factory = build_pipeline(&pack, &config)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-    runtime.block_on(serve(config, pipeline, pack))
+    runtime.block_on(serve(config, factory, pack))
 }
 
-/// Loads LaneNet and the VLM of `pack` into the pipeline the workers share.
-fn build_pipeline(pack: &ModelPack, _config: &ServerConfig) -> Result<Arc<dyn Pipeline>> {
+/// Loads LaneNet and the VLM of `pack` once; the factory gives each worker a pipeline sharing
+/// the weights (`config.threads_per_worker` sizes each worker's compute threads).
+fn build_pipeline(pack: &ModelPack, _config: &ServerConfig) -> Result<Arc<dyn PipelineFactory>> {
     bail!(
         "model pack `{}` is valid, but the model pipeline (LaneNet guidance → VLM) is not built \
          into this binary yet, so there is nothing to serve",
@@ -42,8 +43,12 @@ fn build_pipeline(pack: &ModelPack, _config: &ServerConfig) -> Result<Arc<dyn Pi
     )
 }
 
-async fn serve(config: ServerConfig, pipeline: Arc<dyn Pipeline>, pack: ModelPack) -> Result<()> {
-    let server = RunningServer::start(config, pipeline, pack.prompt).await?;
+async fn serve(
+    config: ServerConfig,
+    factory: Arc<dyn PipelineFactory>,
+    pack: ModelPack,
+) -> Result<()> {
+    let server = RunningServer::start(config, factory, pack.prompt).await?;
     shutdown_signal().await;
     server.shutdown();
     server.wait().await

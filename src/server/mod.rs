@@ -28,7 +28,7 @@ use api::types::{Limits, Readiness};
 use config::ServerConfig;
 use engine::{BatchPolicy, Engine};
 use metrics::Metrics;
-use pipeline::{ModelInfo, Pipeline};
+use pipeline::{ModelInfo, PipelineFactory};
 use validation::Validator;
 
 /// What every handler shares.
@@ -44,18 +44,18 @@ pub struct AppState {
 impl AppState {
     pub fn new(
         config: ServerConfig,
-        pipeline: Arc<dyn Pipeline>,
+        factory: Arc<dyn PipelineFactory>,
         prompt: PromptTemplate,
     ) -> Result<Self> {
         config.validate()?;
-        let model = pipeline.info();
+        let model = factory.info();
         let metrics = Arc::new(Metrics::new(config.max_batch_size));
         let policy = BatchPolicy {
             max_batch_size: config.max_batch_size,
             max_wait: Duration::from_millis(config.max_wait_ms),
         };
         let engine = Engine::start(
-            pipeline,
+            factory,
             config.workers,
             config.queue_capacity,
             policy,
@@ -141,14 +141,14 @@ impl RunningServer {
     /// Binds `config.bind` (port 0 picks a free port) and starts serving.
     pub async fn start(
         config: ServerConfig,
-        pipeline: Arc<dyn Pipeline>,
+        factory: Arc<dyn PipelineFactory>,
         prompt: PromptTemplate,
     ) -> Result<Self> {
         let listener = TcpListener::bind(config.bind)
             .await
             .with_context(|| format!("binding {}", config.bind))?;
         let addr = listener.local_addr()?;
-        let state = Arc::new(AppState::new(config, pipeline, prompt)?);
+        let state = Arc::new(AppState::new(config, factory, prompt)?);
         let (shutdown, signal) = watch::channel(false);
         let task = tokio::spawn(serve(listener, Arc::clone(&state), signal));
         tracing::info!(%addr, model = %state.model.name, untrained = state.model.untrained, "serving");

@@ -2,9 +2,11 @@
 //! and what it gets back.
 //!
 //! The real pipeline (LaneNet guidance, then the VLM, on the whole batch) implements
-//! [`Pipeline`]; the engine only batches, times, and answers. A pipeline is shared by all
-//! workers (`Send + Sync`): candle weights are read-only after loading, so workers share one
-//! copy rather than each owning one.
+//! [`Pipeline`], and a [`PipelineFactory`] makes one per worker; the engine only batches,
+//! times, and answers. The factory loads the weights once and hands each worker a pipeline
+//! sharing them (candle tensors are reference-counted, so a model clone is cheap), while
+//! per-worker mutable state such as KV caches lives in each pipeline (`&mut self`). A worker
+//! replaced after a panic gets a fresh pipeline, so no half-updated cache survives.
 
 use std::sync::Arc;
 
@@ -125,13 +127,20 @@ pub struct ModelInfo {
     pub max_new_tokens_limit: usize,
 }
 
-/// The model behind the service.
-pub trait Pipeline: Send + Sync + 'static {
-    fn info(&self) -> ModelInfo;
-
+/// One worker's model.
+pub trait Pipeline: Send {
     /// Runs one batch. Returns exactly one result per item, in order. A panic here is caught by
     /// the engine, answers every item of the batch with 500, and the worker is replaced.
-    fn run_batch(&self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>>;
+    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>>;
+}
+
+/// The loaded model, making a pipeline for each worker.
+pub trait PipelineFactory: Send + Sync + 'static {
+    fn info(&self) -> ModelInfo;
+
+    /// A pipeline for worker `worker`: called for every worker at start (an error stops the
+    /// server from starting) and again when a worker is replaced after a panic.
+    fn build(&self, worker: usize) -> anyhow::Result<Box<dyn Pipeline>>;
 }
 
 /// The parts of an answer text of the form `Yes. <reason>` / `No.`.

@@ -13,8 +13,8 @@ use image::{ImageFormat, Luma, RgbImage};
 use lkalert::can::{CanSnapshot, Clip, PromptTemplate};
 use lkalert::server::config::ServerConfig;
 use lkalert::server::pipeline::{
-    GuidanceOutput, GuidanceSummary, ItemError, ItemOutput, ModelInfo, Pipeline, PreparedItem,
-    StageTimings,
+    GuidanceOutput, GuidanceSummary, ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory,
+    PreparedItem, StageTimings,
 };
 use lkalert::server::RunningServer;
 use serde_json::Value;
@@ -34,6 +34,8 @@ pub struct Controls {
     /// Extra time each batch takes.
     pub batch_delay: Mutex<Duration>,
     pub batches_started: AtomicUsize,
+    /// Pipelines built: one per worker, plus one per replaced worker.
+    pub pipelines_built: AtomicUsize,
     /// Sizes of the batches run, and the vehicle ids of every item run.
     pub batch_sizes: Mutex<Vec<usize>>,
     pub vehicles_run: Mutex<Vec<Option<String>>>,
@@ -77,7 +79,19 @@ pub fn expected_probability(can: &CanSnapshot) -> f32 {
     (1.0 - can.op_lane_left_prob.min(can.op_lane_right_prob)) as f32
 }
 
-impl Pipeline for TestPipeline {
+/// Makes the test pipelines, one per worker.
+pub struct TestFactory {
+    pub controls: Arc<Controls>,
+}
+
+impl PipelineFactory for TestFactory {
+    fn build(&self, _worker: usize) -> anyhow::Result<Box<dyn Pipeline>> {
+        self.controls.pipelines_built.fetch_add(1, Ordering::SeqCst);
+        Ok(Box::new(TestPipeline {
+            controls: Arc::clone(&self.controls),
+        }))
+    }
+
     fn info(&self) -> ModelInfo {
         ModelInfo {
             name: "test-pipeline".into(),
@@ -93,8 +107,10 @@ impl Pipeline for TestPipeline {
             max_new_tokens_limit: 64,
         }
     }
+}
 
-    fn run_batch(&self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+impl Pipeline for TestPipeline {
+    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
         let c = &self.controls;
         c.batches_started.fetch_add(1, Ordering::SeqCst);
         c.batch_sizes.lock().unwrap().push(batch.len());
@@ -198,10 +214,10 @@ pub struct TestServer {
 impl TestServer {
     pub async fn start(config: ServerConfig) -> Self {
         let controls = Arc::new(Controls::default());
-        let pipeline = Arc::new(TestPipeline {
+        let factory = Arc::new(TestFactory {
             controls: Arc::clone(&controls),
         });
-        let server = RunningServer::start(config, pipeline, PromptTemplate::default_template())
+        let server = RunningServer::start(config, factory, PromptTemplate::default_template())
             .await
             .unwrap();
         let base = format!("http://{}", server.addr);

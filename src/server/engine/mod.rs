@@ -19,7 +19,7 @@ pub use queue::{Refused, Reservation};
 pub use worker::{ms_between, BatchPolicy};
 
 use crate::server::metrics::Metrics;
-use crate::server::pipeline::{Pipeline, PreparedItem};
+use crate::server::pipeline::{PipelineFactory, PreparedItem};
 use job::Job;
 use queue::JobQueue;
 use worker::WorkerPool;
@@ -35,17 +35,17 @@ pub type Slot = Reservation<Job>;
 
 impl Engine {
     pub fn start(
-        pipeline: Arc<dyn Pipeline>,
+        factory: Arc<dyn PipelineFactory>,
         workers: usize,
         queue_capacity: usize,
         policy: BatchPolicy,
         metrics: Arc<Metrics>,
-    ) -> std::io::Result<Self> {
+    ) -> anyhow::Result<Self> {
         let queue = JobQueue::new(queue_capacity);
         let pool = WorkerPool::start(
             workers,
             Arc::clone(&queue),
-            pipeline,
+            factory,
             Arc::clone(&metrics),
             policy,
         )?;

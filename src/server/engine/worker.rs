@@ -1,7 +1,8 @@
-//! Model workers: OS threads that pop batches and run the shared pipeline on them.
+//! Model workers: OS threads, each owning a pipeline, that pop batches and run them.
 //!
-//! A panic in the pipeline is caught, answers every job of that batch, and the thread is
-//! replaced by a fresh one (the panicking thread may have left thread-local state behind).
+//! A panic in the pipeline is caught and answers every job of that batch; the worker is then
+//! replaced by a fresh thread with a freshly built pipeline (the panic may have left the old
+//! one, or thread-local state, half-updated).
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -13,7 +14,7 @@ use super::batcher::triage;
 use super::job::{Job, JobError, JobOutput};
 use super::queue::JobQueue;
 use crate::server::metrics::{Metrics, Refusal};
-use crate::server::pipeline::{ItemError, ItemOutput, Pipeline, PreparedItem};
+use crate::server::pipeline::{ItemError, ItemOutput, Pipeline, PipelineFactory, PreparedItem};
 
 /// Batch formation limits.
 #[derive(Debug, Clone, Copy)]
@@ -25,7 +26,7 @@ pub struct BatchPolicy {
 /// What every worker thread shares.
 pub struct WorkerPool {
     queue: Arc<JobQueue<Job>>,
-    pipeline: Arc<dyn Pipeline>,
+    factory: Arc<dyn PipelineFactory>,
     metrics: Arc<Metrics>,
     policy: BatchPolicy,
     alive: AtomicUsize,
@@ -36,20 +37,25 @@ impl WorkerPool {
     pub fn start(
         workers: usize,
         queue: Arc<JobQueue<Job>>,
-        pipeline: Arc<dyn Pipeline>,
+        factory: Arc<dyn PipelineFactory>,
         metrics: Arc<Metrics>,
         policy: BatchPolicy,
-    ) -> std::io::Result<Arc<Self>> {
+    ) -> anyhow::Result<Arc<Self>> {
         let pool = Arc::new(WorkerPool {
             queue,
-            pipeline,
+            factory,
             metrics,
             policy,
             alive: AtomicUsize::new(0),
             handles: Mutex::new(Vec::new()),
         });
+        // Build every pipeline before serving, so a model that cannot load stops the start.
         for id in 0..workers {
-            Arc::clone(&pool).spawn(id)?;
+            let pipeline = pool
+                .factory
+                .build(id)
+                .map_err(|e| e.context(format!("building the pipeline of worker {id}")))?;
+            Arc::clone(&pool).spawn(id, pipeline)?;
         }
         Ok(pool)
     }
@@ -58,12 +64,12 @@ impl WorkerPool {
         self.alive.load(Ordering::SeqCst)
     }
 
-    fn spawn(self: Arc<Self>, id: usize) -> std::io::Result<()> {
+    fn spawn(self: Arc<Self>, id: usize, pipeline: Box<dyn Pipeline>) -> std::io::Result<()> {
         self.alive.fetch_add(1, Ordering::SeqCst);
         let pool = Arc::clone(&self);
         let spawned = std::thread::Builder::new()
             .name(format!("lkalert-worker-{id}"))
-            .spawn(move || pool.run(id));
+            .spawn(move || pool.run(id, pipeline));
         match spawned {
             Ok(handle) => {
                 self.handles
@@ -92,25 +98,36 @@ impl WorkerPool {
         }
     }
 
-    fn run(self: Arc<Self>, id: usize) {
+    fn run(self: Arc<Self>, id: usize, mut pipeline: Box<dyn Pipeline>) {
         let policy = self.policy;
         while let Some(jobs) = self.queue.pop_batch(policy.max_batch_size, policy.max_wait) {
             self.metrics.queue_depth.set(self.queue.depth() as i64);
-            if !self.run_batch(jobs) {
+            if !self.run_batch(pipeline.as_mut(), jobs) {
                 tracing::error!(worker = id, "model panicked; replacing the worker");
+                drop(pipeline);
                 self.metrics.worker_restarts.inc();
                 self.alive.fetch_sub(1, Ordering::SeqCst);
-                if let Err(e) = Arc::clone(&self).spawn(id) {
-                    tracing::error!(worker = id, error = %e, "could not start a replacement worker");
-                }
+                self.replace(id);
                 return;
             }
         }
         self.alive.fetch_sub(1, Ordering::SeqCst);
     }
 
+    /// Starts a new worker `id` with a new pipeline. On failure the pool runs one worker
+    /// short, which `/readyz` reports.
+    fn replace(self: &Arc<Self>, id: usize) {
+        let started = self
+            .factory
+            .build(id)
+            .and_then(|pipeline| Ok(Arc::clone(self).spawn(id, pipeline)?));
+        if let Err(e) = started {
+            tracing::error!(worker = id, error = %format!("{e:#}"), "could not replace the worker");
+        }
+    }
+
     /// Runs one popped batch; false when the pipeline panicked.
-    fn run_batch(&self, jobs: Vec<Job>) -> bool {
+    fn run_batch(&self, pipeline: &mut dyn Pipeline, jobs: Vec<Job>) -> bool {
         let started = Instant::now();
         let sorted = triage(jobs, started);
         for _ in 0..sorted.abandoned {
@@ -140,7 +157,7 @@ impl WorkerPool {
         for w in &waiting {
             self.metrics.observe_stage("queue", w.queue_ms);
         }
-        let results = catch_unwind(AssertUnwindSafe(|| self.pipeline.run_batch(&items)));
+        let results = catch_unwind(AssertUnwindSafe(|| pipeline.run_batch(&items)));
         match results {
             Ok(results) => {
                 let results = fit_results(results, batch_size);
