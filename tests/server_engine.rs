@@ -10,7 +10,6 @@ use std::time::Duration;
 
 use futures::future::join_all;
 use lkalert::server::config::ServerConfig;
-use lkalert::server::pipeline::PipelineFactory as _;
 use serde_json::{json, Value};
 use server_support::*;
 
