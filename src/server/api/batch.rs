@@ -167,11 +167,6 @@ fn item_result(
             if let Some(why) = e.refusal() {
                 state.metrics.refuse(why);
             }
-            if e == ApiError::DeadlineExceeded {
-                state
-                    .metrics
-                    .refuse(crate::server::metrics::Refusal::Deadline);
-            }
             BatchItemResult {
                 index,
                 status: e.status().as_u16(),

@@ -27,11 +27,6 @@ pub(super) fn fail(state: &AppState, id: RequestId, e: ApiError) -> Response {
     if let Some(why) = e.refusal() {
         state.metrics.refuse(why);
     }
-    if e == ApiError::DeadlineExceeded {
-        state
-            .metrics
-            .refuse(crate::server::metrics::Refusal::Deadline);
-    }
     e.into_response_for(id.0)
 }
 

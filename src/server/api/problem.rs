@@ -132,7 +132,8 @@ impl ApiError {
             ApiError::Unauthorized => Some(Refusal::Unauthorized),
             ApiError::QueueFull { .. } => Some(Refusal::QueueFull),
             ApiError::ShuttingDown { .. } => Some(Refusal::ShuttingDown),
-            // Counted by the worker or the deadline timer where it happens.
+            ApiError::DeadlineExceeded => Some(Refusal::Deadline),
+            // Client disconnects are counted by the worker that drops the abandoned job.
             _ => None,
         }
     }
