@@ -322,3 +322,45 @@ async fn a_pipeline_that_cannot_be_built_stops_the_start() {
         "{err}"
     );
 }
+
+/// Releases a held pipeline when dropped, so a failing test cannot leave a worker stuck (the
+/// runtime would wait for it forever).
+struct ReleaseOnDrop(std::sync::Arc<Controls>);
+
+impl Drop for ReleaseOnDrop {
+    fn drop(&mut self) {
+        self.0.release();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_gives_up_on_stuck_work_after_the_grace_period() {
+    let config = ServerConfig {
+        grace_period_s: 1,
+        ..one_at_a_time(4)
+    };
+    let s = TestServer::start(config).await;
+    let _release = ReleaseOnDrop(std::sync::Arc::clone(&s.controls));
+    let sample = &samples(CLIP, 1)[0];
+    s.controls.hold();
+    let client = s.client.clone();
+    let url = s.url("/v1/predict");
+    let body = json_body(sample, "stuck");
+    let stuck = tokio::spawn(async move { client.post(url).json(&body).send().await });
+    s.controls.wait_batches_started(1).await;
+
+    let started = std::time::Instant::now();
+    s.server.shutdown();
+    tokio::time::timeout(Duration::from_secs(5), s.server.wait())
+        .await
+        .expect("the server stops waiting after the grace period")
+        .unwrap();
+    // One grace period for the connections, at most one more for the workers.
+    let waited = started.elapsed();
+    assert!(
+        waited >= Duration::from_secs(1) && waited < Duration::from_secs(3),
+        "{waited:?}"
+    );
+    // In the binary, `serve` returning ends the process and with it the stuck connection.
+    stuck.abort();
+}

@@ -172,7 +172,9 @@ impl RunningServer {
 }
 
 /// Serves until `signal` turns true, then: readiness false, no new connections or queue
-/// entries, queued and running work finished (within the grace period), workers joined.
+/// entries, queued and running work finished, workers joined. Each of the last two waits at
+/// most the grace period; then this returns anyway, and the process exiting closes whatever
+/// connection is still open.
 async fn serve(
     listener: TcpListener,
     state: Arc<AppState>,

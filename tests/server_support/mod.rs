@@ -242,6 +242,12 @@ impl TestServer {
             .unwrap()
     }
 
+    /// Like `post_json`, but a transport error (connection dropped) is returned, not a panic.
+    pub async fn post_json_result(&self, path: &str, body: &Value) -> reqwest::Result<u16> {
+        let r = self.client.post(self.url(path)).json(body).send().await?;
+        Ok(r.status().as_u16())
+    }
+
     pub async fn metrics(&self) -> String {
         let r = self.client.get(self.url("/metrics")).send().await.unwrap();
         assert_eq!(r.status(), 200);
