@@ -266,6 +266,7 @@ mod tests {
         std::fs::write(&file, "wrokers = 3\n").unwrap();
         let err = format!("{:#}", cli.args.resolve().unwrap_err());
         assert!(err.contains("wrokers"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
