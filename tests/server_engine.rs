@@ -184,6 +184,8 @@ async fn model_panic_answers_its_batch_with_500_and_the_worker_is_replaced() {
     assert_eq!(r.status(), 200);
     let text = s.metrics().await;
     assert_eq!(metric(&text, "lkalert_worker_restarts_total"), 2.0);
+    // Each replacement got a fresh pipeline.
+    assert_eq!(s.controls.pipelines_built.load(Ordering::SeqCst), 3);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -283,4 +285,82 @@ async fn shutdown_under_load_answers_every_accepted_request() {
     );
     // The listener is closed.
     assert!(tokio::net::TcpStream::connect(addr).await.is_err());
+}
+
+/// A model that cannot load.
+struct Unloadable;
+
+impl lkalert::server::pipeline::PipelineFactory for Unloadable {
+    fn info(&self) -> lkalert::server::pipeline::ModelInfo {
+        TestFactory {
+            controls: Default::default(),
+        }
+        .info()
+    }
+
+    fn build(
+        &self,
+        _worker: usize,
+    ) -> anyhow::Result<Box<dyn lkalert::server::pipeline::Pipeline>> {
+        anyhow::bail!("weights file vlm/model.safetensors is truncated")
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pipeline_that_cannot_be_built_stops_the_start() {
+    let err = lkalert::server::RunningServer::start(
+        test_config(),
+        std::sync::Arc::new(Unloadable),
+        lkalert::can::PromptTemplate::default_template(),
+    )
+    .await
+    .err()
+    .expect("the server does not start");
+    let err = format!("{err:#}");
+    assert!(
+        err.contains("worker 0") && err.contains("truncated"),
+        "{err}"
+    );
+}
+
+/// Releases a held pipeline when dropped, so a failing test cannot leave a worker stuck (the
+/// runtime would wait for it forever).
+struct ReleaseOnDrop(std::sync::Arc<Controls>);
+
+impl Drop for ReleaseOnDrop {
+    fn drop(&mut self) {
+        self.0.release();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_gives_up_on_stuck_work_after_the_grace_period() {
+    let config = ServerConfig {
+        grace_period_s: 1,
+        ..one_at_a_time(4)
+    };
+    let s = TestServer::start(config).await;
+    let _release = ReleaseOnDrop(std::sync::Arc::clone(&s.controls));
+    let sample = &samples(CLIP, 1)[0];
+    s.controls.hold();
+    let client = s.client.clone();
+    let url = s.url("/v1/predict");
+    let body = json_body(sample, "stuck");
+    let stuck = tokio::spawn(async move { client.post(url).json(&body).send().await });
+    s.controls.wait_batches_started(1).await;
+
+    let started = std::time::Instant::now();
+    s.server.shutdown();
+    tokio::time::timeout(Duration::from_secs(5), s.server.wait())
+        .await
+        .expect("the server stops waiting after the grace period")
+        .unwrap();
+    // One grace period for the connections, at most one more for the workers.
+    let waited = started.elapsed();
+    assert!(
+        waited >= Duration::from_secs(1) && waited < Duration::from_secs(3),
+        "{waited:?}"
+    );
+    // In the binary, `serve` returning ends the process and with it the stuck connection.
+    stuck.abort();
 }
