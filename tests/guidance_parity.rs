@@ -117,3 +117,25 @@ fn missing_or_misshaped_tensor_is_named() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn lanenet_can_be_shared_across_worker_threads() {
+    fn shareable<T: Send + Sync>() {}
+    shareable::<LaneNet>();
+    let a = LaneNet::random(7, &Device::Cpu).unwrap();
+    let b = LaneNet::random(7, &Device::Cpu).unwrap();
+    let frame = vec![128u8; INPUT_WIDTH * INPUT_HEIGHT * 3];
+    let (x, y) = (
+        a.forward_resized_bgr(&[&frame]).unwrap(),
+        b.forward_resized_bgr(&[&frame]).unwrap(),
+    );
+    let diff = (x.embedding - y.embedding)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(diff, 0.0, "random weights must be deterministic per seed");
+}
