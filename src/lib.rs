@@ -6,6 +6,8 @@
 //! - [`guidance`]: LaneNet (BiSeNetV2) lane masks, the "surrogate guidance" images.
 //! - [`vlm`]: Qwen2-VL / Qwen2.5-VL inference (image processor, vision tower, M-RoPE decoder,
 //!   LoRA merge, chat-template prompting, batched greedy generation).
+//! - [`pipeline`]: the model behind the service — LaneNet guidance, then the VLM, per batch —
+//!   and the embedded default model pack.
 //! - [`server`]: the HTTP service: request → validation → queue/batcher → worker
 //!   (guidance → VLM) → response, with metrics at each hop.
 //! - [`cli`]: the `lkalert` command line.
@@ -13,5 +15,6 @@
 pub mod can;
 pub mod cli;
 pub mod guidance;
+pub mod pipeline;
 pub mod server;
 pub mod vlm;

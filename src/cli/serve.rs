@@ -3,8 +3,9 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 
+use crate::pipeline::ModelFactory;
 use crate::server::config::{ConfigArgs, ServerConfig};
 use crate::server::pack::ModelPack;
 use crate::server::pipeline::PipelineFactory;
@@ -24,9 +25,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     init_logging(config.log_json);
     let pack = match &args.model_pack {
         Some(dir) => ModelPack::open_dir(dir)?,
-        None => bail!(
-            "the embedded default model pack is not built into this binary yet; pass --model-pack DIR"
-        ),
+        None => crate::pipeline::default_pack::pack()?,
     };
     let factory = build_pipeline(&pack, &config)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
@@ -35,12 +34,22 @@ pub fn run(args: ServeArgs) -> Result<()> {
 
 /// Loads LaneNet and the VLM of `pack` once; the factory gives each worker a pipeline sharing
 /// the weights (`config.threads_per_worker` sizes each worker's compute threads).
-fn build_pipeline(pack: &ModelPack, _config: &ServerConfig) -> Result<Arc<dyn PipelineFactory>> {
-    bail!(
-        "model pack `{}` is valid, but the model pipeline (LaneNet guidance → VLM) is not built \
-         into this binary yet, so there is nothing to serve",
-        pack.manifest.name
-    )
+fn build_pipeline(pack: &ModelPack, config: &ServerConfig) -> Result<Arc<dyn PipelineFactory>> {
+    let device = candle_core::Device::Cpu;
+    let started = std::time::Instant::now();
+    let factory = ModelFactory::load(pack, &device, config.threads_per_worker)?;
+    let info = factory.info();
+    tracing::info!(
+        pack = %info.name,
+        backbone = %info.backbone,
+        untrained = info.untrained,
+        load_ms = started.elapsed().as_millis() as u64,
+        "model pack loaded"
+    );
+    if info.untrained {
+        tracing::warn!("serving an UNTRAINED model pack: answers are not meaningful alerts");
+    }
+    Ok(Arc::new(factory))
 }
 
 async fn serve(

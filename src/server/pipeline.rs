@@ -48,6 +48,13 @@ pub struct GuidanceSummary {
     pub lane_pixel_fraction: f32,
     /// Number of lane instances found by clustering the embedding.
     pub lane_count: u32,
+    /// Fraction of the left / right half of the mask covered by lane pixels, 0 to 1.
+    pub coverage_left: f32,
+    pub coverage_right: f32,
+    /// Distance from the mask's centre column to the nearest lane on each side, as a fraction
+    /// of the mask width; absent when no lane was found on that side.
+    pub nearest_left_offset: Option<f32>,
+    pub nearest_right_offset: Option<f32>,
     /// Width and height of the masks, pixels.
     pub mask_width: u32,
     pub mask_height: u32,

@@ -143,7 +143,7 @@ pub struct TimingsMs {
     "probability": 0.87,
     "explanation": "Faded Laneline - the left marking is worn and barely visible.",
     "raw_text": "Yes. Faded Laneline - the left marking is worn and barely visible.",
-    "guidance": {"lane_pixel_fraction": 0.031, "lane_count": 2, "mask_width": 512, "mask_height": 256, "binary_png": null, "instance_png": null},
+    "guidance": {"lane_pixel_fraction": 0.031, "lane_count": 2, "coverage_left": 0.028, "coverage_right": 0.034, "nearest_left_offset": 0.21, "nearest_right_offset": 0.19, "mask_width": 512, "mask_height": 256, "binary_png": null, "instance_png": null},
     "model": {"name": "lkalert-qwen2.5-vl-3b-lora", "revision": "2026-01-20", "untrained": false},
     "batch_size": 4,
     "timings_ms": {"queue": 3.1, "decode": 1.2, "guidance": 41.0, "vision": 180.5, "prefill": 95.2, "generate": 310.7, "total": 633.0}
