@@ -8,10 +8,12 @@
 //!   LoRA merge, chat-template prompting, batched greedy generation).
 //! - [`server`]: the HTTP service: request → validation → queue/batcher → worker
 //!   (guidance → VLM) → response, with metrics at each hop.
+//! - [`eval`]: the paper's metrics over a labelled set (`lkalert eval`).
 //! - [`cli`]: the `lkalert` command line.
 
 pub mod can;
 pub mod cli;
+pub mod eval;
 pub mod guidance;
 pub mod server;
 pub mod vlm;

@@ -1,0 +1,10 @@
+//! The paper's metrics: classification (positive = "Yes") and the text metrics of the
+//! explanations, computed the way LLaMA-Factory computes them.
+
+pub mod bleu;
+mod classify;
+pub mod rouge;
+mod text;
+
+pub use classify::{ClassMetrics, ConfusionMatrix};
+pub use text::{TextScorer, TextScores};

@@ -1,0 +1,329 @@
+//! Runs a [`Pipeline`] over samples in batches and scores every answer.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use uuid::Uuid;
+
+use super::dataset::{DatasetSummary, Sample};
+use super::metrics::{ClassMetrics, ConfusionMatrix, TextScorer, TextScores};
+use crate::can::PromptTemplate;
+use crate::server::pipeline::{parse_answer, ItemOptions, ItemOutput, ModelInfo, Pipeline, PreparedItem};
+
+/// How to run an evaluation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalOptions {
+    /// Evaluate only the first `limit` samples.
+    pub limit: Option<usize>,
+    /// Samples per `run_batch` call.
+    pub batch: usize,
+    /// Feed the lane masks to the VLM; the pipeline's own mode when `None`.
+    pub guided: Option<bool>,
+    /// Upper bound on generated tokens; the pipeline's limit when `None`.
+    pub max_new_tokens: Option<usize>,
+    /// Draw a progress bar on stderr (hidden anyway when stderr is not a terminal).
+    pub progress: bool,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions {
+            limit: None,
+            batch: 4,
+            guided: None,
+            max_new_tokens: None,
+            progress: true,
+        }
+    }
+}
+
+/// The model's answer to one sample, and how it scored.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Prediction {
+    pub id: String,
+    pub clip: Option<String>,
+    pub frame: Option<usize>,
+    pub image: String,
+    /// "Yes" or "No".
+    pub label: &'static str,
+    /// The verdict of the model's text: "Yes", "No", or `None` when the text is neither (or
+    /// the model failed).
+    pub predicted: Option<&'static str>,
+    pub correct: bool,
+    /// The service's alert (probability at or above the pack's threshold).
+    pub alert: Option<bool>,
+    pub probability: Option<f32>,
+    /// The model's text, verbatim.
+    pub answer: Option<String>,
+    /// The reference answer the text was scored against.
+    pub reference: Option<String>,
+    /// Text scores, when the sample has a reference answer and the model answered.
+    pub scores: Option<TextScores>,
+    /// Why the model gave no answer.
+    pub error: Option<String>,
+}
+
+/// Results of one clip (or manifest `clip`; samples without one are grouped under `-`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClipResult {
+    pub clip: String,
+    pub samples: usize,
+    pub confusion: ConfusionMatrix,
+    pub accuracy: f64,
+    /// Mean text scores over the clip's scored samples.
+    pub text: Option<TextScores>,
+}
+
+/// Everything an evaluation measured.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Report {
+    /// The method's name in the table: the pack and its mode.
+    pub method: String,
+    pub model: ModelInfo,
+    pub dataset: DatasetSummary,
+    pub guided: bool,
+    pub batch: usize,
+    pub samples: usize,
+    /// Samples the model failed on: left out of every metric.
+    pub failed: usize,
+    /// Answers that were neither "Yes" nor "No": counted as a "No" verdict.
+    pub unparsed: usize,
+    pub confusion: ConfusionMatrix,
+    pub classification: ClassMetrics,
+    /// Mean text scores (×100) over `text_samples` samples.
+    pub text: TextScores,
+    pub text_samples: usize,
+    /// Samples per second of preparing inputs and running the pipeline (scoring excluded).
+    pub samples_per_second: f64,
+    /// Seconds spent preparing inputs and running the pipeline.
+    pub inference_seconds: f64,
+    pub per_clip: Vec<ClipResult>,
+    #[serde(skip)]
+    pub predictions: Vec<Prediction>,
+}
+
+/// Evaluates `pipeline` on `samples` (the first `limit` of them), rendering each prompt with
+/// `prompt`, the template the service would use for this model pack.
+pub fn run(
+    pipeline: &dyn Pipeline,
+    samples: &[Sample],
+    dataset: &DatasetSummary,
+    prompt: &PromptTemplate,
+    options: &EvalOptions,
+) -> Result<Report> {
+    if options.batch == 0 {
+        bail!("batch size must be at least 1");
+    }
+    let info = pipeline.info();
+    let item_options = item_options(&info, options)?;
+    let samples = &samples[..options.limit.unwrap_or(samples.len()).min(samples.len())];
+    if samples.is_empty() {
+        bail!("no samples to evaluate");
+    }
+    let scorer = TextScorer::new();
+    let progress = progress_bar(samples.len(), options.progress);
+    let mut predictions = Vec::with_capacity(samples.len());
+    let mut inference = Duration::ZERO;
+    for chunk in samples.chunks(options.batch) {
+        let started = Instant::now();
+        let items = chunk
+            .iter()
+            .map(|s| prepare(s, prompt, item_options))
+            .collect::<Result<Vec<_>>>()?;
+        let outputs = pipeline.run_batch(&items);
+        inference += started.elapsed();
+        if outputs.len() != chunk.len() {
+            bail!(
+                "the pipeline answered {} results for a batch of {}",
+                outputs.len(),
+                chunk.len()
+            );
+        }
+        for (sample, output) in chunk.iter().zip(outputs) {
+            predictions.push(score(sample, output.map_err(|e| e.to_string()), &scorer));
+        }
+        progress.inc(chunk.len() as u64);
+    }
+    progress.finish_and_clear();
+    Ok(summarise(info, dataset, item_options.guided, options.batch, predictions, inference))
+}
+
+fn item_options(info: &ModelInfo, options: &EvalOptions) -> Result<ItemOptions> {
+    let guided = options.guided.unwrap_or(info.guided);
+    if guided && info.guidance.is_none() {
+        bail!("model pack `{}` has no LaneNet guidance: evaluate it unguided", info.name);
+    }
+    let max_new_tokens = options.max_new_tokens.unwrap_or(info.max_new_tokens_limit);
+    if max_new_tokens == 0 || max_new_tokens > info.max_new_tokens_limit {
+        bail!(
+            "max_new_tokens {max_new_tokens} is outside 1 to {} (the pack's limit)",
+            info.max_new_tokens_limit
+        );
+    }
+    Ok(ItemOptions {
+        guided,
+        return_guidance: false,
+        max_new_tokens,
+    })
+}
+
+fn progress_bar(len: usize, visible: bool) -> ProgressBar {
+    if !visible {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len as u64);
+    let style = ProgressStyle::with_template(
+        "{elapsed_precise} [{wide_bar}] {pos}/{len} samples  {per_sec}  eta {eta}",
+    )
+    .expect("the progress template is valid")
+    .progress_chars("=> ");
+    bar.set_style(style);
+    bar
+}
+
+/// The item the service would build for this sample: decoded frame, rendered prompt.
+fn prepare(sample: &Sample, prompt: &PromptTemplate, options: ItemOptions) -> Result<PreparedItem> {
+    let frame = image::open(&sample.image)
+        .with_context(|| format!("sample {}: decoding {}", sample.id, sample.image.display()))?
+        .to_rgb8();
+    let prompt = prompt
+        .render(&sample.can, options.guided)
+        .with_context(|| format!("sample {}: rendering the prompt", sample.id))?;
+    Ok(PreparedItem {
+        request_id: Uuid::new_v4(),
+        frame: Arc::new(frame),
+        can: sample.can.clone(),
+        prompt,
+        options,
+        vehicle_id: None,
+    })
+}
+
+fn verdict(yes: bool) -> &'static str {
+    if yes {
+        "Yes"
+    } else {
+        "No"
+    }
+}
+
+fn score(sample: &Sample, output: Result<ItemOutput, String>, scorer: &TextScorer) -> Prediction {
+    let reference = sample.reference_answer();
+    let mut prediction = Prediction {
+        id: sample.id.clone(),
+        clip: sample.clip.clone(),
+        frame: sample.frame,
+        image: sample.image.display().to_string(),
+        label: verdict(sample.label_yes),
+        predicted: None,
+        correct: false,
+        alert: None,
+        probability: None,
+        answer: None,
+        reference: reference.clone(),
+        scores: None,
+        error: None,
+    };
+    match output {
+        Err(e) => prediction.error = Some(e),
+        Ok(out) => {
+            let yes = parse_answer(&out.raw_text).yes;
+            prediction.predicted = yes.map(verdict);
+            prediction.correct = yes.unwrap_or(false) == sample.label_yes;
+            prediction.alert = Some(out.alert);
+            prediction.probability = Some(out.probability);
+            prediction.scores = reference.as_deref().map(|r| scorer.score(&out.raw_text, r));
+            prediction.answer = Some(out.raw_text);
+        }
+    }
+    prediction
+}
+
+fn summarise(
+    model: ModelInfo,
+    dataset: &DatasetSummary,
+    guided: bool,
+    batch: usize,
+    predictions: Vec<Prediction>,
+    inference: Duration,
+) -> Report {
+    let answered: Vec<&Prediction> = predictions.iter().filter(|p| p.error.is_none()).collect();
+    let (confusion, text, text_samples) = aggregate(&answered);
+    let per_clip = per_clip(&answered);
+    let inference_seconds = inference.as_secs_f64();
+    Report {
+        method: format!(
+            "{} ({})",
+            model.name,
+            if guided { "guided" } else { "unguided" }
+        ),
+        model,
+        dataset: dataset.clone(),
+        guided,
+        batch,
+        samples: predictions.len(),
+        failed: predictions.len() - answered.len(),
+        unparsed: answered.iter().filter(|p| p.predicted.is_none()).count(),
+        classification: confusion.metrics(),
+        confusion,
+        text: text.unwrap_or_default(),
+        text_samples,
+        samples_per_second: if inference_seconds > 0.0 {
+            predictions.len() as f64 / inference_seconds
+        } else {
+            0.0
+        },
+        inference_seconds,
+        per_clip,
+        predictions,
+    }
+}
+
+/// Confusion counts and mean text scores (with how many samples had them).
+fn aggregate(answered: &[&Prediction]) -> (ConfusionMatrix, Option<TextScores>, usize) {
+    let mut confusion = ConfusionMatrix::default();
+    for p in answered {
+        confusion.add(p.label == "Yes", p.predicted == Some("Yes"));
+    }
+    let scored: Vec<TextScores> = answered.iter().filter_map(|p| p.scores).collect();
+    (confusion, mean_scores(&scored), scored.len())
+}
+
+fn mean_scores(scores: &[TextScores]) -> Option<TextScores> {
+    if scores.is_empty() {
+        return None;
+    }
+    let n = scores.len() as f64;
+    let mean = |f: fn(&TextScores) -> f64| scores.iter().map(f).sum::<f64>() / n;
+    Some(TextScores {
+        bleu_4: mean(|s| s.bleu_4),
+        rouge_1: mean(|s| s.rouge_1),
+        rouge_2: mean(|s| s.rouge_2),
+        rouge_l: mean(|s| s.rouge_l),
+    })
+}
+
+fn per_clip(answered: &[&Prediction]) -> Vec<ClipResult> {
+    let mut groups: BTreeMap<String, Vec<&Prediction>> = BTreeMap::new();
+    for p in answered {
+        let key = p.clip.clone().unwrap_or_else(|| "-".to_string());
+        groups.entry(key).or_default().push(p);
+    }
+    groups
+        .into_iter()
+        .map(|(clip, preds)| {
+            let (confusion, text, _) = aggregate(&preds);
+            ClipResult {
+                clip,
+                samples: preds.len(),
+                accuracy: confusion.metrics().accuracy,
+                confusion,
+                text,
+            }
+        })
+        .collect()
+}
