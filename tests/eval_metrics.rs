@@ -45,8 +45,18 @@ fn fixture() -> Fixture {
 fn jieba_tokens_match_python_jieba() {
     let scorer = TextScorer::new();
     for pair in fixture().pairs {
-        assert_eq!(scorer.tokens(&pair.hypothesis), pair.hypothesis_tokens, "{}", pair.kind);
-        assert_eq!(scorer.tokens(&pair.reference), pair.reference_tokens, "{}", pair.kind);
+        assert_eq!(
+            scorer.tokens(&pair.hypothesis),
+            pair.hypothesis_tokens,
+            "{}",
+            pair.kind
+        );
+        assert_eq!(
+            scorer.tokens(&pair.reference),
+            pair.reference_tokens,
+            "{}",
+            pair.kind
+        );
     }
 }
 
@@ -79,10 +89,17 @@ fn scores_match_llamafactory_on_every_pair_and_on_average() {
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
-    eprintln!("{} pairs, largest difference {max_diff:.2e}", fixture.pairs.len());
+    eprintln!(
+        "{} pairs, largest difference {max_diff:.2e}",
+        fixture.pairs.len()
+    );
     let n = fixture.pairs.len() as f64;
     let m = fixture.mean;
-    for (got, want) in sums.iter().map(|s| s / n).zip([m.bleu_4, m.rouge_1, m.rouge_2, m.rouge_l]) {
+    for (got, want) in sums
+        .iter()
+        .map(|s| s / n)
+        .zip([m.bleu_4, m.rouge_1, m.rouge_2, m.rouge_l])
+    {
         assert!((got - want).abs() <= TOLERANCE, "mean {got} != {want}");
     }
 }

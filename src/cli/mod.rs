@@ -2,12 +2,17 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod eval;
 pub mod guidance;
 pub mod serve;
 pub mod vlm;
 
 #[derive(Debug, Parser)]
-#[command(name = "lkalert", version, about = "Lane Keeping Assist failure alerts")]
+#[command(
+    name = "lkalert",
+    version,
+    about = "Lane Keeping Assist failure alerts"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

@@ -117,7 +117,10 @@ pub fn load_openlka(root: &Path, options: OpenLkaOptions) -> Result<Dataset> {
     find_clip_dirs(root, &mut clip_dirs)?;
     clip_dirs.sort();
     if clip_dirs.is_empty() {
-        bail!("{}: no clip folder (one holding frame_NNNN.jpg)", root.display());
+        bail!(
+            "{}: no clip folder (one holding frame_NNNN.jpg)",
+            root.display()
+        );
     }
     let mut summary = DatasetSummary {
         source: root.display().to_string(),
@@ -162,8 +165,7 @@ pub fn load_openlka(root: &Path, options: OpenLkaOptions) -> Result<Dataset> {
 
 fn find_clip_dirs(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     let mut has_frames = false;
-    let entries =
-        std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))?;
+    let entries = std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))?;
     for entry in entries {
         let entry = entry.with_context(|| format!("listing {}", dir.display()))?;
         let path = entry.path();
@@ -185,7 +187,10 @@ fn is_frame_name(name: &str) -> bool {
 
 /// `frame_0003.jpg` → 3.
 fn frame_index(name: &str) -> Option<usize> {
-    name.strip_prefix("frame_")?.strip_suffix(".jpg")?.parse().ok()
+    name.strip_prefix("frame_")?
+        .strip_suffix(".jpg")?
+        .parse()
+        .ok()
 }
 
 /// Frame index → reason (`None` inside when the entry has no usable reason). A clip without
@@ -209,9 +214,16 @@ fn read_annotations(dir: &Path) -> Result<BTreeMap<usize, Option<String>>> {
             )
         })?;
         if !dir.join(&entry.frame).is_file() {
-            bail!("{}: entry {i} names {} which is not in the clip", path.display(), entry.frame);
+            bail!(
+                "{}: entry {i} names {} which is not in the clip",
+                path.display(),
+                entry.frame
+            );
         }
-        let reason = entry.reason.map(|r| r.trim().to_string()).filter(|r| !r.is_empty());
+        let reason = entry
+            .reason
+            .map(|r| r.trim().to_string())
+            .filter(|r| !r.is_empty());
         reasons.insert(k, reason);
     }
     Ok(reasons)
@@ -243,8 +255,8 @@ enum ManifestLabel {
 
 /// Reads a JSONL manifest; blank lines are skipped, images are checked to exist.
 pub fn load_manifest(path: &Path) -> Result<Dataset> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading manifest {}", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading manifest {}", path.display()))?;
     let base = path.parent().unwrap_or(Path::new("."));
     let mut samples = Vec::new();
     for (i, line) in text.lines().enumerate() {
@@ -259,7 +271,8 @@ pub fn load_manifest(path: &Path) -> Result<Dataset> {
     if samples.is_empty() {
         bail!("{}: the manifest has no samples", path.display());
     }
-    let clips: std::collections::BTreeSet<_> = samples.iter().filter_map(|s| s.clip.clone()).collect();
+    let clips: std::collections::BTreeSet<_> =
+        samples.iter().filter_map(|s| s.clip.clone()).collect();
     let summary = DatasetSummary {
         source: path.display().to_string(),
         clips: clips.len(),
@@ -283,7 +296,10 @@ fn manifest_sample(line: &str, line_no: usize, base: &Path) -> Result<Sample> {
         bail!("image {} does not exist", image.display());
     }
     let label_yes = matches!(parsed.label, ManifestLabel::Yes);
-    let reason = parsed.reason.map(|r| r.trim().to_string()).filter(|r| !r.is_empty());
+    let reason = parsed
+        .reason
+        .map(|r| r.trim().to_string())
+        .filter(|r| !r.is_empty());
     if !label_yes && reason.is_some() {
         bail!("`reason` is given for a \"No\" sample; only \"Yes\" answers carry a reason");
     }

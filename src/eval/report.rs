@@ -24,14 +24,23 @@ pub fn write_outputs(report: &Report, dir: &Path) -> Result<Vec<PathBuf>> {
     let path = |name: &str| dir.join(name);
     let metrics = serde_json::to_string_pretty(report).context("serialising the metrics")?;
     write(&path(METRICS_FILE), format!("{metrics}\n").as_bytes())?;
-    write(&path(PREDICTIONS_FILE), predictions_jsonl(report)?.as_bytes())?;
+    write(
+        &path(PREDICTIONS_FILE),
+        predictions_jsonl(report)?.as_bytes(),
+    )?;
     write(&path(TABLE_FILE), markdown(report).as_bytes())?;
     write(&path(PER_CLIP_FILE), per_clip_csv(report)?.as_bytes())?;
     confusion_svg(report, &path(CONFUSION_FILE))?;
-    Ok([METRICS_FILE, PREDICTIONS_FILE, TABLE_FILE, PER_CLIP_FILE, CONFUSION_FILE]
-        .iter()
-        .map(|n| path(n))
-        .collect())
+    Ok([
+        METRICS_FILE,
+        PREDICTIONS_FILE,
+        TABLE_FILE,
+        PER_CLIP_FILE,
+        CONFUSION_FILE,
+    ]
+    .iter()
+    .map(|n| path(n))
+    .collect())
 }
 
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -90,7 +99,10 @@ pub fn markdown(report: &Report) -> String {
     let _ = writeln!(md, "| reference \\ predicted | Yes | No |\n|---|---|---|");
     let _ = writeln!(md, "| Yes | {} | {} |", m.true_positive, m.false_negative);
     let _ = writeln!(md, "| No | {} | {} |\n", m.false_positive, m.true_negative);
-    let _ = writeln!(md, "| Clip | Samples | Acc | BLEU-4 | ROUGE-L |\n|---|---|---|---|---|");
+    let _ = writeln!(
+        md,
+        "| Clip | Samples | Acc | BLEU-4 | ROUGE-L |\n|---|---|---|---|---|"
+    );
     for clip in &report.per_clip {
         let (bleu, rouge_l) = text_cells(clip.text);
         let _ = writeln!(
@@ -186,19 +198,44 @@ fn confusion_svg(report: &Report, path: &Path) -> Result<()> {
         [(m.true_positive, "TP"), (m.false_negative, "FN")],
         [(m.false_positive, "FP"), (m.true_negative, "TN")],
     ];
-    let max = cells.iter().flatten().map(|c| c.0).max().unwrap_or(0).max(1);
-    let root = SVGBackend::new(path, (LEFT as u32 + 2 * CELL as u32 + 30, TOP as u32 + 2 * CELL as u32 + 40))
-        .into_drawing_area();
+    let max = cells
+        .iter()
+        .flatten()
+        .map(|c| c.0)
+        .max()
+        .unwrap_or(0)
+        .max(1);
+    let root = SVGBackend::new(
+        path,
+        (
+            LEFT as u32 + 2 * CELL as u32 + 30,
+            TOP as u32 + 2 * CELL as u32 + 40,
+        ),
+    )
+    .into_drawing_area();
     let draw = || -> Result<(), Box<dyn std::error::Error>> {
         root.fill(&WHITE)?;
         let centred = |size: u32| {
-            TextStyle::from(("sans-serif", size).into_font()).pos(Pos::new(HPos::Center, VPos::Center))
+            TextStyle::from(("sans-serif", size).into_font())
+                .pos(Pos::new(HPos::Center, VPos::Center))
         };
-        root.draw(&Text::new(report.method.clone(), (LEFT + CELL, 20), centred(16)))?;
+        root.draw(&Text::new(
+            report.method.clone(),
+            (LEFT + CELL, 20),
+            centred(16),
+        ))?;
         root.draw(&Text::new("predicted", (LEFT + CELL, 45), centred(14)))?;
         for (j, name) in ["Yes", "No"].iter().enumerate() {
-            root.draw(&Text::new(*name, (LEFT + CELL * j as i32 + CELL / 2, TOP - 10), centred(14)))?;
-            root.draw(&Text::new(*name, (LEFT - 25, TOP + CELL * j as i32 + CELL / 2), centred(14)))?;
+            root.draw(&Text::new(
+                *name,
+                (LEFT + CELL * j as i32 + CELL / 2, TOP - 10),
+                centred(14),
+            ))?;
+            root.draw(&Text::new(
+                *name,
+                (LEFT - 25, TOP + CELL * j as i32 + CELL / 2),
+                centred(14),
+            ))?;
         }
         root.draw(&Text::new("reference", (40, TOP + CELL), centred(14)))?;
         for (i, row) in cells.iter().enumerate() {
@@ -207,15 +244,25 @@ fn confusion_svg(report: &Report, path: &Path) -> Result<()> {
                 let y = TOP + CELL * i as i32;
                 let shade = 1.0 - 0.75 * count as f64 / max as f64;
                 let fill = RGBColor((255.0 * shade) as u8, (255.0 * shade) as u8, 255);
-                root.draw(&Rectangle::new([(x, y), (x + CELL, y + CELL)], fill.filled()))?;
-                root.draw(&Rectangle::new([(x, y), (x + CELL, y + CELL)], BLACK.stroke_width(1)))?;
+                root.draw(&Rectangle::new(
+                    [(x, y), (x + CELL, y + CELL)],
+                    fill.filled(),
+                ))?;
+                root.draw(&Rectangle::new(
+                    [(x, y), (x + CELL, y + CELL)],
+                    BLACK.stroke_width(1),
+                ))?;
                 let text_color = if shade < 0.5 { WHITE } else { BLACK };
                 root.draw(&Text::new(
                     count.to_string(),
                     (x + CELL / 2, y + CELL / 2 - 8),
                     centred(28).color(&text_color),
                 ))?;
-                root.draw(&Text::new(tag, (x + CELL / 2, y + CELL / 2 + 24), centred(14).color(&text_color)))?;
+                root.draw(&Text::new(
+                    tag,
+                    (x + CELL / 2, y + CELL / 2 + 24),
+                    centred(14).color(&text_color),
+                ))?;
             }
         }
         root.present()?;

@@ -12,7 +12,9 @@ use uuid::Uuid;
 use super::dataset::{DatasetSummary, Sample};
 use super::metrics::{ClassMetrics, ConfusionMatrix, TextScorer, TextScores};
 use crate::can::PromptTemplate;
-use crate::server::pipeline::{parse_answer, ItemOptions, ItemOutput, ModelInfo, Pipeline, PreparedItem};
+use crate::server::pipeline::{
+    parse_answer, ItemOptions, ItemOutput, ModelInfo, Pipeline, PreparedItem,
+};
 
 /// How to run an evaluation.
 #[derive(Debug, Clone, PartialEq)]
@@ -149,13 +151,23 @@ pub fn run(
         progress.inc(chunk.len() as u64);
     }
     progress.finish_and_clear();
-    Ok(summarise(info, dataset, item_options.guided, options.batch, predictions, inference))
+    Ok(summarise(
+        info,
+        dataset,
+        item_options.guided,
+        options.batch,
+        predictions,
+        inference,
+    ))
 }
 
 fn item_options(info: &ModelInfo, options: &EvalOptions) -> Result<ItemOptions> {
     let guided = options.guided.unwrap_or(info.guided);
     if guided && info.guidance.is_none() {
-        bail!("model pack `{}` has no LaneNet guidance: evaluate it unguided", info.name);
+        bail!(
+            "model pack `{}` has no LaneNet guidance: evaluate it unguided",
+            info.name
+        );
     }
     let max_new_tokens = options.max_new_tokens.unwrap_or(info.max_new_tokens_limit);
     if max_new_tokens == 0 || max_new_tokens > info.max_new_tokens_limit {

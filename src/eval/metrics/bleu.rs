@@ -47,7 +47,11 @@ pub fn sentence_bleu<T: Eq + std::hash::Hash>(hyp: &[T], reference: &[T]) -> f64
 }
 
 /// (clipped matches, hypothesis n-gram count at least 1) for order `n`.
-fn modified_precision<T: Eq + std::hash::Hash>(hyp: &[T], reference: &[T], n: usize) -> (usize, usize) {
+fn modified_precision<T: Eq + std::hash::Hash>(
+    hyp: &[T],
+    reference: &[T],
+    n: usize,
+) -> (usize, usize) {
     let hyp_counts = ngram_counts(hyp, n);
     let ref_counts = ngram_counts(reference, n);
     let matches = hyp_counts

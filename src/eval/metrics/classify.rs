@@ -29,7 +29,13 @@ impl ConfusionMatrix {
     /// The four ratios, in 0 to 1. A ratio whose denominator is 0 is 0 (scikit-learn's
     /// `zero_division=0`), so a set without positives reports recall 0, not NaN.
     pub fn metrics(&self) -> ClassMetrics {
-        let ratio = |num: usize, den: usize| if den == 0 { 0.0 } else { num as f64 / den as f64 };
+        let ratio = |num: usize, den: usize| {
+            if den == 0 {
+                0.0
+            } else {
+                num as f64 / den as f64
+            }
+        };
         let precision = ratio(self.true_positive, self.true_positive + self.false_positive);
         let recall = ratio(self.true_positive, self.true_positive + self.false_negative);
         let f1 = if precision + recall == 0.0 {
@@ -63,7 +69,12 @@ mod tests {
     fn ratios_from_counts() {
         let mut m = ConfusionMatrix::default();
         // 3 TP, 1 FP, 4 TN, 2 FN.
-        for (label, pred, n) in [(true, true, 3), (false, true, 1), (false, false, 4), (true, false, 2)] {
+        for (label, pred, n) in [
+            (true, true, 3),
+            (false, true, 1),
+            (false, false, 4),
+            (true, false, 2),
+        ] {
             for _ in 0..n {
                 m.add(label, pred);
             }
@@ -74,6 +85,9 @@ mod tests {
         assert!((r.precision - 0.75).abs() < 1e-12);
         assert!((r.recall - 0.6).abs() < 1e-12);
         assert!((r.f1 - 2.0 * 0.75 * 0.6 / 1.35).abs() < 1e-12);
-        assert_eq!(ConfusionMatrix::default().metrics(), ClassMetrics::default());
+        assert_eq!(
+            ConfusionMatrix::default().metrics(),
+            ClassMetrics::default()
+        );
     }
 }

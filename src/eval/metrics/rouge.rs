@@ -130,7 +130,13 @@ fn lcs_len(x: &[String], y: &[String]) -> usize {
 /// rouge_chinese's F: precision and recall are 0 when their denominator is 0, and the
 /// harmonic mean carries its 1e-8 guard.
 fn f_score(overlap: usize, hyp_count: usize, ref_count: usize) -> f64 {
-    let ratio = |d: usize| if d == 0 { 0.0 } else { overlap as f64 / d as f64 };
+    let ratio = |d: usize| {
+        if d == 0 {
+            0.0
+        } else {
+            overlap as f64 / d as f64
+        }
+    };
     let (p, r) = (ratio(hyp_count), ratio(ref_count));
     2.0 * ((p * r) / (p + r + 1e-8))
 }
