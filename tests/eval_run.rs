@@ -449,3 +449,41 @@ fn cli_run_with_prints_and_writes_the_outputs() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_panicking_batch_fails_its_items_and_the_run_goes_on() {
+    /// Panics on its first batch, answers "Yes." afterwards.
+    struct PanicsOnce(Mutex<bool>);
+    impl Pipeline for PanicsOnce {
+        fn info(&self) -> ModelInfo {
+            info()
+        }
+        fn run_batch(&self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+            let first = std::mem::replace(&mut *self.0.lock().unwrap(), false);
+            if first {
+                panic!("out of memory");
+            }
+            ScriptedPipeline::new(batch.iter().map(|_| Some("Yes.".to_string()))).run_batch(batch)
+        }
+    }
+    let data = eval::load(Path::new(SAMPLE), OpenLkaOptions::default()).unwrap();
+    let options = EvalOptions {
+        limit: Some(5),
+        ..quiet(2)
+    };
+    let prompt = PromptTemplate::default_template();
+    let pipeline = PanicsOnce(Mutex::new(true));
+    let report = eval::run(&pipeline, &data.samples, &data.summary, &prompt, &options).unwrap();
+    assert_eq!(
+        (
+            report.samples,
+            report.failed,
+            report.confusion.true_positive
+        ),
+        (5, 2, 3)
+    );
+    assert_eq!(
+        report.predictions[0].error.as_deref(),
+        Some("model failure: the pipeline panicked: out of memory")
+    );
+}

@@ -1,6 +1,7 @@
 //! Runs a [`Pipeline`] over samples in batches and scores every answer.
 
 use std::collections::BTreeMap;
+use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -13,7 +14,7 @@ use super::dataset::{DatasetSummary, Sample};
 use super::metrics::{ClassMetrics, ConfusionMatrix, TextScorer, TextScores};
 use crate::can::PromptTemplate;
 use crate::server::pipeline::{
-    parse_answer, ItemOptions, ItemOutput, ModelInfo, Pipeline, PreparedItem,
+    parse_answer, ItemError, ItemOptions, ItemOutput, ModelInfo, Pipeline, PreparedItem,
 };
 
 /// How to run an evaluation.
@@ -136,7 +137,7 @@ pub fn run(
             .iter()
             .map(|s| prepare(s, prompt, item_options))
             .collect::<Result<Vec<_>>>()?;
-        let outputs = pipeline.run_batch(&items);
+        let outputs = run_batch(pipeline, &items);
         inference += started.elapsed();
         if outputs.len() != chunk.len() {
             bail!(
@@ -159,6 +160,25 @@ pub fn run(
         predictions,
         inference,
     ))
+}
+
+/// Runs one batch; a panic fails every item of the batch, as the service answers it, and the
+/// evaluation goes on.
+fn run_batch(
+    pipeline: &dyn Pipeline,
+    items: &[PreparedItem],
+) -> Vec<Result<ItemOutput, ItemError>> {
+    std::panic::catch_unwind(AssertUnwindSafe(|| pipeline.run_batch(items))).unwrap_or_else(
+        |panic| {
+            let message = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".to_string());
+            let error = ItemError::Model(format!("the pipeline panicked: {message}"));
+            vec![Err(error); items.len()]
+        },
+    )
 }
 
 fn item_options(info: &ModelInfo, options: &EvalOptions) -> Result<ItemOptions> {
