@@ -132,6 +132,15 @@ fn openlka_sample_loads_annotated_frames_with_their_reasons_and_can() {
         .filter(|s| s.clip.as_deref() == Some(CLIP))
         .count();
     assert_eq!(in_clip, entries.len());
+
+    // A single clip folder is a dataset of its own.
+    let one = eval::load(
+        Path::new(&format!("{SAMPLE}/{CLIP}")),
+        OpenLkaOptions::default(),
+    )
+    .unwrap();
+    assert_eq!((one.summary.clips, one.samples.len()), (1, entries.len()));
+    assert_eq!(one.samples[0].clip.as_deref(), Some("1--2"));
 }
 
 #[test]

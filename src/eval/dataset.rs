@@ -129,11 +129,7 @@ pub fn load_openlka(root: &Path, options: OpenLkaOptions) -> Result<Dataset> {
     };
     let mut samples = Vec::new();
     for dir in &clip_dirs {
-        let name = dir
-            .strip_prefix(root)
-            .unwrap_or(dir)
-            .to_string_lossy()
-            .replace('\\', "/");
+        let name = clip_name(root, dir);
         let clip = Clip::open(dir).with_context(|| format!("clip {name}"))?;
         let reasons = read_annotations(dir)?;
         let frames = clip.frame_indices()?;
@@ -161,6 +157,17 @@ pub fn load_openlka(root: &Path, options: OpenLkaOptions) -> Result<Dataset> {
         }
     }
     Ok(Dataset { samples, summary })
+}
+
+/// The clip folder relative to the dataset root; its own name when the root is the clip.
+fn clip_name(root: &Path, dir: &Path) -> String {
+    let relative = dir.strip_prefix(root).unwrap_or(dir);
+    let relative = if relative.as_os_str().is_empty() {
+        Path::new(dir.file_name().unwrap_or(dir.as_os_str()))
+    } else {
+        relative
+    };
+    relative.to_string_lossy().replace('\\', "/")
 }
 
 fn find_clip_dirs(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
