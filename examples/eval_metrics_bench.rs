@@ -114,5 +114,6 @@ fn main() -> anyhow::Result<()> {
         report.samples as f64 / secs,
         report.samples_per_second
     );
+    print!("{}", eval::terminal_table(&report));
     Ok(())
 }
