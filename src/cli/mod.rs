@@ -8,11 +8,7 @@ pub mod serve;
 pub mod vlm;
 
 #[derive(Debug, Parser)]
-#[command(
-    name = "lkalert",
-    version,
-    about = "Lane Keeping Assist failure alerts"
-)]
+#[command(name = "lkalert", version, about = "Lane Keeping Assist failure alerts")]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
