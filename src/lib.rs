@@ -10,10 +10,12 @@
 //!   and the embedded default model pack.
 //! - [`server`]: the HTTP service: request → validation → queue/batcher → worker
 //!   (guidance → VLM) → response, with metrics at each hop.
+//! - [`eval`]: the paper's metrics over a labelled set (`lkalert eval`).
 //! - [`cli`]: the `lkalert` command line.
 
 pub mod can;
 pub mod cli;
+pub mod eval;
 pub mod guidance;
 pub mod pipeline;
 pub mod server;

@@ -2,12 +2,17 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod eval;
 pub mod guidance;
 pub mod serve;
 pub mod vlm;
 
 #[derive(Debug, Parser)]
-#[command(name = "lkalert", version, about = "Lane Keeping Assist failure alerts")]
+#[command(
+    name = "lkalert",
+    version,
+    about = "Lane Keeping Assist failure alerts"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -22,6 +27,8 @@ pub enum Command {
     Guidance(guidance::GuidanceArgs),
     /// Serve POST /predict.
     Serve(Box<serve::ServeArgs>),
+    /// Evaluate a model pack on a labelled set with the paper's metrics.
+    Eval(Box<eval::EvalArgs>),
 }
 
 /// Runs the parsed command line.
@@ -30,5 +37,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Vlm(cmd) => vlm::run(cmd),
         Command::Guidance(args) => guidance::run(args),
         Command::Serve(args) => serve::run(*args),
+        Command::Eval(args) => eval::run(*args),
     }
 }

@@ -282,10 +282,8 @@ impl PackFiles {
                 let nanos = std::time::SystemTime::now()
                     .duration_since(std::time::UNIX_EPOCH)
                     .map_or(0, |d| d.subsec_nanos());
-                let root = std::env::temp_dir().join(format!(
-                    "lkalert-pack-{}-{nanos}",
-                    std::process::id()
-                ));
+                let root = std::env::temp_dir()
+                    .join(format!("lkalert-pack-{}-{nanos}", std::process::id()));
                 for (relative, bytes) in files.iter() {
                     let path = root.join(relative);
                     if let Some(parent) = path.parent() {
