@@ -14,14 +14,14 @@ use lkalert::can::PromptTemplate;
 use lkalert::eval::metrics::TextScorer;
 use lkalert::eval::{self, EvalOptions, OpenLkaOptions};
 use lkalert::server::pipeline::{
-    ItemError, ItemOutput, ModelInfo, Pipeline, PreparedItem, StageTimings,
+    ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings,
 };
 use serde_json::Value;
 
 /// Answers every item "Yes." at once: what is left is the runner's own cost.
 struct Instant0;
 
-impl Pipeline for Instant0 {
+impl PipelineFactory for Instant0 {
     fn info(&self) -> ModelInfo {
         ModelInfo {
             name: "instant".into(),
@@ -38,7 +38,13 @@ impl Pipeline for Instant0 {
         }
     }
 
-    fn run_batch(&self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+    fn build(&self, _worker: usize) -> anyhow::Result<Box<dyn Pipeline>> {
+        Ok(Box::new(Instant0))
+    }
+}
+
+impl Pipeline for Instant0 {
+    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
         batch
             .iter()
             .map(|_| {

@@ -112,27 +112,34 @@ mod tests {
     }
 
     #[test]
-    fn refuses_to_serve_until_the_model_pipeline_exists() {
-        let err = run(args(None)).unwrap_err().to_string();
-        assert!(err.contains("embedded default model pack"), "{err}");
-
+    fn a_broken_pack_is_refused_before_anything_is_served() {
         let dir = std::env::temp_dir().join(format!("lkalert-serve-{}", std::process::id()));
         std::fs::create_dir_all(dir.join("vlm")).unwrap();
-        std::fs::write(dir.join("vlm/config.json"), "{}").unwrap();
         std::fs::write(
             dir.join(MANIFEST_FILE),
             "name = \"p\"\nrevision = \"1\"\n[vlm]\ncheckpoint = \"vlm\"\n\
              [guidance]\nlanenet = \"random:1\"\nguided = true\n[alert]\nthreshold = 0.5\n",
         )
         .unwrap();
-        let err = run(args(Some(dir.clone()))).unwrap_err().to_string();
-        assert!(err.contains("model pipeline"), "{err}");
-        assert!(err.contains("not built"), "{err}");
-
-        // A broken pack is reported as such, before the pipeline question.
-        std::fs::remove_file(dir.join("vlm/config.json")).unwrap();
         let err = format!("{:#}", run(args(Some(dir.clone()))).unwrap_err());
         assert!(err.contains("vlm.checkpoint"), "{err}");
+
+        // A pack whose files are there but are not a model fails when the model loads.
+        std::fs::write(dir.join("vlm/config.json"), "{}").unwrap();
+        let err = format!("{:#}", run(args(Some(dir.clone()))).unwrap_err());
+        assert!(err.contains("loading the VLM of model pack `p`"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_embedded_default_pack_loads_and_says_it_is_untrained() {
+        let pack = crate::pipeline::default_pack::pack().unwrap();
+        let factory = build_pipeline(&pack, &ServerConfig::default()).unwrap();
+        let info = factory.info();
+        assert!(info.untrained);
+        assert!(info.guided);
+        assert_eq!(info.adapter.as_deref(), Some("lora"));
+        assert!(info.backbone.starts_with("Qwen2.5-VL"), "{}", info.backbone);
+        factory.build(0).unwrap();
     }
 }
