@@ -1,0 +1,391 @@
+//! The real binary on the embedded default model pack, over HTTP: real OpenLKA frames with
+//! their CSV snapshots run through LaneNet and the VLM; answers are checked against the
+//! committed OpenAPI schema and against the same pipeline run in-process; SIGTERM under load
+//! answers every accepted request and exits cleanly.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use base64::Engine;
+use image::RgbImage;
+use lkalert::can::{CanSnapshot, Clip};
+use lkalert::pipeline::{default_pack, ModelFactory};
+use lkalert::server::pipeline::{ItemOptions, PipelineFactory, PreparedItem};
+use serde_json::{json, Value};
+
+const CLIP: &str = "../shared/data/openlka-failure-sample/CHEVROLET_SILVERADO/dc7716b32bf25574/0000006c--f420f7aa12/1--2";
+
+/// `lkalert serve` on a free loopback port; killed when dropped.
+struct Server {
+    child: Child,
+    base: String,
+}
+
+impl Server {
+    fn start(extra: &[&str]) -> Server {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_lkalert"))
+            .args(["serve", "--bind", "127.0.0.1:0", "--log-json", "true"])
+            .args(extra)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("the lkalert binary starts");
+        // The server logs its bound address; read log lines until it does.
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                    if let Some(addr) = v["fields"]["addr"].as_str() {
+                        let _ = tx.send(addr.to_string());
+                    }
+                }
+            }
+        });
+        let addr = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the server logs its address");
+        Server {
+            child,
+            base: format!("http://{addr}"),
+        }
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    fn terminate(&self) {
+        let status = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(status.success());
+    }
+
+    /// Waits for the process to exit; `None` if it is still running after `limit`.
+    fn wait(&mut self, limit: Duration) -> Option<std::process::ExitStatus> {
+        let started = Instant::now();
+        while started.elapsed() < limit {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                return Some(status);
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        None
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+struct Sample {
+    jpeg: Vec<u8>,
+    can: CanSnapshot,
+}
+
+fn samples(count: usize) -> Vec<Sample> {
+    let clip = Clip::open(CLIP).unwrap();
+    clip.frame_indices()
+        .unwrap()
+        .into_iter()
+        .take(count)
+        .map(|k| Sample {
+            jpeg: std::fs::read(clip.frame_path(k)).unwrap(),
+            can: clip.csv.snapshot_for_frame(k).unwrap(),
+        })
+        .collect()
+}
+
+fn json_body(s: &Sample) -> Value {
+    json!({
+        "frame": base64::engine::general_purpose::STANDARD.encode(&s.jpeg),
+        "can": s.can,
+        "vehicle_id": "e2e",
+        "deadline_ms": 30000,
+    })
+}
+
+/// Checks `value` against schema `name` of the committed OpenAPI document: required fields
+/// present, no undocumented fields, and the JSON types the schema names.
+fn check_schema(value: &Value, name: &str) {
+    let doc: Value =
+        serde_json::from_str(&std::fs::read_to_string("openapi/openapi.json").unwrap()).unwrap();
+    check_against(value, &doc["components"]["schemas"][name], &doc, name);
+}
+
+fn check_against(value: &Value, schema: &Value, doc: &Value, path: &str) {
+    if let Some(r) = schema["$ref"].as_str() {
+        let name = r.trim_start_matches("#/components/schemas/");
+        return check_against(value, &doc["components"]["schemas"][name], doc, path);
+    }
+    if let Some(parts) = schema["allOf"].as_array() {
+        // `#[serde(flatten)]`: one object with the fields of every part.
+        let mut merged = json!({"type": "object", "properties": {}, "required": []});
+        for part in parts {
+            let part = resolve(part, doc);
+            for (k, v) in part["properties"].as_object().into_iter().flatten() {
+                merged["properties"][k] = v.clone();
+            }
+            for r in part["required"].as_array().into_iter().flatten() {
+                merged["required"].as_array_mut().unwrap().push(r.clone());
+            }
+        }
+        return check_against(value, &merged, doc, path);
+    }
+    for key in ["oneOf", "anyOf"] {
+        if let Some(options) = schema[key].as_array() {
+            if value.is_null() && options.iter().any(|o| o["type"] == "null") {
+                return;
+            }
+            let option = options
+                .iter()
+                .find(|o| o["type"] != "null")
+                .expect("a non-null option");
+            return check_against(value, option, doc, path);
+        }
+    }
+    let types: Vec<&str> = match &schema["type"] {
+        Value::String(t) => vec![t.as_str()],
+        Value::Array(ts) => ts.iter().filter_map(Value::as_str).collect(),
+        _ => vec![],
+    };
+    if value.is_null() {
+        assert!(types.contains(&"null"), "{path} is null but not nullable");
+        return;
+    }
+    let actual = match value {
+        Value::Bool(_) => "boolean",
+        Value::Number(n) if n.is_u64() || n.is_i64() => "integer",
+        Value::Number(_) => "number",
+        Value::String(_) => "string",
+        Value::Array(_) => "array",
+        Value::Object(_) => "object",
+        Value::Null => unreachable!(),
+    };
+    if !types.is_empty() {
+        let ok = types.contains(&actual) || (actual == "integer" && types.contains(&"number"));
+        assert!(ok, "{path}: {actual} where the schema says {types:?}");
+    }
+    if let Value::Object(fields) = value {
+        let props = schema["properties"].as_object().expect("documented fields");
+        for key in fields.keys() {
+            assert!(props.contains_key(key), "{path}.{key} is not in the schema");
+        }
+        for required in schema["required"].as_array().into_iter().flatten() {
+            let key = required.as_str().unwrap();
+            assert!(fields.contains_key(key), "{path}.{key} is required");
+        }
+        for (key, v) in fields {
+            check_against(v, &props[key], doc, &format!("{path}.{key}"));
+        }
+    }
+}
+
+fn resolve<'a>(schema: &'a Value, doc: &'a Value) -> &'a Value {
+    match schema["$ref"].as_str() {
+        Some(r) => resolve(
+            &doc["components"]["schemas"][r.trim_start_matches("#/components/schemas/")],
+            doc,
+        ),
+        None => schema,
+    }
+}
+
+/// The same frames through the same pipeline, in-process: what the server must answer.
+fn expected_in_process(samples: &[Sample]) -> Vec<(f32, String)> {
+    let pack = default_pack::pack().unwrap();
+    let factory = ModelFactory::load(&pack, &candle_core::Device::Cpu, 1).unwrap();
+    let mut pipeline = factory.build(0).unwrap();
+    let max_new_tokens = factory.info().max_new_tokens_limit;
+    samples
+        .iter()
+        .map(|s| {
+            let frame: RgbImage = image::load_from_memory(&s.jpeg).unwrap().to_rgb8();
+            let item = PreparedItem {
+                request_id: uuid::Uuid::new_v4(),
+                frame: Arc::new(frame),
+                can: s.can.clone(),
+                prompt: pack.prompt.render(&s.can, true).unwrap(),
+                options: ItemOptions {
+                    guided: true,
+                    return_guidance: false,
+                    max_new_tokens,
+                },
+                vehicle_id: None,
+            };
+            let out = pipeline.run_batch(&[item]).pop().unwrap().unwrap();
+            (out.probability, out.raw_text)
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn real_frames_through_the_embedded_default_pack() {
+    let server = Server::start(&["--workers", "1", "--max-batch-size", "4"]);
+    let client = reqwest::Client::new();
+    let samples = samples(3);
+
+    let model: Value = client
+        .get(server.url("/v1/model"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(model["model"]["untrained"], true, "{model}");
+    assert_eq!(model["model"]["guided"], true, "{model}");
+    assert!(model["model"]["backbone"]
+        .as_str()
+        .unwrap()
+        .starts_with("Qwen2.5-VL"));
+
+    // JSON, with the guidance images.
+    let mut body = json_body(&samples[0]);
+    body["options"] = json!({"return_guidance": true});
+    let r = client
+        .post(server.url("/v1/predict"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let first: Value = r.json().await.unwrap();
+    check_schema(&first, "PredictResponse");
+    assert_eq!(first["model"]["untrained"], true);
+    let g = &first["guidance"];
+    assert_eq!((g["mask_width"].as_u64(), g["mask_height"].as_u64()), (Some(512), Some(256)));
+    for key in ["binary_png", "instance_png"] {
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(g[key].as_str().unwrap())
+            .unwrap();
+        let img = image::load_from_memory(&png).unwrap();
+        // The dataset's figure form, which the fine-tuned models were trained to read.
+        assert_eq!((img.width(), img.height()), (640, 480), "{key}");
+    }
+    let t = &first["timings_ms"];
+    assert!(t["guidance"].as_f64().unwrap() > 0.0);
+    assert!(t["total"].as_f64().unwrap() >= t["guidance"].as_f64().unwrap());
+
+    // Multipart.
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "frame",
+            reqwest::multipart::Part::bytes(samples[1].jpeg.clone()).file_name("frame.jpg"),
+        )
+        .text("can", serde_json::to_string(&samples[1].can).unwrap())
+        .text("deadline_ms", "30000");
+    let r = client
+        .post(server.url("/predict"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let second: Value = r.json().await.unwrap();
+    check_schema(&second, "PredictResponse");
+
+    // A batch call.
+    let items: Vec<Value> = samples.iter().map(json_body).collect();
+    let r = client
+        .post(server.url("/v1/predict/batch"))
+        .json(&json!({ "items": items }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let batch: Value = r.json().await.unwrap();
+    check_schema(&batch, "BatchResponse");
+    let results = batch["results"].as_array().unwrap();
+    assert_eq!(results.len(), 3);
+
+    // Every answer is what the pipeline computes in-process for the same frame and snapshot.
+    let expected = expected_in_process(&samples);
+    let answers = [&first, &second];
+    for (i, (p, text)) in expected.iter().enumerate() {
+        let batched = &results[i]["prediction"];
+        assert_eq!(results[i]["status"], 200);
+        for got in answers.get(i).into_iter().copied().chain([batched]) {
+            let prob = got["probability"].as_f64().unwrap() as f32;
+            assert!((prob - p).abs() < 1e-4, "frame {i}: {prob} vs {p}");
+            assert_eq!(got["raw_text"].as_str().unwrap(), text, "frame {i}");
+            assert_eq!(got["alert"].as_bool().unwrap(), *p >= 0.5);
+        }
+    }
+
+    // The server counted what was sent.
+    let metrics = client
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let processed = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("lkalert_samples_processed_total "))
+        .expect("samples counter");
+    assert_eq!(processed.trim(), "5", "{metrics}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_under_load_answers_every_accepted_request() {
+    let mut server = Server::start(&[
+        "--workers",
+        "1",
+        "--max-batch-size",
+        "2",
+        "--grace-period-s",
+        "60",
+        "--default-deadline-ms",
+        "30000",
+    ]);
+    let client = reqwest::Client::new();
+    let sample = &samples(1)[0];
+    let body = json_body(sample);
+    let sent = 5;
+    let mut handles = Vec::new();
+    for _ in 0..sent {
+        let (client, url, body) = (client.clone(), server.url("/v1/predict"), body.clone());
+        handles.push(tokio::spawn(async move {
+            let r = client.post(url).json(&body).send().await?;
+            Ok::<u16, reqwest::Error>(r.status().as_u16())
+        }));
+    }
+    // Wait until the server holds all of them (the scrape itself is one more in flight).
+    let started = Instant::now();
+    loop {
+        let m = client.get(server.url("/metrics")).send().await.unwrap();
+        let text = m.text().await.unwrap();
+        let in_flight: f64 = text
+            .lines()
+            .find_map(|l| l.strip_prefix("lkalert_in_flight_requests "))
+            .map_or(0.0, |v| v.trim().parse().unwrap());
+        if in_flight as usize > sent {
+            break;
+        }
+        assert!(started.elapsed() < Duration::from_secs(30), "requests never arrived");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    server.terminate();
+    for h in handles {
+        assert_eq!(h.await.unwrap().unwrap(), 200, "an accepted request was dropped");
+    }
+    let status = tokio::task::spawn_blocking(move || {
+        let status = server.wait(Duration::from_secs(60));
+        (status, server)
+    })
+    .await
+    .unwrap();
+    let exit = status.0.expect("the server exits after draining");
+    assert!(exit.success(), "exit status {exit}");
+}
