@@ -67,8 +67,8 @@ pub(super) fn reserve(state: &AppState, slots: usize) -> Result<Slot, ApiError> 
         (status = 503, description = "The queue is full, or the service is shutting down", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait before retrying")),
             example = json!({"type": "urn:lkalert:problem:queue-full", "title": "The queue is full", "status": 503, "detail": "the queue is full", "retry_after_s": 1, "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
-        (status = 504, description = "The deadline passed before a worker could start the request", body = Problem, content_type = "application/problem+json",
-            example = json!({"type": "urn:lkalert:problem:deadline-exceeded", "title": "Deadline exceeded", "status": 504, "detail": "the deadline passed before a worker could start this request", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+        (status = 504, description = "The deadline passed before the answer was ready; work not started by then is never started", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:deadline-exceeded", "title": "Deadline exceeded", "status": 504, "detail": "the deadline passed before the answer was ready (work not started by then is never started)", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
     ),
     security((), ("bearer" = []))
 )]

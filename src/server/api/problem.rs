@@ -64,7 +64,7 @@ pub enum ApiError {
     QueueFull { retry_after_s: u64 },
     #[error("the service is shutting down")]
     ShuttingDown { retry_after_s: u64 },
-    #[error("the deadline passed before a worker could start this request")]
+    #[error("the deadline passed before the answer was ready (work not started by then is never started)")]
     DeadlineExceeded,
     #[error("the model failed on this request's batch")]
     WorkerPanic { batch_request_ids: Vec<Uuid> },
