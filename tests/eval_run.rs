@@ -569,3 +569,45 @@ fn a_panicking_batch_fails_its_items_and_the_run_goes_on() {
         Some("model failure: the pipeline panicked: out of memory")
     );
 }
+
+#[test]
+fn an_undecodable_image_fails_its_sample_and_the_run_goes_on() {
+    let dir = out_dir("broken-image");
+    let manifest = write_manifest(&dir, &[("Yes", None), ("Yes", None), ("Yes", None)]);
+    // Point the second sample at a file that is not an image.
+    let broken = dir.join("broken.jpg");
+    std::fs::write(&broken, b"not a jpeg").unwrap();
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    let mut lines: Vec<Value> = text
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    lines[1]["image"] = Value::from(broken.to_str().unwrap());
+    let text: String = lines.iter().map(|l| format!("{l}\n")).collect();
+    std::fs::write(&manifest, text).unwrap();
+
+    let data = eval::load(&manifest, OpenLkaOptions::default()).unwrap();
+    let pipeline = Arc::new(ScriptedPipeline::new([
+        Some("Yes.".to_string()),
+        Some("Yes.".to_string()),
+    ]));
+    let prompt = PromptTemplate::default_template();
+    let report = eval::run(
+        &factory(&pipeline),
+        &data.samples,
+        &data.summary,
+        &prompt,
+        &quiet(3),
+    )
+    .unwrap();
+    assert_eq!((report.samples, report.failed), (3, 1));
+    assert_eq!(report.confusion.true_positive, 2);
+    let error = report.predictions[1].error.as_deref().unwrap();
+    assert!(error.contains("decoding"), "{error}");
+    // The model saw one batch of the two good samples.
+    let seen = pipeline.seen.lock().unwrap();
+    assert_eq!(seen.len(), 2);
+    assert!(seen.iter().all(|s| s.0 == 2), "{seen:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -96,6 +96,7 @@ async fn batch_answers_each_item_in_order() {
         .map(|(k, smp)| json_body(smp, &format!("veh-{k}")))
         .collect();
     items[3]["can"]["vEgo"] = json!(-40.0);
+    items[1]["frame"] = json!("not base64!");
     let r = s
         .post_json("/v1/predict/batch", &json!({ "items": items }))
         .await;
@@ -105,10 +106,15 @@ async fn batch_answers_each_item_in_order() {
     assert_eq!(results.len(), 5);
     for (k, result) in results.iter().enumerate() {
         assert_eq!(result["index"], k);
-        if k == 3 {
-            assert_eq!(result["status"], 422);
+        if k == 3 || k == 1 {
+            assert_eq!(result["status"], 422, "{result}");
             assert!(result["prediction"].is_null());
-            assert_eq!(result["error"]["field"], "items[3].can.vEgo");
+            let field = if k == 3 {
+                "items[3].can.vEgo"
+            } else {
+                "items[1].frame"
+            };
+            assert_eq!(result["error"]["field"], field, "{result}");
         } else {
             assert_eq!(result["status"], 200);
             assert!(result["error"].is_null());
@@ -116,9 +122,9 @@ async fn batch_answers_each_item_in_order() {
             assert_eq!(result["prediction"]["vehicle_id"], format!("veh-{k}"));
         }
     }
-    // The four valid items were queued together, so the batcher ran them as one batch.
+    // The three valid items were queued together, so the batcher ran them as one batch.
     assert!(
-        s.controls.batch_sizes.lock().unwrap().contains(&4),
+        s.controls.batch_sizes.lock().unwrap().contains(&3),
         "{:?}",
         s.controls.batch_sizes
     );
@@ -585,4 +591,56 @@ async fn api_keys_are_required_except_for_probes() {
         metric(&text, "lkalert_refusals_total{reason=\"unauthorized\"}"),
         3.0
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_body_that_trickles_in_is_cut_off_and_frees_its_queue_place() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let config = lkalert::server::config::ServerConfig {
+        max_deadline_ms: 300,
+        default_deadline_ms: 200,
+        queue_capacity: 1,
+        queue_high_water: 1,
+        max_batch_items: 1,
+        ..test_config()
+    };
+    let s = TestServer::start(config).await;
+    // Headers promise 1000 bytes of JSON; only one arrives.
+    let mut stream = tokio::net::TcpStream::connect(s.server.addr).await.unwrap();
+    stream
+        .write_all(
+            b"POST /v1/predict HTTP/1.1\r\nhost: test\r\ncontent-type: application/json\r\n\
+              content-length: 1000\r\n\r\n{",
+        )
+        .await
+        .unwrap();
+    // Read until the problem body is in (the server may keep the connection open).
+    let mut answer = Vec::new();
+    let started = std::time::Instant::now();
+    while !String::from_utf8_lossy(&answer).contains("body-timeout") {
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(10),
+            "no answer to a stalled body: {}",
+            String::from_utf8_lossy(&answer)
+        );
+        let mut buf = [0u8; 4096];
+        match tokio::time::timeout(std::time::Duration::from_secs(10), stream.read(&mut buf)).await
+        {
+            Ok(Ok(0)) | Err(_) => break,
+            Ok(Ok(n)) => answer.extend_from_slice(&buf[..n]),
+            Ok(Err(e)) => panic!("{e}"),
+        }
+    }
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(
+        answer.contains("urn:lkalert:problem:body-timeout"),
+        "{answer}"
+    );
+    // The one queue place is free again: a real request is answered.
+    let sample = &samples(CLIP, 1)[0];
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, "after"))
+        .await;
+    assert_eq!(r.status(), 200);
 }

@@ -262,7 +262,10 @@ async fn real_frames_through_the_embedded_default_pack() {
     check_schema(&first, "PredictResponse");
     assert_eq!(first["model"]["untrained"], true);
     let g = &first["guidance"];
-    assert_eq!((g["mask_width"].as_u64(), g["mask_height"].as_u64()), (Some(512), Some(256)));
+    assert_eq!(
+        (g["mask_width"].as_u64(), g["mask_height"].as_u64()),
+        (Some(512), Some(256))
+    );
     for key in ["binary_png", "instance_png"] {
         let png = base64::engine::general_purpose::STANDARD
             .decode(g[key].as_str().unwrap())
@@ -373,12 +376,19 @@ async fn sigterm_under_load_answers_every_accepted_request() {
         if in_flight as usize > sent {
             break;
         }
-        assert!(started.elapsed() < Duration::from_secs(30), "requests never arrived");
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "requests never arrived"
+        );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     server.terminate();
     for h in handles {
-        assert_eq!(h.await.unwrap().unwrap(), 200, "an accepted request was dropped");
+        assert_eq!(
+            h.await.unwrap().unwrap(),
+            200,
+            "an accepted request was dropped"
+        );
     }
     let status = tokio::task::spawn_blocking(move || {
         let status = server.wait(Duration::from_secs(60));

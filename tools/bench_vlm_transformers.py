@@ -12,7 +12,7 @@ Reported per dtype and batch size, from one generate call each: vision seconds, 
 (vision + decoder over the prompt, logits at the last position only, as generate computes them)
 and decode seconds per step (the mean over the following steps).
 
-    python tools/bench_vlm_transformers.py --checkpoint /tmp/qwen25vl_3b_4l \
+    python tools/bench_vlm_transformers.py --checkpoint CHECKPOINT_DIR \
         --candle-bin target/debug/bench_vlm
 """
 

@@ -135,21 +135,39 @@ pub fn run(
     let mut inference = Duration::ZERO;
     for chunk in samples.chunks(options.batch) {
         let started = Instant::now();
-        let items = chunk
+        // A sample that cannot be prepared (undecodable image, prompt error) fails alone and
+        // is counted as failed; the rest of its batch still runs.
+        let prepared: Vec<Result<PreparedItem>> = chunk
             .iter()
             .map(|s| prepare(s, prompt, item_options))
-            .collect::<Result<Vec<_>>>()?;
-        let outputs = run_batch(&mut pipeline, factory, &items)?;
+            .collect();
+        let items: Vec<PreparedItem> = prepared
+            .iter()
+            .filter_map(|p| p.as_ref().ok().cloned())
+            .collect();
+        let mut outputs = if items.is_empty() {
+            Vec::new()
+        } else {
+            run_batch(&mut pipeline, factory, &items)?
+        }
+        .into_iter();
         inference += started.elapsed();
-        if outputs.len() != chunk.len() {
+        if outputs.len() != items.len() {
             bail!(
                 "the pipeline answered {} results for a batch of {}",
                 outputs.len(),
-                chunk.len()
+                items.len()
             );
         }
-        for (sample, output) in chunk.iter().zip(outputs) {
-            predictions.push(score(sample, output.map_err(|e| e.to_string()), &scorer));
+        for (sample, prepared) in chunk.iter().zip(prepared) {
+            let output = match prepared {
+                Ok(_) => outputs.next().map_or_else(
+                    || Err("no result".to_string()),
+                    |o| o.map_err(|e| e.to_string()),
+                ),
+                Err(e) => Err(format!("{e:#}")),
+            };
+            predictions.push(score(sample, output, &scorer));
         }
         progress.inc(chunk.len() as u64);
     }

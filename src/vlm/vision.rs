@@ -147,11 +147,7 @@ impl Attention {
                 ))?)
             };
             let (q, k, v) = (split(&q)?, split(&k)?, split(&v)?);
-            let scores = (q.matmul(&k.t()?)? * scale)?;
-            let probs =
-                candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
-            let out = probs
-                .matmul(&v)?
+            let out = attention_in_chunks(&q, &k, &v, scale, dtype, SCORE_BUDGET_BYTES)?
                 .reshape((1, self.num_heads, count * len, self.head_dim))?;
             outputs.push(out);
         }
@@ -161,6 +157,40 @@ impl Attention {
             .reshape((n, e))?;
         Ok(self.proj.forward(&out)?)
     }
+}
+
+/// The most memory one chunk of attention scores may take (f32), bytes.
+const SCORE_BUDGET_BYTES: usize = 256 << 20;
+
+/// Non-causal softmax attention of `(.., len, hd)` queries, keys and values. The scores of a
+/// full-attention block grow with the square of the image's patch count; past `budget` bytes
+/// the query rows go through in chunks (softmax is per row, so the result is the same), so a
+/// large frame cannot exhaust memory.
+fn attention_in_chunks(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    dtype: DType,
+    budget: usize,
+) -> Result<Tensor> {
+    let dims = q.dims();
+    let len = dims[dims.len() - 2];
+    let keys = k.dims()[k.dims().len() - 2];
+    let others: usize = dims[..dims.len() - 2].iter().product();
+    let row_bytes = others * keys * std::mem::size_of::<f32>();
+    let rows = (budget / row_bytes.max(1)).clamp(1, len.max(1));
+    let kt = k.t()?;
+    let mut chunks = Vec::new();
+    for first in (0..len).step_by(rows) {
+        let q = q.narrow(q.rank() - 2, first, rows.min(len - first))?;
+        let scores = (q.matmul(&kt)? * scale)?;
+        // transformers computes the vision softmax in f32.
+        let probs =
+            candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
+        chunks.push(probs.matmul(v)?);
+    }
+    Ok(Tensor::cat(&chunks, q.rank() - 2)?)
 }
 
 /// Groups consecutive non-empty segments of equal length: `(first patch, segments, length)`.
@@ -450,6 +480,32 @@ impl VisionTower {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn attention_in_query_chunks_equals_attention_at_once() {
+        let dev = Device::Cpu;
+        let (heads, segs, len, hd) = (2, 3, 7, 4);
+        let t = |seed: f32| {
+            let n = heads * segs * len * hd;
+            let data: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37 + seed).sin()).collect();
+            Tensor::from_vec(data, (heads, segs, len, hd), &dev).unwrap()
+        };
+        let (q, k, v) = (t(0.1), t(1.3), t(2.7));
+        let whole = attention_in_chunks(&q, &k, &v, 0.5, DType::F32, usize::MAX).unwrap();
+        // A budget of one score row per chunk, and one that leaves a short last chunk.
+        let row = heads * segs * len * 4;
+        for budget in [row, 3 * row] {
+            let chunked = attention_in_chunks(&q, &k, &v, 0.5, DType::F32, budget).unwrap();
+            let diff = (&whole - &chunked)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap();
+            assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
+        }
+        assert_eq!(whole.dims(), &[heads, segs, len, hd]);
+    }
 
     #[test]
     fn window_index_matches_transformers_example() {

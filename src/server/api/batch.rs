@@ -9,7 +9,8 @@ use axum::{Extension, Json};
 
 use super::middleware::RequestId;
 use super::predict::{
-    body_kind, fail, prepare_blocking, read_json_body, reserve, respond, submit, BodyKind,
+    body_kind, fail, prepare_blocking, read_json_body, reserve, respond, submit,
+    within_body_timeout, BodyKind,
 };
 use super::problem::{ApiError, Problem};
 use super::types::*;
@@ -71,26 +72,31 @@ async fn predict_many(
     // item count is known only once the form is read; frames are still not decoded.
     let (mut slot, raws): (Slot, Vec<Result<RawItem, ApiError>>) = match body_kind(req.headers())? {
         BodyKind::Json => {
-            let bytes = read_json_body(state, req.into_body()).await?;
+            let bytes =
+                within_body_timeout(state, received, read_json_body(state, req.into_body()))
+                    .await?;
             let batch: BatchRequest = parse_json(&bytes)?;
             check_count(batch.items.len())?;
             let slot = reserve(state, batch.items.len())?;
             let raws = batch
                 .items
                 .into_iter()
-                .enumerate()
-                .map(|(i, item)| raw_from_json(item, max_image).map_err(|e| e.in_item(i)))
+                // Errors get their `items[i].` prefix once, below, with every other item error.
+                .map(|item| raw_from_json(item, max_image))
                 .collect();
             (slot, raws)
         }
         BodyKind::Multipart => {
-            let form =
-                Multipart::from_request(req, &())
-                    .await
-                    .map_err(|e| ApiError::Malformed {
-                        detail: format!("malformed multipart body: {}", e.body_text()),
-                    })?;
-            let items = raws_from_multipart_batch(form, max_image, max).await?;
+            let read = async {
+                let form =
+                    Multipart::from_request(req, &())
+                        .await
+                        .map_err(|e| ApiError::Malformed {
+                            detail: format!("malformed multipart body: {}", e.body_text()),
+                        })?;
+                raws_from_multipart_batch(form, max_image, max).await
+            };
+            let items = within_body_timeout(state, received, read).await?;
             check_count(items.len())?;
             (
                 reserve(state, items.len())?,

@@ -3,7 +3,7 @@
 //! helpers here are shared with the batch route.
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::body::{to_bytes, Body};
 use axum::extract::{FromRequest, Multipart, Request, State};
@@ -108,7 +108,7 @@ async fn predict_one(
 ) -> Result<PredictResponse, ApiError> {
     let received = Instant::now();
     let mut slot = reserve(state, 1)?;
-    let raw = read_single(state, req).await?;
+    let raw = within_body_timeout(state, received, read_single(state, req)).await?;
     let decode_started = Instant::now();
     let mut prepared = prepare_blocking(state, vec![(raw, id.0)]).await?;
     let prepared = prepared.remove(0)?;
@@ -244,6 +244,23 @@ pub(super) fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ApiError> {
                 found.into()
             },
         })
+    }
+}
+
+/// Bounds the time a request may take to send its body. Its queue place is held from the
+/// start, so a client trickling its body must not keep the place (and a shutdown waiting on
+/// it) for ever; the bound is the longest deadline a request may ask for.
+pub(super) async fn within_body_timeout<T>(
+    state: &AppState,
+    received: Instant,
+    read: impl std::future::Future<Output = Result<T, ApiError>>,
+) -> Result<T, ApiError> {
+    let limit = Duration::from_millis(state.config.max_deadline_ms);
+    match tokio::time::timeout_at((received + limit).into(), read).await {
+        Ok(result) => result,
+        Err(_) => Err(ApiError::BodyTimeout {
+            seconds: limit.as_secs(),
+        }),
     }
 }
 

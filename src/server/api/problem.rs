@@ -54,6 +54,8 @@ pub enum ApiError {
     TooLarge { field: String, detail: String },
     #[error("{field}: {detail}")]
     Invalid { field: String, detail: String },
+    #[error("the request body did not arrive within {seconds} s")]
+    BodyTimeout { seconds: u64 },
     #[error("missing or unknown API key")]
     Unauthorized,
     #[error("no such route")]
@@ -109,6 +111,7 @@ impl ApiError {
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
             ApiError::NotFound => StatusCode::NOT_FOUND,
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
@@ -128,7 +131,8 @@ impl ApiError {
             ApiError::Malformed { .. }
             | ApiError::UnsupportedMediaType { .. }
             | ApiError::TooLarge { .. }
-            | ApiError::Invalid { .. } => Some(Refusal::Invalid),
+            | ApiError::Invalid { .. }
+            | ApiError::BodyTimeout { .. } => Some(Refusal::Invalid),
             ApiError::Unauthorized => Some(Refusal::Unauthorized),
             ApiError::QueueFull { .. } => Some(Refusal::QueueFull),
             ApiError::ShuttingDown { .. } => Some(Refusal::ShuttingDown),
@@ -146,6 +150,7 @@ impl ApiError {
             }
             ApiError::TooLarge { .. } => ("too-large", "Too large"),
             ApiError::Invalid { .. } => ("invalid-field", "A field is invalid"),
+            ApiError::BodyTimeout { .. } => ("body-timeout", "The body arrived too slowly"),
             ApiError::Unauthorized => ("unauthorized", "Unauthorized"),
             ApiError::NotFound => ("not-found", "Not found"),
             ApiError::MethodNotAllowed => ("method-not-allowed", "Method not allowed"),

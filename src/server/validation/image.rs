@@ -91,6 +91,14 @@ fn check_dimensions(
             format!("the frame is {width}x{height}"),
         ));
     }
+    // The VLM's image processor refuses frames this elongated (Qwen2-VL's `smart_resize`).
+    let (long, short) = (width.max(height), width.min(height));
+    if long > 200 * short {
+        return Err(ApiError::invalid(
+            field,
+            format!("the frame is {width}x{height}: its aspect ratio is over 200"),
+        ));
+    }
     if width > limits.max_width || height > limits.max_height || pixels > limits.max_pixels {
         return Err(ApiError::too_large(
             field,
@@ -161,6 +169,14 @@ mod tests {
         let err = decode_frame(&bomb, &LIMITS, "frame").unwrap_err();
         assert!(matches!(err, ApiError::TooLarge { .. }), "{err:?}");
         assert!(err.to_string().contains("100000x100000"), "{err}");
+    }
+
+    #[test]
+    fn refuses_a_frame_too_elongated_for_the_vlm() {
+        let err = decode_frame(&png(201, 1), &LIMITS, "frame").unwrap_err();
+        assert!(matches!(err, ApiError::Invalid { .. }), "{err:?}");
+        assert!(err.to_string().contains("aspect ratio"), "{err}");
+        assert!(decode_frame(&png(200, 1), &LIMITS, "frame").is_ok());
     }
 
     #[test]
