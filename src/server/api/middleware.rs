@@ -76,10 +76,19 @@ pub async fn metrics(State(state): State<Arc<AppState>>, req: Request, next: Nex
         .copied()
         .unwrap_or("unmatched");
     let started = Instant::now();
+    let has_body = req.headers().contains_key(header::CONTENT_LENGTH)
+        || req.headers().contains_key(header::TRANSFER_ENCODING);
     state.metrics.in_flight.inc();
     // Decrement even when the client goes away and this future is dropped.
     let _in_flight = InFlight(&state);
-    let response = next.run(req).await;
+    let mut response = next.run(req).await;
+    // A refusal (401, 503, 413, …) is answered without reading the body, and the server then
+    // closes the connection; saying so stops the client reusing it for its next request.
+    if has_body && (response.status().is_client_error() || response.status().is_server_error()) {
+        response
+            .headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
     state
         .metrics
         .request_duration
