@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 pub mod eval;
 pub mod guidance;
+pub mod healthcheck;
 pub mod serve;
 pub mod vlm;
 
@@ -29,6 +30,8 @@ pub enum Command {
     Serve(Box<serve::ServeArgs>),
     /// Evaluate a model pack on a labelled set with the paper's metrics.
     Eval(Box<eval::EvalArgs>),
+    /// Exit 0 when a URL answers HTTP 200 (the container HEALTHCHECK).
+    Healthcheck(healthcheck::HealthcheckArgs),
 }
 
 /// Runs the parsed command line.
@@ -38,5 +41,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Guidance(args) => guidance::run(args),
         Command::Serve(args) => serve::run(*args),
         Command::Eval(args) => eval::run(*args),
+        Command::Healthcheck(args) => healthcheck::run(args),
     }
 }

@@ -1,0 +1,110 @@
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: lkalert
+  labels:
+    app.kubernetes.io/name: lkalert
+spec:
+  replicas: 2
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: lkalert
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      maxUnavailable: 0
+      maxSurge: 1
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: lkalert
+      annotations:
+        # For a Prometheus that discovers pods by annotation (the adapter reads that Prometheus).
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8080"
+        prometheus.io/path: /metrics
+    spec:
+      # Above the 5 s preStop pause plus 2 × LKALERT_GRACE_PERIOD_S (drain, then worker join),
+      # so the service finishes accepted work before the kubelet's SIGKILL.
+      terminationGracePeriodSeconds: 75
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+      containers:
+        - name: lkalert
+          image: lkalert:0.1.0
+          args: ["serve"]
+          ports:
+            - name: http
+              containerPort: 8080
+              protocol: TCP
+          envFrom:
+            - configMapRef:
+                name: lkalert-config
+          env:
+            # Optional bearer keys: create the Secret to turn authentication on.
+            - name: LKALERT_API_KEYS
+              valueFrom:
+                secretKeyRef:
+                  name: lkalert-api-keys
+                  key: keys
+                  optional: true
+          resources:
+            # Sized for one worker with 4 compute threads and a 3B pack in f32 on CPU; match
+            # LKALERT_THREADS_PER_WORKER to the CPU request.
+            requests:
+              cpu: "4"
+              memory: 16Gi
+            limits:
+              cpu: "4"
+              memory: 20Gi
+          volumeMounts:
+            - name: model-packs
+              mountPath: /models
+              readOnly: true
+            - name: tmp
+              mountPath: /tmp
+          # Loading a real pack takes a while: liveness only starts once this has passed.
+          startupProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 5
+            failureThreshold: 60
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          # Not ready while draining, while a worker is down, or at the queue high-water mark:
+          # the Service then sends new vehicles to the other replicas.
+          readinessProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 1
+            successThreshold: 1
+          lifecycle:
+            # Give the endpoints controller time to take the pod out of the Service before
+            # the SIGTERM drain starts.
+            preStop:
+              exec:
+                command: ["sleep", "5"]
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+      volumes:
+        - name: model-packs
+          persistentVolumeClaim:
+            claimName: lkalert-model-packs
+            readOnly: true
+        - name: tmp
+          emptyDir: {}
