@@ -1309,9 +1309,40 @@ fn the_build_context_holds_what_cargo_build_reads_and_nothing_heavy() {
             "{excluded} is sent to the engine"
         );
     }
-    // What the embedded pack compiles in really is under the kept fixture folder.
-    let pack_src = read("src/pipeline/default_pack/mod.rs");
-    assert!(pack_src.contains("\"/tests/fixtures/vlm/\""));
+    // Whatever the sources embed from outside src/ (`concat!(env!("CARGO_MANIFEST_DIR"), "/…")`)
+    // is in the context too.
+    let embed = Regex::new(r#"env!\("CARGO_MANIFEST_DIR"\),\s*"/([^"]+)""#).unwrap();
+    let mut sources = Vec::new();
+    files_under(&repo("src"), &mut sources);
+    let mut embedded = 0;
+    for source in sources
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "rs"))
+    {
+        let code = std::fs::read_to_string(source).unwrap();
+        for c in embed.captures_iter(&code) {
+            let prefix = c[1].trim_end_matches('/');
+            assert!(
+                repo(prefix).exists(),
+                "{} embeds a missing {prefix}",
+                source.display()
+            );
+            let mut files = Vec::new();
+            files_under(&repo(prefix), &mut files);
+            for f in files {
+                let rel = f.strip_prefix(&root).unwrap().to_str().unwrap().to_string();
+                assert!(
+                    in_build_context(&rules, &rel),
+                    "the build context lacks embedded {rel}"
+                );
+            }
+            embedded += 1;
+        }
+    }
+    assert!(
+        embedded > 0,
+        "found no embedded files (the default pack embeds its fixtures)"
+    );
 }
 
 #[test]
