@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 pub mod eval;
 pub mod guidance;
+pub mod replay;
 pub mod serve;
 pub mod vlm;
 
@@ -29,6 +30,8 @@ pub enum Command {
     Serve(Box<serve::ServeArgs>),
     /// Evaluate a model pack on a labelled set with the paper's metrics.
     Eval(Box<eval::EvalArgs>),
+    /// Play an OpenLKA clip against a running server and print the alert timeline.
+    Replay(replay::ReplayArgs),
 }
 
 /// Runs the parsed command line.
@@ -38,5 +41,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Guidance(args) => guidance::run(args),
         Command::Serve(args) => serve::run(*args),
         Command::Eval(args) => eval::run(*args),
+        Command::Replay(args) => replay::run(args),
     }
 }

@@ -1,0 +1,180 @@
+//! `lkalert-loadtest`: an open-loop load generator for the lkalert service.
+//!
+//! Requests go out on a schedule fixed in advance (fixed or Poisson arrivals) whatever the
+//! server does; latency counts from each request's intended send time, so queueing shows.
+//! Requests due while `--max-in-flight` calls are outstanding are counted as "not sent (client
+//! saturated)" rather than sent late. With `--check-metrics` the server's own counters
+//! (requests by status, samples processed, refusals by reason) must agree with the counts.
+
+mod generator;
+mod report;
+mod scrape;
+mod workload;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+
+use generator::{Arrival, Plan};
+use report::Row;
+use scrape::Scrape;
+use workload::Workload;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "lkalert-loadtest",
+    version,
+    about = "Open-loop load generator for lkalert"
+)]
+struct Args {
+    /// Base URL of the server.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    target: String,
+    /// Folder of OpenLKA clips (frames + CSV) to take requests from, cycled.
+    #[arg(long, default_value = "../shared/data/openlka-failure-sample")]
+    data: PathBuf,
+    /// Most distinct frames to load.
+    #[arg(long, default_value_t = 64)]
+    max_frames: usize,
+    /// Offered load, requests/s.
+    #[arg(long, default_value_t = 1.0)]
+    rate: f64,
+    /// Several offered loads, one run each (e.g. 0.5,1,2); writes the latency-vs-load chart.
+    #[arg(long, value_delimiter = ',')]
+    sweep: Option<Vec<f64>>,
+    #[arg(long, value_enum, default_value = "poisson")]
+    arrival: Arrival,
+    /// Seed of the Poisson schedule.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Length of each run's schedule, s.
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Most requests per run.
+    #[arg(long)]
+    requests: Option<usize>,
+    /// Most calls outstanding at once; later arrivals are counted as not sent.
+    #[arg(long, default_value_t = 256)]
+    max_in_flight: usize,
+    /// Frames per call: 1 posts /v1/predict, more post /v1/predict/batch.
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    /// Deadline sent with each frame, ms (default: the server's).
+    #[arg(long)]
+    deadline_ms: Option<u64>,
+    #[arg(long, env = "LKALERT_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Seconds to wait for outstanding answers after the last send.
+    #[arg(long, default_value_t = 120.0)]
+    drain_s: f64,
+    /// Client-side timeout of one call, s.
+    #[arg(long, default_value_t = 120.0)]
+    timeout_s: f64,
+    /// Compare the server's /metrics deltas with the counts; exit 1 on a mismatch.
+    #[arg(long)]
+    check_metrics: bool,
+    /// Folder for loadtest.json / loadtest.csv (and latency_vs_load.svg with --sweep).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn main() {
+    let args = Args::parse();
+    match tokio::runtime::Runtime::new()
+        .context("starting the async runtime")
+        .and_then(|rt| rt.block_on(run(args)))
+    {
+        Ok(true) => {}
+        Ok(false) => {
+            eprintln!("error: the server's /metrics disagree with the counts sent");
+            std::process::exit(1);
+        }
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(2);
+        }
+    }
+}
+
+/// Runs every rate; false when a metrics check failed.
+async fn run(args: Args) -> Result<bool> {
+    validate(&args)?;
+    let workload = Workload::load(&args.data, args.max_frames, args.deadline_ms)?;
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(args.max_in_flight)
+        .build()
+        .context("building the HTTP client")?;
+    let target = args.target.trim_end_matches('/').to_string();
+    let rates = args.sweep.clone().unwrap_or_else(|| vec![args.rate]);
+    println!(
+        "{} frames loaded; {:?} arrivals; target {target}",
+        workload.items.len(),
+        args.arrival
+    );
+    let mut rows = Vec::new();
+    for rate in rates {
+        let plan = Plan {
+            target: target.clone(),
+            rate,
+            arrival: args.arrival,
+            seed: args.seed,
+            duration: args.duration.map(Duration::from_secs_f64),
+            requests: args.requests,
+            max_in_flight: args.max_in_flight,
+            batch: args.batch,
+            api_key: args.api_key.clone(),
+            drain: Duration::from_secs_f64(args.drain_s),
+            client_timeout: Duration::from_secs_f64(args.timeout_s),
+        };
+        let key = args.api_key.as_deref();
+        let before = match args.check_metrics {
+            true => Some(Scrape::fetch(&client, &target, key).await?),
+            false => None,
+        };
+        let result = generator::run(&plan, &workload, &client).await;
+        let checks = match before {
+            Some(before) => {
+                let after = Scrape::fetch(&client, &target, key).await?;
+                Some(scrape::compare(&before, &after, &result, plan.route()))
+            }
+            None => None,
+        };
+        let row = Row::new(&result, args.batch, checks);
+        report::print_run(&result, &row, plan.route());
+        rows.push(row);
+    }
+    if let Some(dir) = &args.out {
+        write_outputs(dir, &rows, args.sweep.is_some())?;
+    }
+    Ok(rows.iter().all(|r| r.metrics_agree != Some(false)))
+}
+
+fn validate(args: &Args) -> Result<()> {
+    if args.duration.is_none() && args.requests.is_none() {
+        bail!("give --duration and/or --requests to bound the run");
+    }
+    let rates = args.sweep.clone().unwrap_or_else(|| vec![args.rate]);
+    if rates.is_empty() || rates.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
+        bail!("rates must be positive numbers, got {rates:?}");
+    }
+    if args.max_in_flight == 0 || args.batch == 0 || args.max_frames == 0 {
+        bail!("--max-in-flight, --batch and --max-frames must be at least 1");
+    }
+    if !args.target.starts_with("http://") {
+        bail!("--target must be an http:// URL, got {:?}", args.target);
+    }
+    Ok(())
+}
+
+fn write_outputs(dir: &std::path::Path, rows: &[Row], sweep: bool) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    report::write_json(&dir.join("loadtest.json"), rows)?;
+    report::write_csv(&dir.join("loadtest.csv"), rows)?;
+    if sweep {
+        report::write_svg(&dir.join("latency_vs_load.svg"), rows)?;
+    }
+    println!("wrote {}", dir.display());
+    Ok(())
+}

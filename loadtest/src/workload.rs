@@ -1,0 +1,91 @@
+//! Real requests: OpenLKA frames with the CAN snapshot of their clip CSV row.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use base64::Engine as _;
+use lkalert::can::Clip;
+use serde_json::{json, Value};
+
+/// One `PredictRequest` body per frame, in a fixed order, cycled by the generator.
+pub struct Workload {
+    pub items: Vec<Value>,
+}
+
+impl Workload {
+    /// Reads up to `max_frames` frames of the clips under `data` (sorted by path, so every run
+    /// sends the same frames in the same order).
+    pub fn load(data: &Path, max_frames: usize, deadline_ms: Option<u64>) -> Result<Self> {
+        let mut clips = Vec::new();
+        find_clips(data, &mut clips)?;
+        clips.sort();
+        let mut items = Vec::new();
+        'clips: for dir in clips {
+            let clip = Clip::open(&dir)?;
+            for k in clip.frame_indices()? {
+                if items.len() >= max_frames {
+                    break 'clips;
+                }
+                items.push(request_body(&clip, k, deadline_ms)?);
+            }
+        }
+        if items.is_empty() {
+            bail!(
+                "no OpenLKA clip (a folder of frame_NNNN.jpg beside its .csv) under {}",
+                data.display()
+            );
+        }
+        Ok(Workload { items })
+    }
+
+    /// The body of single request `i` (cycling through the frames).
+    pub fn single(&self, i: usize) -> Vec<u8> {
+        serde_json::to_vec(&self.items[i % self.items.len()]).expect("JSON values serialise")
+    }
+
+    /// The body of batch request `i`: `n` consecutive frames.
+    pub fn batch(&self, i: usize, n: usize) -> Vec<u8> {
+        let items: Vec<&Value> = (0..n)
+            .map(|j| &self.items[(i * n + j) % self.items.len()])
+            .collect();
+        serde_json::to_vec(&json!({ "items": items })).expect("JSON values serialise")
+    }
+}
+
+fn request_body(clip: &Clip, k: usize, deadline_ms: Option<u64>) -> Result<Value> {
+    let path = clip.frame_path(k);
+    let jpeg = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+    let can = clip.csv.snapshot_for_frame(k)?;
+    let mut body = json!({
+        "frame": base64::engine::general_purpose::STANDARD.encode(jpeg),
+        "can": can,
+        "vehicle_id": "loadtest",
+    });
+    if let Some(ms) = deadline_ms {
+        body["deadline_ms"] = json!(ms);
+    }
+    Ok(body)
+}
+
+/// Clip folders: directories holding `frame_*.jpg` with a sibling `<dir>.csv`.
+fn find_clips(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    let entries =
+        std::fs::read_dir(dir).with_context(|| format!("listing data folder {}", dir.display()))?;
+    let mut has_frames = false;
+    for entry in entries {
+        let path = entry?.path();
+        if path.is_dir() {
+            find_clips(&path, out)?;
+        } else if path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with("frame_") && n.ends_with(".jpg"))
+        {
+            has_frames = true;
+        }
+    }
+    if has_frames && dir.with_extension("csv").is_file() {
+        out.push(dir.to_path_buf());
+    }
+    Ok(())
+}

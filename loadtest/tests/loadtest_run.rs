@@ -1,0 +1,180 @@
+//! The load generator against the embedded default model pack served in-process: short
+//! bounded runs whose counts must add up and agree with the server's own /metrics.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use lkalert::pipeline::ModelFactory;
+use lkalert::server::config::ServerConfig;
+use lkalert::server::RunningServer;
+use serde_json::Value;
+
+const DATA: &str = "../../shared/data/openlka-failure-sample";
+
+/// One worker running batches of one, and room for two waiting requests, so a burst of a few
+/// requests overflows the queue.
+async fn start_server() -> RunningServer {
+    let config = ServerConfig {
+        bind: "127.0.0.1:0".parse().unwrap(),
+        workers: 1,
+        threads_per_worker: 2,
+        max_batch_size: 1,
+        queue_capacity: 2,
+        queue_high_water: 2,
+        max_batch_items: 2,
+        default_deadline_ms: 30_000,
+        ..ServerConfig::default()
+    };
+    let pack = lkalert::pipeline::default_pack::pack().unwrap();
+    let device = candle_core::Device::Cpu;
+    let factory = ModelFactory::load(&pack, &device, config.threads_per_worker).unwrap();
+    RunningServer::start(config, Arc::new(factory), pack.prompt)
+        .await
+        .unwrap()
+}
+
+/// Runs the binary; returns its exit code, stdout, and the rows of `loadtest.json`.
+async fn loadtest(server: &RunningServer, out: &Path, args: &[&str]) -> (i32, String, Vec<Value>) {
+    let output = tokio::process::Command::new(env!("CARGO_BIN_EXE_lkalert-loadtest"))
+        .args(["--target", &format!("http://{}", server.addr)])
+        .args(["--data", DATA, "--max-frames", "8", "--arrival", "fixed"])
+        .args(["--check-metrics", "--out", out.to_str().unwrap()])
+        .args(args)
+        .output()
+        .await
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    let rows = std::fs::read_to_string(out.join("loadtest.json"))
+        .map(|t| serde_json::from_str(&t).unwrap())
+        .unwrap_or_else(|e| panic!("no loadtest.json ({e}): {stdout}\n{stderr}"));
+    (output.status.code().unwrap_or(-1), stdout, rows)
+}
+
+fn n(row: &Value, key: &str) -> u64 {
+    row[key]
+        .as_u64()
+        .unwrap_or_else(|| panic!("{key} in {row}"))
+}
+
+/// Every scheduled request was sent or counted as not sent; every sent one has one outcome.
+fn assert_counts_add_up(row: &Value, batch: u64) {
+    assert_eq!(
+        n(row, "scheduled"),
+        n(row, "sent") + n(row, "not_sent_client_saturated"),
+        "{row}"
+    );
+    let samples: u64 = [
+        "samples_200",
+        "samples_503",
+        "samples_504",
+        "samples_4xx",
+        "samples_other",
+        "samples_transport_error",
+    ]
+    .iter()
+    .map(|k| n(row, k))
+    .sum();
+    assert_eq!(
+        samples,
+        (n(row, "sent") - n(row, "unfinished")) * batch,
+        "{row}"
+    );
+    assert_eq!(n(row, "unfinished"), 0, "{row}");
+    assert_eq!(row["metrics_agree"], true, "{row}");
+    let checks = row["checks"].as_array().unwrap();
+    assert!(
+        checks.iter().any(|c| c["what"] == "samples processed"),
+        "{row}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bounded_runs_add_up_and_agree_with_the_server_metrics() {
+    let server = start_server().await;
+    let dir = std::env::temp_dir().join(format!("lkalert-loadtest-{}", std::process::id()));
+
+    // Steady: 1 request/s for 2.5 s = 3 requests, within what one worker keeps up with.
+    let (code, stdout, rows) = loadtest(
+        &server,
+        &dir.join("steady"),
+        &["--rate", "1", "--duration", "2.5"],
+    )
+    .await;
+    assert_eq!(code, 0, "{stdout}");
+    let steady = &rows[0];
+    assert_eq!(n(steady, "scheduled"), 3, "{steady}");
+    assert_eq!(n(steady, "not_sent_client_saturated"), 0);
+    assert_counts_add_up(steady, 1);
+    assert!(n(steady, "samples_200") >= 1, "{steady}");
+    assert!(steady["p50_ms"].as_f64().unwrap() > 0.0);
+    assert!(stdout.contains("/metrics check"), "{stdout}");
+
+    // Burst: 8 requests within 80 ms; one runs, two wait, the rest are refused with 503.
+    let (code, stdout, rows) = loadtest(
+        &server,
+        &dir.join("burst"),
+        &["--rate", "100", "--requests", "8"],
+    )
+    .await;
+    assert_eq!(code, 0, "{stdout}");
+    let burst = &rows[0];
+    assert_counts_add_up(burst, 1);
+    assert!(n(burst, "samples_503") >= 4, "{burst}");
+    assert!(n(burst, "samples_200") >= 1, "{burst}");
+    let refused = burst["checks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["what"] == "refusals queue_full")
+        .unwrap();
+    assert_eq!(
+        refused["server_delta"].as_f64().unwrap() as u64,
+        n(burst, "samples_503")
+    );
+
+    // Client saturation: with one call allowed in flight, the other arrivals of a burst are
+    // counted as not sent. A sweep of two rates writes the chart.
+    let (code, stdout, rows) = loadtest(
+        &server,
+        &dir.join("sweep"),
+        &[
+            "--sweep",
+            "50,100",
+            "--requests",
+            "3",
+            "--max-in-flight",
+            "1",
+        ],
+    )
+    .await;
+    assert_eq!(code, 0, "{stdout}");
+    assert_eq!(rows.len(), 2);
+    for row in &rows {
+        assert_counts_add_up(row, 1);
+        assert_eq!(n(row, "sent"), 1, "{row}");
+        assert_eq!(n(row, "not_sent_client_saturated"), 2, "{row}");
+    }
+    let svg = std::fs::read_to_string(dir.join("sweep/latency_vs_load.svg")).unwrap();
+    assert!(
+        svg.starts_with("<svg") && svg.contains("offered load"),
+        "{svg}"
+    );
+    let csv = std::fs::read_to_string(dir.join("sweep/loadtest.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+
+    // Batch mode: one call of two frames on /v1/predict/batch.
+    let (code, stdout, rows) = loadtest(
+        &server,
+        &dir.join("batch"),
+        &["--batch", "2", "--requests", "1"],
+    )
+    .await;
+    assert_eq!(code, 0, "{stdout}");
+    assert_counts_add_up(&rows[0], 2);
+    assert_eq!(n(&rows[0], "samples_200"), 2, "{}", rows[0]);
+
+    server.shutdown();
+    server.wait().await.unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,350 @@
+//! `lkalert replay …`: plays an OpenLKA clip against a running server, as the vehicle would.
+//!
+//! Frame k of a clip was taken 0.5·k s after frame 0 (frames are extracted at 2 Hz). It is
+//! sent with the CAN snapshot of the clip CSV row that `Clip`'s frame-to-row rule picks: the
+//! row whose CSV-relative `Time` is nearest 0.5·k s (see `src/can/clip.rs`). Frames go out on
+//! the clip's own clock divided by `--speed`, whether or not earlier answers are back (a car
+//! does not wait for the server); `--speed 0` sends them one after another as fast as the
+//! server answers.
+//!
+//! Problems the server answers (4xx/5xx `application/problem+json`) are shown in the timeline;
+//! only an unreachable server stops the replay.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use base64::Engine as _;
+use serde::Serialize;
+use serde_json::{json, Value};
+
+use crate::can::{Clip, FRAME_PERIOD_S};
+
+/// Longest explanation shown in the text timeline, characters.
+const EXPLANATION_WIDTH: usize = 48;
+
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// Clip folder holding `frame_NNNN.jpg`; its CSV is the folder name plus `.csv`.
+    #[arg(long)]
+    pub clip: PathBuf,
+    /// Base URL of the server, e.g. http://127.0.0.1:8080.
+    #[arg(long)]
+    pub server: String,
+    /// Playback speed: 1 = the clip's own 2 Hz, 2 = twice as fast, 0 = as fast as possible.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// One JSON object per frame, then a summary object, instead of the text timeline.
+    #[arg(long)]
+    pub json: bool,
+    /// Bearer API key.
+    #[arg(long, env = "LKALERT_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// Deadline sent with each frame, ms (default: the server's).
+    #[arg(long)]
+    pub deadline_ms: Option<u64>,
+    /// Vehicle id sent with each frame (default: the clip folder's name).
+    #[arg(long)]
+    pub vehicle_id: Option<String>,
+}
+
+/// What happened to one frame.
+#[derive(Debug, Clone, Serialize)]
+pub struct FrameResult {
+    pub frame: usize,
+    /// Capture time relative to frame 0, s.
+    pub t_s: f64,
+    /// The CSV row whose snapshot was sent.
+    pub csv_row: usize,
+    pub status: u16,
+    /// From the moment the frame was due to go out until the answer was read, ms.
+    pub latency_ms: f64,
+    pub alert: Option<bool>,
+    pub probability: Option<f64>,
+    pub explanation: Option<String>,
+    /// `title: detail` of a problem answer.
+    pub error: Option<String>,
+}
+
+/// Totals over the replay.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub frames: usize,
+    pub ok: usize,
+    /// Answers by HTTP status.
+    pub by_status: BTreeMap<u16, usize>,
+    pub alerts: usize,
+    /// Capture time of the first frame answered with an alert, s.
+    pub first_alert_t_s: Option<f64>,
+    pub latency_ms_mean: f64,
+    pub latency_ms_max: f64,
+    pub wall_s: f64,
+}
+
+/// One frame, ready to post.
+struct Prepared {
+    frame: usize,
+    t_s: f64,
+    csv_row: usize,
+    body: Value,
+}
+
+pub fn run(args: ReplayArgs) -> Result<()> {
+    if !(args.speed >= 0.0 && args.speed.is_finite()) {
+        bail!("--speed must be 0 or a positive number, got {}", args.speed);
+    }
+    let frames = prepare(&args)?;
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(replay(&args, frames))
+}
+
+/// Reads every frame of the clip with its snapshot into a request body.
+fn prepare(args: &ReplayArgs) -> Result<Vec<Prepared>> {
+    let clip = Clip::open(&args.clip)?;
+    let indices = clip.frame_indices()?;
+    if indices.is_empty() {
+        bail!("clip folder {} has no frame_NNNN.jpg", clip.dir.display());
+    }
+    let vehicle = args.vehicle_id.clone().unwrap_or_else(|| {
+        clip.dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "replay".into())
+    });
+    indices
+        .into_iter()
+        .map(|k| {
+            let path = clip.frame_path(k);
+            let jpeg =
+                std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+            let csv_row = clip.csv.row_for_frame(k, 0.0);
+            let can = clip.csv.snapshot(csv_row)?;
+            let mut body = json!({
+                "frame": base64::engine::general_purpose::STANDARD.encode(jpeg),
+                "can": can,
+                "vehicle_id": vehicle,
+            });
+            if let Some(ms) = args.deadline_ms {
+                body["deadline_ms"] = json!(ms);
+            }
+            Ok(Prepared {
+                frame: k,
+                t_s: FRAME_PERIOD_S * k as f64,
+                csv_row,
+                body,
+            })
+        })
+        .collect()
+}
+
+async fn replay(args: &ReplayArgs, frames: Vec<Prepared>) -> Result<()> {
+    let client = reqwest::Client::builder()
+        .build()
+        .context("building the HTTP client")?;
+    let url = format!("{}/v1/predict", args.server.trim_end_matches('/'));
+    if !args.json {
+        print_header();
+    }
+    let started = Instant::now();
+    let mut results = Vec::with_capacity(frames.len());
+    if args.speed == 0.0 {
+        for f in frames {
+            let r = post(&client, &url, args.api_key.as_deref(), f, Instant::now()).await?;
+            emit(&r, args.json);
+            results.push(r);
+        }
+    } else {
+        // Every frame goes out on schedule; answers are printed in frame order.
+        let mut pending = Vec::with_capacity(frames.len());
+        for f in frames {
+            let due = started + Duration::from_secs_f64(f.t_s / args.speed);
+            let (client, url, key) = (client.clone(), url.clone(), args.api_key.clone());
+            pending.push(tokio::spawn(async move {
+                tokio::time::sleep_until(due.into()).await;
+                post(&client, &url, key.as_deref(), f, due).await
+            }));
+        }
+        for task in pending {
+            let r = task.await.context("a replay task failed")??;
+            emit(&r, args.json);
+            results.push(r);
+        }
+    }
+    let summary = summarise(&results, started.elapsed().as_secs_f64());
+    if args.json {
+        println!("{}", json!({"summary": summary}));
+    } else {
+        print_summary(&summary);
+    }
+    Ok(())
+}
+
+/// Posts one frame; a server that cannot be reached is an error, any answer is a result.
+async fn post(
+    client: &reqwest::Client,
+    url: &str,
+    api_key: Option<&str>,
+    f: Prepared,
+    due: Instant,
+) -> Result<FrameResult> {
+    let mut request = client.post(url).json(&f.body);
+    if let Some(key) = api_key {
+        request = request.bearer_auth(key);
+    }
+    let response = request
+        .send()
+        .await
+        .with_context(|| format!("posting frame {} to {url}: server unreachable", f.frame))?;
+    let status = response.status().as_u16();
+    let body: Value = response
+        .json()
+        .await
+        .with_context(|| format!("reading the answer to frame {} from {url}", f.frame))?;
+    let latency_ms = due.elapsed().as_secs_f64() * 1000.0;
+    let mut result = FrameResult {
+        frame: f.frame,
+        t_s: f.t_s,
+        csv_row: f.csv_row,
+        status,
+        latency_ms,
+        alert: None,
+        probability: None,
+        explanation: None,
+        error: None,
+    };
+    if status == 200 {
+        result.alert = body["alert"].as_bool();
+        result.probability = body["probability"].as_f64();
+        result.explanation = body["explanation"].as_str().map(str::to_owned);
+    } else {
+        let title = body["title"].as_str().unwrap_or("error");
+        let detail = body["detail"].as_str().unwrap_or("");
+        result.error = Some(format!("{title}: {detail}"));
+    }
+    Ok(result)
+}
+
+fn summarise(results: &[FrameResult], wall_s: f64) -> Summary {
+    let mut by_status = BTreeMap::new();
+    for r in results {
+        *by_status.entry(r.status).or_insert(0) += 1;
+    }
+    let latencies: Vec<f64> = results.iter().map(|r| r.latency_ms).collect();
+    let alerts: Vec<&FrameResult> = results.iter().filter(|r| r.alert == Some(true)).collect();
+    Summary {
+        frames: results.len(),
+        ok: by_status.get(&200).copied().unwrap_or(0),
+        by_status,
+        alerts: alerts.len(),
+        first_alert_t_s: alerts.first().map(|r| r.t_s),
+        latency_ms_mean: latencies.iter().sum::<f64>() / latencies.len().max(1) as f64,
+        latency_ms_max: latencies.iter().copied().fold(0.0, f64::max),
+        wall_s,
+    }
+}
+
+fn emit(r: &FrameResult, as_json: bool) {
+    if as_json {
+        println!("{}", json!({"frame": r}));
+        return;
+    }
+    let alert = match r.alert {
+        Some(true) => "ALERT",
+        Some(false) => "-",
+        None => "",
+    };
+    let probability = r.probability.map(|p| format!("{p:.3}")).unwrap_or_default();
+    let text = r
+        .explanation
+        .as_deref()
+        .or(r.error.as_deref())
+        .unwrap_or("");
+    println!(
+        "{:>6.1}  {:>5}  {:>5}  {:>5}  {:>6}  {:>9.0}  {:>6}  {}",
+        r.t_s,
+        r.frame,
+        r.csv_row,
+        alert,
+        probability,
+        r.latency_ms,
+        r.status,
+        truncate(text, EXPLANATION_WIDTH)
+    );
+}
+
+fn print_header() {
+    println!(
+        "{:>6}  {:>5}  {:>5}  {:>5}  {:>6}  {:>9}  {:>6}  explanation / error",
+        "t_s", "frame", "row", "alert", "prob", "latency", "status"
+    );
+}
+
+fn print_summary(s: &Summary) {
+    let statuses: Vec<String> = s
+        .by_status
+        .iter()
+        .map(|(k, v)| format!("{k}: {v}"))
+        .collect();
+    println!(
+        "{} frames in {:.1} s; {} answered, {} alerts{}; status {}; latency mean {:.0} ms, max {:.0} ms",
+        s.frames,
+        s.wall_s,
+        s.ok,
+        s.alerts,
+        s.first_alert_t_s
+            .map(|t| format!(" (first at t = {t:.1} s)"))
+            .unwrap_or_default(),
+        statuses.join(", "),
+        s.latency_ms_mean,
+        s.latency_ms_max
+    );
+}
+
+fn truncate(text: &str, width: usize) -> String {
+    if text.chars().count() <= width {
+        return text.to_string();
+    }
+    let head: String = text.chars().take(width - 1).collect();
+    format!("{head}…")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_text_is_cut_on_a_character_boundary() {
+        assert_eq!(truncate("short", 10), "short");
+        assert_eq!(truncate("ééééé", 3), "éé…");
+    }
+
+    #[test]
+    fn a_clip_without_its_csv_names_the_file() {
+        let args = ReplayArgs {
+            clip: PathBuf::from("no/such/clip"),
+            server: "http://127.0.0.1:1".into(),
+            speed: 0.0,
+            json: true,
+            api_key: None,
+            deadline_ms: None,
+            vehicle_id: None,
+        };
+        let err = format!("{:#}", prepare(&args).err().unwrap());
+        assert!(err.contains("no/such/clip.csv"), "{err}");
+    }
+
+    #[test]
+    fn a_negative_speed_is_refused() {
+        let args = ReplayArgs {
+            clip: PathBuf::from("x"),
+            server: "http://127.0.0.1:1".into(),
+            speed: -1.0,
+            json: false,
+            api_key: None,
+            deadline_ms: None,
+            vehicle_id: None,
+        };
+        assert!(format!("{:#}", run(args).unwrap_err()).contains("--speed"));
+    }
+}

@@ -1,0 +1,144 @@
+//! `lkalert replay` against a real `lkalert serve` process on the embedded default pack.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use lkalert::can::Clip;
+use serde_json::Value;
+
+const CLIP: &str = "../shared/data/openlka-failure-sample/CHEVROLET_SILVERADO/dc7716b32bf25574/0000006c--f420f7aa12/1--2";
+
+/// A `serve` child process, killed when dropped.
+struct Server {
+    child: Child,
+    url: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts `lkalert serve` on a free loopback port and reads the bound address from its
+/// JSON log line `serving` (on stdout).
+fn start_server() -> Server {
+    let child = Command::new(env!("CARGO_BIN_EXE_lkalert"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--log-json", "true"])
+        .args(["--default-deadline-ms", "30000"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("starting lkalert serve");
+    // Owned from here on, so a failed start does not leave the process behind.
+    let mut server = Server {
+        child,
+        url: String::new(),
+    };
+    // The service logs to stdout.
+    let stdout = server.child.stdout.take().unwrap();
+    let mut lines = BufReader::new(stdout).lines();
+    let until = Instant::now() + Duration::from_secs(120);
+    let addr = loop {
+        assert!(
+            Instant::now() < until,
+            "the server did not say where it listens"
+        );
+        let line = lines.next().expect("server exited early").unwrap();
+        let Ok(log) = serde_json::from_str::<Value>(&line) else {
+            continue;
+        };
+        if log["fields"]["message"] == "serving" {
+            break log["fields"]["addr"].as_str().unwrap().to_string();
+        }
+    };
+    // Keep draining the log so the server never blocks on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    server.url = format!("http://{addr}");
+    server
+}
+
+fn replay(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_lkalert"))
+        .arg("replay")
+        .args(args)
+        .output()
+        .expect("running lkalert replay")
+}
+
+#[test]
+fn replays_a_real_clip_one_json_line_per_frame_then_a_summary() {
+    let server = start_server();
+    let out = replay(&[
+        "--clip",
+        CLIP,
+        "--server",
+        &server.url,
+        "--speed",
+        "0",
+        "--json",
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+
+    // The clip's frames, independently: its folder listing and the documented row rule.
+    let clip = Clip::open(CLIP).unwrap();
+    let frames = clip.frame_indices().unwrap();
+    assert_eq!(lines.len(), frames.len() + 1, "{stdout}");
+    for (line, k) in lines.iter().zip(&frames) {
+        let f = &line["frame"];
+        assert_eq!(f["frame"], *k as u64, "{line}");
+        assert_eq!(f["status"], 200, "{line}");
+        assert_eq!(f["t_s"], 0.5 * *k as f64);
+        assert_eq!(f["csv_row"], clip.csv.row_for_frame(*k, 0.0) as u64);
+        let p = f["probability"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&p), "{line}");
+        assert!(f["alert"].is_boolean());
+        assert!(f["latency_ms"].as_f64().unwrap() > 0.0);
+    }
+    let summary = &lines.last().unwrap()["summary"];
+    assert_eq!(summary["frames"], frames.len() as u64);
+    assert_eq!(summary["ok"], frames.len() as u64);
+    assert_eq!(summary["by_status"]["200"], frames.len() as u64);
+    let alerts = lines[..frames.len()]
+        .iter()
+        .filter(|l| l["frame"]["alert"] == true)
+        .count();
+    assert_eq!(summary["alerts"], alerts as u64);
+
+    // A problem answer (here 404: no such route) is shown per frame, not fatal ...
+    let wrong_route = format!("{}/no-such-prefix", server.url);
+    let out = replay(&["--clip", CLIP, "--server", &wrong_route, "--speed", "0"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert_eq!(
+        stdout.lines().filter(|l| l.contains(" 404 ")).count(),
+        frames.len(),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains(&format!("status 404: {}", frames.len())),
+        "{stdout}"
+    );
+    // ... an unreachable server is fatal.
+    let down = replay(&[
+        "--clip",
+        CLIP,
+        "--server",
+        "http://127.0.0.1:9",
+        "--speed",
+        "0",
+    ]);
+    assert!(!down.status.success());
+    assert!(String::from_utf8_lossy(&down.stderr).contains("unreachable"));
+}
