@@ -134,14 +134,15 @@ async fn run(args: Args) -> Result<bool> {
             false => None,
         };
         let result = generator::run(&plan, &workload, &client).await;
-        let checks = match before {
+        let (checks, mean_batch) = match before {
             Some(before) => {
                 let after = Scrape::fetch(&client, &target, key).await?;
-                Some(scrape::compare(&before, &after, &result, plan.route()))
+                let checks = scrape::compare(&before, &after, &result, plan.route());
+                (Some(checks), scrape::mean_batch(&before, &after))
             }
-            None => None,
+            None => (None, None),
         };
-        let row = Row::new(&result, args.batch, checks);
+        let row = Row::new(&result, args.batch, checks, mean_batch);
         report::print_run(&result, &row, plan.route());
         rows.push(row);
     }

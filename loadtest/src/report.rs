@@ -33,13 +33,20 @@ pub struct Row {
     pub p90_ms: f64,
     pub p99_ms: f64,
     pub max_ms: f64,
+    /// Mean batch the server ran during the run (from its `/metrics`).
+    pub server_mean_batch: Option<f64>,
     pub metrics_checked: bool,
     pub metrics_agree: Option<bool>,
     pub checks: Vec<Check>,
 }
 
 impl Row {
-    pub fn new(r: &RunResult, batch: usize, checks: Option<Vec<Check>>) -> Self {
+    pub fn new(
+        r: &RunResult,
+        batch: usize,
+        checks: Option<Vec<Check>>,
+        server_mean_batch: Option<f64>,
+    ) -> Self {
         let ms = |q: f64| {
             if r.latency_ok_us.is_empty() {
                 0.0
@@ -67,6 +74,7 @@ impl Row {
             p90_ms: ms(0.9),
             p99_ms: ms(0.99),
             max_ms: r.latency_ok_us.max() as f64 / 1000.0,
+            server_mean_batch,
             metrics_checked: checks.is_some(),
             metrics_agree: checks.as_ref().map(|c| c.iter().all(|c| c.ok)),
             checks: checks.unwrap_or_default(),
@@ -91,10 +99,28 @@ pub fn print_run(r: &RunResult, row: &Row, route: &str) {
             .collect();
         println!("  samples: {}", samples.join(", "));
     }
+    let latency = if r.latency_ok_us.is_empty() {
+        "no 200 answers".to_string()
+    } else {
+        format!(
+            "latency of 200s from intended send: p50 {:.0} ms, p90 {:.0} ms, p99 {:.0} ms, max {:.0} ms",
+            row.p50_ms, row.p90_ms, row.p99_ms, row.max_ms
+        )
+    };
     println!(
-        "  achieved {:.3} samples/s over {:.1} s; latency of 200s from intended send: p50 {:.0} ms, p90 {:.0} ms, p99 {:.0} ms, max {:.0} ms",
-        row.achieved_sps, row.elapsed_s, row.p50_ms, row.p90_ms, row.p99_ms, row.max_ms
+        "  achieved {:.3} samples/s over {:.1} s; {latency}",
+        row.achieved_sps, row.elapsed_s
     );
+    if !r.latency_all_us.is_empty() {
+        println!(
+            "  every answer (any status): p50 {:.0} ms, p99 {:.0} ms{}",
+            r.latency_all_us.value_at_quantile(0.5) as f64 / 1000.0,
+            r.latency_all_us.value_at_quantile(0.99) as f64 / 1000.0,
+            row.server_mean_batch
+                .map(|b| format!("; server mean batch {b:.2}"))
+                .unwrap_or_default()
+        );
+    }
     if row.metrics_checked {
         println!("  /metrics check (server delta vs client counts):");
         for c in &row.checks {
@@ -121,11 +147,11 @@ pub fn write_json(path: &Path, rows: &[Row]) -> Result<()> {
 
 pub fn write_csv(path: &Path, rows: &[Row]) -> Result<()> {
     let mut text = String::from(
-        "offered_rps,batch,scheduled,sent,not_sent,unfinished,s200,s503,s504,s4xx,other,transport,achieved_sps,p50_ms,p90_ms,p99_ms,max_ms,metrics_agree\n",
+        "offered_rps,batch,scheduled,sent,not_sent,unfinished,s200,s503,s504,s4xx,other,transport,achieved_sps,p50_ms,p90_ms,p99_ms,max_ms,server_mean_batch,metrics_agree\n",
     );
     for r in rows {
         text.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{:.4},{:.1},{:.1},{:.1},{:.1},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{:.4},{:.1},{:.1},{:.1},{:.1},{},{}\n",
             r.offered_rps,
             r.batch,
             r.scheduled,
@@ -143,6 +169,9 @@ pub fn write_csv(path: &Path, rows: &[Row]) -> Result<()> {
             r.p90_ms,
             r.p99_ms,
             r.max_ms,
+            r.server_mean_batch
+                .map(|b| format!("{b:.2}"))
+                .unwrap_or_default(),
             r.metrics_agree.map(|b| b.to_string()).unwrap_or_default()
         ));
     }

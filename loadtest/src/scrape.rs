@@ -79,6 +79,13 @@ impl Scrape {
     }
 }
 
+/// Mean items per batch the server's workers ran between two scrapes.
+pub fn mean_batch(before: &Scrape, after: &Scrape) -> Option<f64> {
+    let delta = |name: &str| after.sum(name, &[]) - before.sum(name, &[]);
+    let batches = delta("lkalert_batch_size_count");
+    (batches > 0.0).then(|| delta("lkalert_batch_size_sum") / batches)
+}
+
 /// `k="v",k2="v2"` (the service's label values hold no commas or quotes).
 fn parse_labels(text: &str) -> BTreeMap<String, String> {
     text.split(',')
@@ -182,5 +189,61 @@ mod tests {
         assert_eq!(s.sum(REQUESTS, &[("status", "503")]), 2.0);
         assert_eq!(s.sum(SAMPLES, &[]), 7.0);
         assert!(Scrape::parse("no_value_here").is_err());
+    }
+
+    fn run_with(ok: usize, refused: usize) -> RunResult {
+        let h = || hdrhistogram::Histogram::new(3).unwrap();
+        RunResult {
+            rate: 1.0,
+            scheduled: ok + refused,
+            sent: ok + refused,
+            not_sent: 0,
+            calls_by_code: [(200, ok), (503, refused)].into_iter().collect(),
+            calls_by_class: [(StatusClass::Ok, ok), (StatusClass::Unavailable, refused)]
+                .into_iter()
+                .collect(),
+            samples_by: [(StatusClass::Ok, ok), (StatusClass::Unavailable, refused)]
+                .into_iter()
+                .collect(),
+            samples_ok: ok,
+            unfinished: 0,
+            latency_ok_us: h(),
+            latency_all_us: h(),
+            elapsed_s: 1.0,
+            schedule_s: 1.0,
+        }
+    }
+
+    fn scrape(ok: u64, refused: u64, samples: u64) -> Scrape {
+        Scrape::parse(&format!(
+            "{REQUESTS}{{route=\"/v1/predict\",status=\"200\"}} {ok}\n\
+             {REQUESTS}{{route=\"/v1/predict\",status=\"503\"}} {refused}\n\
+             {REQUESTS}{{route=\"/metrics\",status=\"200\"}} 9\n\
+             {SAMPLES} {samples}\n\
+             {REFUSALS}{{reason=\"queue_full\"}} {refused}\n"
+        ))
+        .unwrap()
+    }
+
+    #[test]
+    fn agreeing_deltas_pass_and_a_missing_refusal_is_a_mismatch() {
+        let before = scrape(10, 1, 10);
+        let checks = compare(&before, &scrape(13, 3, 13), &run_with(3, 2), "/v1/predict");
+        assert!(checks.iter().all(|c| c.ok), "{checks:?}");
+        // The server saw one refusal fewer than the client counted.
+        let checks = compare(&before, &scrape(13, 2, 13), &run_with(3, 2), "/v1/predict");
+        let failed: Vec<&str> = checks
+            .iter()
+            .filter(|c| !c.ok)
+            .map(|c| c.what.as_str())
+            .collect();
+        assert_eq!(
+            failed,
+            [
+                "requests /v1/predict status 503",
+                "requests /v1/predict all statuses",
+                "refusals queue_full"
+            ]
+        );
     }
 }
