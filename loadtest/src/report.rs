@@ -258,8 +258,10 @@ pub fn write_svg(path: &Path, rows: &[Row]) -> Result<()> {
             ("p99", |r| r.p99_ms, RED),
         ];
         for (k, (name, value, colour)) in lines.iter().enumerate() {
+            // A rate with no 200 answer has no latency to draw (its SPS dot sits at 0).
             let points: Vec<(i32, i32)> = rows
                 .iter()
+                .filter(|r| r.samples_200 > 0)
                 .map(|r| (px(r.offered_rps), py(value(r), y_max)))
                 .collect();
             root.draw(&PathElement::new(points.clone(), colour.stroke_width(2)))?;
