@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 pub mod eval;
 pub mod guidance;
 pub mod healthcheck;
+pub mod replay;
 pub mod serve;
 pub mod vlm;
 
@@ -32,6 +33,8 @@ pub enum Command {
     Eval(Box<eval::EvalArgs>),
     /// Exit 0 when a URL answers HTTP 200 (the container HEALTHCHECK).
     Healthcheck(healthcheck::HealthcheckArgs),
+    /// Play an OpenLKA clip against a running server and print the alert timeline.
+    Replay(replay::ReplayArgs),
 }
 
 /// Runs the parsed command line.
@@ -42,5 +45,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(args) => serve::run(*args),
         Command::Eval(args) => eval::run(*args),
         Command::Healthcheck(args) => healthcheck::run(args),
+        Command::Replay(args) => replay::run(args),
     }
 }
