@@ -1,9 +1,9 @@
-//! What happens to a popped batch before the model sees it: work whose deadline has passed is
-//! answered 504 without being started, and work nobody waits for any more (the client went
-//! away) is dropped. Expiry is checked first: the request's own deadline timer also drops the
+//! What happens to a popped batch before the model sees it: work whose deadline has passed, or
+//! is nearer than the model's time for one item, is answered 504 without being started, and
+//! work nobody waits for any more (the client went away) is dropped. Expiry is checked first: the request's own deadline timer also drops the
 //! receiver, and that case is a deadline, not a cancellation.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use super::job::Job;
 
@@ -15,10 +15,12 @@ pub struct Triage {
     pub abandoned: usize,
 }
 
-pub fn triage(jobs: Vec<Job>, now: Instant) -> Triage {
+/// Sorts `jobs` at `now`; a job whose deadline is within `item_cost` (the model's recent time
+/// for one item) could not be answered in time and counts as expired.
+pub fn triage(jobs: Vec<Job>, now: Instant, item_cost: Duration) -> Triage {
     let mut t = Triage::default();
     for job in jobs {
-        if job.deadline <= now {
+        if job.deadline <= now + item_cost {
             t.expired.push(job);
         } else if job.is_abandoned() {
             t.abandoned += 1;
@@ -55,7 +57,17 @@ mod tests {
         let (expired, _rx2) = job(now);
         let (abandoned, rx3) = job(later);
         drop(rx3);
-        let t = triage(vec![live, expired, abandoned], now);
+        let t = triage(vec![live, expired, abandoned], now, Duration::ZERO);
         assert_eq!((t.run.len(), t.expired.len(), t.abandoned), (1, 1, 1));
+    }
+
+    #[test]
+    fn a_job_that_cannot_finish_before_its_deadline_is_not_started() {
+        let now = Instant::now();
+        let (soon, _rx1) = job(now + Duration::from_millis(300));
+        let (later, _rx2) = job(now + Duration::from_secs(2));
+        let t = triage(vec![soon, later], now, Duration::from_millis(500));
+        assert_eq!((t.run.len(), t.expired.len()), (1, 1));
+        assert!(t.run[0].deadline > now + Duration::from_secs(1));
     }
 }

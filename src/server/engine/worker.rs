@@ -5,7 +5,7 @@
 //! one, or thread-local state, half-updated).
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -31,6 +31,8 @@ pub struct WorkerPool {
     policy: BatchPolicy,
     alive: AtomicUsize,
     handles: Mutex<Vec<JoinHandle<()>>>,
+    /// Recent model time per item (nanoseconds, a moving average; 0 until the first batch).
+    item_cost_ns: AtomicU64,
 }
 
 impl WorkerPool {
@@ -48,6 +50,7 @@ impl WorkerPool {
             policy,
             alive: AtomicUsize::new(0),
             handles: Mutex::new(Vec::new()),
+            item_cost_ns: AtomicU64::new(0),
         });
         // Build every pipeline before serving, so a model that cannot load stops the start.
         for id in 0..workers {
@@ -129,7 +132,9 @@ impl WorkerPool {
     /// Runs one popped batch; false when the pipeline panicked.
     fn run_batch(&self, pipeline: &mut dyn Pipeline, jobs: Vec<Job>) -> bool {
         let started = Instant::now();
-        let sorted = triage(jobs, started);
+        // Work that cannot be answered in time even alone is not started: running it would
+        // only spend the model on an answer nobody gets, and delay the work behind it.
+        let sorted = triage(jobs, started, self.item_cost());
         for _ in 0..sorted.abandoned {
             self.metrics.refuse(Refusal::Cancelled);
         }
@@ -160,6 +165,7 @@ impl WorkerPool {
         let results = catch_unwind(AssertUnwindSafe(|| pipeline.run_batch(&items)));
         match results {
             Ok(results) => {
+                self.learn_item_cost(started.elapsed(), batch_size);
                 let results = fit_results(results, batch_size);
                 self.record(&results);
                 for (w, result) in waiting.into_iter().zip(results) {
@@ -184,6 +190,23 @@ impl WorkerPool {
                 false
             }
         }
+    }
+
+    /// The model time one item takes, from recent batches.
+    fn item_cost(&self) -> Duration {
+        Duration::from_nanos(self.item_cost_ns.load(Ordering::Relaxed))
+    }
+
+    /// Folds a finished batch into the per-item cost (weight 1/4 for the newest batch).
+    fn learn_item_cost(&self, elapsed: Duration, batch_size: usize) {
+        let per_item = (elapsed.as_nanos() / batch_size.max(1) as u128) as u64;
+        let old = self.item_cost_ns.load(Ordering::Relaxed);
+        let new = if old == 0 {
+            per_item
+        } else {
+            (3 * old + per_item) / 4
+        };
+        self.item_cost_ns.store(new, Ordering::Relaxed);
     }
 
     fn record(&self, results: &[Result<ItemOutput, ItemError>]) {
