@@ -10,12 +10,12 @@ use std::time::{Duration, Instant};
 
 use base64::Engine;
 use image::RgbImage;
-use lkalert::can::{CanSnapshot, Clip};
 use lkalert::pipeline::{default_pack, ModelFactory};
 use lkalert::server::pipeline::{ItemOptions, PipelineFactory, PreparedItem};
 use serde_json::{json, Value};
 
-const CLIP: &str = "../shared/data/openlka-failure-sample/CHEVROLET_SILVERADO/dc7716b32bf25574/0000006c--f420f7aa12/1--2";
+mod server_support;
+use server_support::{samples, Sample, CLIP};
 
 /// `lkalert serve` on a free loopback port; killed when dropped.
 struct Server {
@@ -86,31 +86,12 @@ impl Drop for Server {
     }
 }
 
-struct Sample {
-    jpeg: Vec<u8>,
-    can: CanSnapshot,
-}
-
-fn samples(count: usize) -> Vec<Sample> {
-    let clip = Clip::open(CLIP).unwrap();
-    clip.frame_indices()
-        .unwrap()
-        .into_iter()
-        .take(count)
-        .map(|k| Sample {
-            jpeg: std::fs::read(clip.frame_path(k)).unwrap(),
-            can: clip.csv.snapshot_for_frame(k).unwrap(),
-        })
-        .collect()
-}
-
+/// The shared request body, with a deadline generous enough for the real pipeline on a loaded
+/// machine.
 fn json_body(s: &Sample) -> Value {
-    json!({
-        "frame": base64::engine::general_purpose::STANDARD.encode(&s.jpeg),
-        "can": s.can,
-        "vehicle_id": "e2e",
-        "deadline_ms": 30000,
-    })
+    let mut body = server_support::json_body(s, "e2e");
+    body["deadline_ms"] = json!(30000);
+    body
 }
 
 /// Checks `value` against schema `name` of the committed OpenAPI document: required fields
@@ -208,7 +189,7 @@ fn expected_in_process(samples: &[Sample]) -> Vec<(f32, String)> {
     samples
         .iter()
         .map(|s| {
-            let frame: RgbImage = image::load_from_memory(&s.jpeg).unwrap().to_rgb8();
+            let frame: RgbImage = image::load_from_memory(&s.frame_jpeg).unwrap().to_rgb8();
             let item = PreparedItem {
                 request_id: uuid::Uuid::new_v4(),
                 frame: Arc::new(frame),
@@ -231,7 +212,7 @@ fn expected_in_process(samples: &[Sample]) -> Vec<(f32, String)> {
 async fn real_frames_through_the_embedded_default_pack() {
     let server = Server::start(&["--workers", "1", "--max-batch-size", "4"]);
     let client = reqwest::Client::new();
-    let samples = samples(3);
+    let samples = samples(CLIP, 3);
 
     let model: Value = client
         .get(server.url("/v1/model"))
@@ -282,7 +263,7 @@ async fn real_frames_through_the_embedded_default_pack() {
     let form = reqwest::multipart::Form::new()
         .part(
             "frame",
-            reqwest::multipart::Part::bytes(samples[1].jpeg.clone()).file_name("frame.jpg"),
+            reqwest::multipart::Part::bytes(samples[1].frame_jpeg.clone()).file_name("frame.jpg"),
         )
         .text("can", serde_json::to_string(&samples[1].can).unwrap())
         .text("deadline_ms", "30000");
@@ -353,7 +334,7 @@ async fn sigterm_under_load_answers_every_accepted_request() {
         "30000",
     ]);
     let client = reqwest::Client::new();
-    let sample = &samples(1)[0];
+    let sample = &samples(CLIP, 1)[0];
     let body = json_body(sample);
     let sent = 5;
     let mut handles = Vec::new();
