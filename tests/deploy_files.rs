@@ -445,11 +445,13 @@ fn parse_exposition(text: &str) -> Exported {
 async fn the_files_name_real_routes_and_the_dashboard_real_metrics() {
     let pack = lkalert::pipeline::default_pack::pack().unwrap();
     let factory = ModelFactory::load(&pack, &candle_core::Device::Cpu, 1).unwrap();
-    let config = ServerConfig {
+    // A real model: deadlines far above any machine's time (the answer's timing is not
+    // what this test checks).
+    let config = server_support::real_model_config(ServerConfig {
         bind: "127.0.0.1:0".parse().unwrap(),
         threads_per_worker: 1,
         ..ServerConfig::default()
-    };
+    });
     let server = RunningServer::start(config, Arc::new(factory), pack.prompt)
         .await
         .unwrap();

@@ -27,7 +27,9 @@ impl Drop for Server {
 fn start_server() -> Server {
     let child = Command::new(env!("CARGO_BIN_EXE_lkalert"))
         .args(["serve", "--bind", "127.0.0.1:0", "--log-json", "true"])
-        .args(["--default-deadline-ms", "30000"])
+        // Deadlines far above any machine's time for one frame: the replay's verdict must not
+        // depend on how fast the machine is.
+        .args(["--default-deadline-ms", "600000", "--max-deadline-ms", "600000"])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()

@@ -48,7 +48,7 @@ async fn multipart_prediction_and_guidance_images() {
         )
         .text("can", serde_json::to_string(&sample.can).unwrap())
         .text("vehicle_id", "veh-mp")
-        .text("deadline_ms", "1500")
+        .text("deadline_ms", "45000")
         .text(
             "options",
             r#"{"return_guidance": true, "max_new_tokens": 16}"#,

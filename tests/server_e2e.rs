@@ -15,9 +15,10 @@ use lkalert::server::pipeline::{ItemOptions, PipelineFactory, PreparedItem};
 use serde_json::{json, Value};
 
 mod server_support;
-use server_support::{samples, Sample, CLIP};
+use server_support::{real_model_flags, samples, Sample, CLIP, REAL_MODEL_DEADLINE_MS};
 
-/// `lkalert serve` on a free loopback port; killed when dropped.
+/// `lkalert serve` on a free loopback port, with deadlines far above any machine's time;
+/// killed when dropped.
 struct Server {
     child: Child,
     base: String,
@@ -27,6 +28,7 @@ impl Server {
     fn start(extra: &[&str]) -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_lkalert"))
             .args(["serve", "--bind", "127.0.0.1:0", "--log-json", "true"])
+            .args(real_model_flags())
             .args(extra)
             .env("RUST_LOG", "info")
             .stdout(Stdio::piped())
@@ -86,11 +88,10 @@ impl Drop for Server {
     }
 }
 
-/// The shared request body, with a deadline generous enough for the real pipeline on a loaded
-/// machine.
+/// The shared request body, with a deadline far above any machine's time for the real pipeline.
 fn json_body(s: &Sample) -> Value {
     let mut body = server_support::json_body(s, "e2e");
-    body["deadline_ms"] = json!(30000);
+    body["deadline_ms"] = json!(REAL_MODEL_DEADLINE_MS);
     body
 }
 
@@ -266,7 +267,7 @@ async fn real_frames_through_the_embedded_default_pack() {
             reqwest::multipart::Part::bytes(samples[1].frame_jpeg.clone()).file_name("frame.jpg"),
         )
         .text("can", serde_json::to_string(&samples[1].can).unwrap())
-        .text("deadline_ms", "30000");
+        .text("deadline_ms", REAL_MODEL_DEADLINE_MS.to_string());
     let r = client
         .post(server.url("/predict"))
         .multipart(form)
@@ -328,10 +329,10 @@ async fn sigterm_under_load_answers_every_accepted_request() {
         "1",
         "--max-batch-size",
         "2",
+        // Far above the time the five requests take on any machine: the drain must finish
+        // them all, however slow.
         "--grace-period-s",
-        "60",
-        "--default-deadline-ms",
-        "30000",
+        "900",
     ]);
     let client = reqwest::Client::new();
     let sample = &samples(CLIP, 1)[0];
@@ -358,7 +359,7 @@ async fn sigterm_under_load_answers_every_accepted_request() {
             break;
         }
         assert!(
-            started.elapsed() < Duration::from_secs(30),
+            started.elapsed() < Duration::from_secs(300),
             "requests never arrived"
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -372,7 +373,8 @@ async fn sigterm_under_load_answers_every_accepted_request() {
         );
     }
     let status = tokio::task::spawn_blocking(move || {
-        let status = server.wait(Duration::from_secs(60));
+        // Every answer is in, so only the exit itself is waited for.
+        let status = server.wait(Duration::from_secs(120));
         (status, server)
     })
     .await

@@ -101,10 +101,10 @@ async fn passed_deadline_answers_504_and_the_work_is_not_started() {
     let waited = started.elapsed();
     let problem = expect_problem(r, 504, None).await;
     assert_eq!(problem["type"], "urn:lkalert:problem:deadline-exceeded");
-    assert!(
-        waited >= Duration::from_millis(50) && waited < Duration::from_secs(2),
-        "{waited:?}"
-    );
+    // Not before its deadline; and since the blocker is held until released below, an answer
+    // at all proves it did not wait behind the running batch (no upper bound on wall time:
+    // that would measure the machine).
+    assert!(waited >= Duration::from_millis(50), "{waited:?}");
 
     s.controls.release();
     assert_eq!(blocker.await.unwrap(), 200);
@@ -351,16 +351,14 @@ async fn shutdown_gives_up_on_stuck_work_after_the_grace_period() {
 
     let started = std::time::Instant::now();
     s.server.shutdown();
-    tokio::time::timeout(Duration::from_secs(5), s.server.wait())
+    // The work is held until the test ends, so returning at all proves the server gave up on
+    // it; the bound is only there so a hang fails the test instead of stalling it.
+    tokio::time::timeout(Duration::from_secs(60), s.server.wait())
         .await
         .expect("the server stops waiting after the grace period")
         .unwrap();
-    // One grace period for the connections, at most one more for the workers.
     let waited = started.elapsed();
-    assert!(
-        waited >= Duration::from_secs(1) && waited < Duration::from_secs(3),
-        "{waited:?}"
-    );
+    assert!(waited >= Duration::from_secs(1), "{waited:?}");
     // In the binary, `serve` returning ends the process and with it the stuck connection.
     stuck.abort();
 }

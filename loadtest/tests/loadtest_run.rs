@@ -22,7 +22,10 @@ async fn start_server() -> RunningServer {
         queue_capacity: 2,
         queue_high_water: 2,
         max_batch_items: 2,
-        default_deadline_ms: 30_000,
+        // A real model: deadlines far above any machine's time for these few frames, so the
+        // counts below never depend on how fast the machine is.
+        default_deadline_ms: 600_000,
+        max_deadline_ms: 600_000,
         ..ServerConfig::default()
     };
     let pack = lkalert::pipeline::default_pack::pack().unwrap();
@@ -39,6 +42,8 @@ async fn loadtest(server: &RunningServer, out: &Path, args: &[&str]) -> (i32, St
         .args(["--target", &format!("http://{}", server.addr)])
         .args(["--data", DATA, "--max-frames", "8", "--arrival", "fixed"])
         .args(["--check-metrics", "--out", out.to_str().unwrap()])
+        // Wait for every answer however slow the machine: `unfinished` must be 0.
+        .args(["--drain-s", "900", "--timeout-s", "900"])
         .args(args)
         .output()
         .await
@@ -110,11 +115,12 @@ async fn bounded_runs_add_up_and_agree_with_the_server_metrics() {
     assert!(steady["p50_ms"].as_f64().unwrap() > 0.0);
     assert!(stdout.contains("/metrics check"), "{stdout}");
 
-    // Burst: 8 requests within 80 ms; one runs, two wait, the rest are refused with 503.
+    // Burst: 8 requests within 1 ms, far less than one answer of any machine; one runs, two
+    // wait, the rest are refused with 503.
     let (code, stdout, rows) = loadtest(
         &server,
         &dir.join("burst"),
-        &["--rate", "100", "--requests", "8"],
+        &["--rate", "10000", "--requests", "8"],
     )
     .await;
     assert_eq!(code, 0, "{stdout}");
@@ -140,7 +146,7 @@ async fn bounded_runs_add_up_and_agree_with_the_server_metrics() {
         &dir.join("sweep"),
         &[
             "--sweep",
-            "50,100",
+            "5000,10000",
             "--requests",
             "3",
             "--max-in-flight",

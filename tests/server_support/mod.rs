@@ -57,11 +57,12 @@ impl Controls {
     }
 }
 
-/// Polls `cond` every 5 ms for at most 10 s.
+/// Polls `cond` every 5 ms; gives up (failing the test) after 120 s, a bound only a hung
+/// server reaches.
 pub async fn wait_until(cond: impl Fn() -> bool) {
-    let until = Instant::now() + Duration::from_secs(10);
+    let until = Instant::now() + Duration::from_secs(120);
     while !cond() {
-        assert!(Instant::now() < until, "condition not reached within 10 s");
+        assert!(Instant::now() < until, "condition not reached within 120 s");
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
 }
@@ -192,6 +193,29 @@ fn guidance(frame: &RgbImage, with_images: bool) -> GuidanceOutput {
     }
 }
 
+/// Deadline (and largest deadline) for every test that answers through a real model: far above
+/// any machine's time for the few frames a test sends, so a slow or loaded machine never turns
+/// an answer into a 504. Deadline behaviour itself is tested with the test pipeline, whose
+/// timing the test controls.
+pub const REAL_MODEL_DEADLINE_MS: u64 = 600_000;
+
+/// `ServerConfig` fields for a server on a real model: deadlines of [`REAL_MODEL_DEADLINE_MS`].
+pub fn real_model_config(config: ServerConfig) -> ServerConfig {
+    ServerConfig {
+        default_deadline_ms: REAL_MODEL_DEADLINE_MS,
+        max_deadline_ms: REAL_MODEL_DEADLINE_MS,
+        ..config
+    }
+}
+
+/// The same as `lkalert serve` flags.
+pub fn real_model_flags() -> Vec<String> {
+    let ms = REAL_MODEL_DEADLINE_MS.to_string();
+    ["--default-deadline-ms", &ms, "--max-deadline-ms", &ms]
+        .map(String::from)
+        .to_vec()
+}
+
 /// A config for tests: a free loopback port, quick batching, short grace period.
 pub fn test_config() -> ServerConfig {
     ServerConfig {
@@ -206,7 +230,8 @@ pub fn test_config() -> ServerConfig {
         grace_period_s: 10,
         // Generous, so a loaded machine does not turn answers into 504s; the deadline tests
         // set their own.
-        default_deadline_ms: 15_000,
+        default_deadline_ms: 60_000,
+        max_deadline_ms: 60_000,
         ..ServerConfig::default()
     }
 }
