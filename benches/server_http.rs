@@ -12,10 +12,10 @@ use std::time::{Duration, Instant};
 
 use base64::Engine as _;
 use lkalert::can::{Clip, PromptTemplate};
-use lkalert::server::config::ServerConfig;
-use lkalert::server::pipeline::{
+use lkalert::model::{
     ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings,
 };
+use lkalert::server::config::ServerConfig;
 use lkalert::server::RunningServer;
 use serde_json::{json, Value};
 

@@ -13,7 +13,7 @@ use std::path::Path;
 use lkalert::can::PromptTemplate;
 use lkalert::eval::metrics::TextScorer;
 use lkalert::eval::{self, EvalOptions, OpenLkaOptions};
-use lkalert::server::pipeline::{
+use lkalert::model::{
     ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings,
 };
 use serde_json::Value;

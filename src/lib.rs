@@ -6,17 +6,29 @@
 //! - [`guidance`]: LaneNet (BiSeNetV2) lane masks, the "surrogate guidance" images.
 //! - [`vlm`]: Qwen2-VL / Qwen2.5-VL inference (image processor, vision tower, M-RoPE decoder,
 //!   LoRA merge, chat-template prompting, batched greedy generation).
-//! - [`pipeline`]: the model behind the service — LaneNet guidance, then the VLM, per batch —
-//!   and the embedded default model pack.
+//! - [`model`]: the seam between whoever runs the model and the model: what a worker hands it
+//!   for a batch (prepared items) and gets back (outputs, per-item errors, stage timings), what
+//!   is loaded ([`model::ModelInfo`]), and answer parsing. No HTTP in it.
+//! - [`pack`]: model packs — the manifest naming a model's files, loading them from a folder
+//!   or the binary, and the embedded default pack.
+//! - [`pipeline`]: the real model behind the seam — LaneNet guidance, then the VLM, per batch —
+//!   loaded from a pack.
 //! - [`server`]: the HTTP service: request → validation → queue/batcher → worker
 //!   (guidance → VLM) → response, with metrics at each hop.
 //! - [`eval`]: the paper's metrics over a labelled set (`lkalert eval`).
-//! - [`cli`]: the `lkalert` command line.
+//! - [`cli`]: the `lkalert` command line; the one place that composes a pack, a pipeline and
+//!   the service or the eval runner.
+//!
+//! Layering, from the bottom: `can`, `guidance`, `vlm` → `model` → `pack` → `pipeline`; `server`
+//! and `eval` each build on `model` (and `pack`) and never on each other; `cli` on all of them.
+//! `tests/layering.rs` holds the code to it.
 
 pub mod can;
 pub mod cli;
 pub mod eval;
 pub mod guidance;
+pub mod model;
+pub mod pack;
 pub mod pipeline;
 pub mod server;
 pub mod vlm;

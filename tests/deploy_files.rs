@@ -443,7 +443,7 @@ fn parse_exposition(text: &str) -> Exported {
 /// every route the deployment files name, and scrapes `/metrics`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_files_name_real_routes_and_the_dashboard_real_metrics() {
-    let pack = lkalert::pipeline::default_pack::pack().unwrap();
+    let pack = lkalert::pack::default_pack().unwrap();
     let factory = ModelFactory::load(&pack, &candle_core::Device::Cpu, 1).unwrap();
     // A real model: deadlines far above any machine's time (the answer's timing is not
     // what this test checks).

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 
 use lkalert::can::{Clip, PromptTemplate};
 use lkalert::eval::{self, EvalOptions, FrameSelection, OpenLkaOptions, Sample};
-use lkalert::server::pipeline::{
+use lkalert::model::{
     ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings,
 };
 use serde_json::Value;

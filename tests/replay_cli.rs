@@ -29,7 +29,12 @@ fn start_server() -> Server {
         .args(["serve", "--bind", "127.0.0.1:0", "--log-json", "true"])
         // Deadlines far above any machine's time for one frame: the replay's verdict must not
         // depend on how fast the machine is.
-        .args(["--default-deadline-ms", "600000", "--max-deadline-ms", "600000"])
+        .args([
+            "--default-deadline-ms",
+            "600000",
+            "--max-deadline-ms",
+            "600000",
+        ])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()

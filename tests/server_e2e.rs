@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 
 use base64::Engine;
 use image::RgbImage;
-use lkalert::pipeline::{default_pack, ModelFactory};
-use lkalert::server::pipeline::{ItemOptions, PipelineFactory, PreparedItem};
+use lkalert::model::{ItemOptions, PipelineFactory, PreparedItem};
+use lkalert::pipeline::ModelFactory;
 use serde_json::{json, Value};
 
 mod server_support;
@@ -183,7 +183,7 @@ fn resolve<'a>(schema: &'a Value, doc: &'a Value) -> &'a Value {
 
 /// The same frames through the same pipeline, in-process: what the server must answer.
 fn expected_in_process(samples: &[Sample]) -> Vec<(f32, String)> {
-    let pack = default_pack::pack().unwrap();
+    let pack = lkalert::pack::default_pack().unwrap();
     let factory = ModelFactory::load(&pack, &candle_core::Device::Cpu, 1).unwrap();
     let mut pipeline = factory.build(0).unwrap();
     let max_new_tokens = factory.info().max_new_tokens_limit;

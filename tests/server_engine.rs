@@ -290,18 +290,15 @@ async fn shutdown_under_load_answers_every_accepted_request() {
 /// A model that cannot load.
 struct Unloadable;
 
-impl lkalert::server::pipeline::PipelineFactory for Unloadable {
-    fn info(&self) -> lkalert::server::pipeline::ModelInfo {
+impl lkalert::model::PipelineFactory for Unloadable {
+    fn info(&self) -> lkalert::model::ModelInfo {
         TestFactory {
             controls: Default::default(),
         }
         .info()
     }
 
-    fn build(
-        &self,
-        _worker: usize,
-    ) -> anyhow::Result<Box<dyn lkalert::server::pipeline::Pipeline>> {
+    fn build(&self, _worker: usize) -> anyhow::Result<Box<dyn lkalert::model::Pipeline>> {
         anyhow::bail!("weights file vlm/model.safetensors is truncated")
     }
 }

@@ -28,7 +28,7 @@ async fn start_server() -> RunningServer {
         max_deadline_ms: 600_000,
         ..ServerConfig::default()
     };
-    let pack = lkalert::pipeline::default_pack::pack().unwrap();
+    let pack = lkalert::pack::default_pack().unwrap();
     let device = candle_core::Device::Cpu;
     let factory = ModelFactory::load(&pack, &device, config.threads_per_worker).unwrap();
     RunningServer::start(config, Arc::new(factory), pack.prompt)

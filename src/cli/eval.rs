@@ -6,9 +6,9 @@ use anyhow::{Context, Result};
 
 use crate::can::PromptTemplate;
 use crate::eval::{self, EvalOptions, FrameSelection, OpenLkaOptions, Report};
+use crate::model::PipelineFactory;
+use crate::pack::ModelPack;
 use crate::pipeline::ModelFactory;
-use crate::server::pack::ModelPack;
-use crate::server::pipeline::PipelineFactory;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
@@ -102,7 +102,7 @@ pub fn run_with(
 pub fn run(args: EvalArgs) -> Result<()> {
     let pack = match &args.model_pack {
         Some(dir) => ModelPack::open_dir(dir)?,
-        None => crate::pipeline::default_pack::pack()?,
+        None => crate::pack::default_pack()?,
     };
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let factory = ModelFactory::load(&pack, &candle_core::Device::Cpu, threads)

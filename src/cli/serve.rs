@@ -5,10 +5,10 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 
+use crate::model::PipelineFactory;
+use crate::pack::ModelPack;
 use crate::pipeline::ModelFactory;
 use crate::server::config::{ConfigArgs, ServerConfig};
-use crate::server::pack::ModelPack;
-use crate::server::pipeline::PipelineFactory;
 use crate::server::RunningServer;
 
 #[derive(Debug, clap::Args)]
@@ -25,7 +25,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     init_logging(config.log_json);
     let pack = match &args.model_pack {
         Some(dir) => ModelPack::open_dir(dir)?,
-        None => crate::pipeline::default_pack::pack()?,
+        None => crate::pack::default_pack()?,
     };
     let factory = build_pipeline(&pack, &config)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
@@ -102,7 +102,7 @@ fn init_logging(json: bool) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::server::pack::MANIFEST_FILE;
+    use crate::pack::MANIFEST_FILE;
 
     fn args(model_pack: Option<PathBuf>) -> ServeArgs {
         ServeArgs {
@@ -133,7 +133,7 @@ mod tests {
 
     #[test]
     fn the_embedded_default_pack_loads_and_says_it_is_untrained() {
-        let pack = crate::pipeline::default_pack::pack().unwrap();
+        let pack = crate::pack::default_pack().unwrap();
         let factory = build_pipeline(&pack, &ServerConfig::default()).unwrap();
         let info = factory.info();
         assert!(info.untrained);

@@ -33,7 +33,7 @@
 //! full assistant response the model is fine-tuned to produce, which is what LLaMA-Factory's
 //! `predict_bleu-4` / `predict_rouge-*` (the paper's numbers) compare. A "Yes" sample without a
 //! reason has no reference answer and is left out of the text metrics. The verdict is read from
-//! the text ([`crate::server::pipeline::parse_answer`]); a text that is neither "Yes" nor "No"
+//! the text ([`crate::model::parse_answer`]); a text that is neither "Yes" nor "No"
 //! counts as "No". The service's probability alert is recorded per prediction but does not
 //! enter the metrics. Samples the model fails on are counted and left out of every metric.
 

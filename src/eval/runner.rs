@@ -13,7 +13,7 @@ use uuid::Uuid;
 use super::dataset::{DatasetSummary, Sample};
 use super::metrics::{ClassMetrics, ConfusionMatrix, TextScorer, TextScores};
 use crate::can::PromptTemplate;
-use crate::server::pipeline::{
+use crate::model::{
     parse_answer, ItemError, ItemOptions, ItemOutput, ModelInfo, Pipeline, PipelineFactory,
     PreparedItem,
 };

@@ -9,8 +9,6 @@
 //! 2. VLM: one user turn per item — the frame, then (guided) the binary and instance images,
 //!    then the CAN text — answered greedily in one batched forward.
 
-pub mod default_pack;
-
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -21,11 +19,11 @@ use candle_core::{DType, Device};
 use image::{DynamicImage, ImageFormat, RgbImage};
 
 use crate::guidance::{self, Guidance, LaneNet, Style};
-use crate::server::pack::{LaneNetWeights, ModelPack, PackSource};
-use crate::server::pipeline::{
+use crate::model::{
     parse_answer, GuidanceOutput, GuidanceSummary, ItemError, ItemOutput, ModelInfo, Pipeline,
     PipelineFactory, PreparedItem, StageTimings,
 };
+use crate::pack::{LaneNetWeights, ModelPack, PackSource};
 use crate::vlm::config::Family;
 use crate::vlm::pipeline::{Request, Vlm};
 

@@ -1,16 +1,15 @@
 //! The alerting HTTP service.
 //!
 //! request → [`api`] (routes, auth, request id, metrics) → [`validation`] (decode, limits, CAN
-//! checks) → [`engine`] (bounded queue, dynamic batcher, worker pool) → [`pipeline::Pipeline`]
-//! (LaneNet guidance, then the VLM) → JSON answer. [`pack`] describes the model a pipeline
-//! loads; [`config`] the knobs; [`metrics`] what is measured at each hop.
+//! checks) → [`engine`] (bounded queue, dynamic batcher, worker pool) → [`crate::model::Pipeline`]
+//! (the seam; the real one, `lkalert::pipeline`, runs LaneNet guidance, then the VLM) → JSON
+//! answer. [`config`] holds the knobs; [`metrics`] what is measured at each hop. The service
+//! knows the model only through [`crate::model`]: it never loads a pack itself.
 
 pub mod api;
 pub mod config;
 pub mod engine;
 pub mod metrics;
-pub mod pack;
-pub mod pipeline;
 pub mod validation;
 
 use std::net::SocketAddr;
@@ -24,11 +23,11 @@ use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
 use crate::can::PromptTemplate;
+use crate::model::{ModelInfo, PipelineFactory};
 use api::types::{Limits, Readiness};
 use config::ServerConfig;
 use engine::{BatchPolicy, Engine};
 use metrics::Metrics;
-use pipeline::{ModelInfo, PipelineFactory};
 use validation::Validator;
 
 /// What every handler shares.

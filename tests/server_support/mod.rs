@@ -11,11 +11,11 @@ use std::time::{Duration, Instant};
 use base64::Engine as _;
 use image::{ImageFormat, Luma, RgbImage};
 use lkalert::can::{CanSnapshot, Clip, PromptTemplate};
-use lkalert::server::config::ServerConfig;
-use lkalert::server::pipeline::{
+use lkalert::model::{
     GuidanceOutput, GuidanceSummary, ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory,
     PreparedItem, StageTimings,
 };
+use lkalert::server::config::ServerConfig;
 use lkalert::server::RunningServer;
 use serde_json::Value;
 
@@ -145,7 +145,7 @@ fn answer(item: &PreparedItem) -> Result<ItemOutput, ItemError> {
     } else {
         "No.".to_string()
     };
-    let parsed = lkalert::server::pipeline::parse_answer(&raw_text);
+    let parsed = lkalert::model::parse_answer(&raw_text);
     let guidance = item
         .options
         .guided

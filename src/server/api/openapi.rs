@@ -9,7 +9,7 @@ use super::problem::Problem;
 use super::types::*;
 use super::{batch, ops, predict};
 use crate::can::CanSnapshot;
-use crate::server::pipeline::{GuidanceSummary, ModelInfo};
+use crate::model::{GuidanceSummary, ModelInfo};
 
 #[derive(OpenApi)]
 #[openapi(

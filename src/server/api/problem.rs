@@ -7,9 +7,9 @@ use serde::Serialize;
 use utoipa::ToSchema;
 use uuid::Uuid;
 
+use crate::model::ItemError;
 use crate::server::engine::JobError;
 use crate::server::metrics::Refusal;
-use crate::server::pipeline::ItemError;
 
 pub const PROBLEM_JSON: &str = "application/problem+json";
 

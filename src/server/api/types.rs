@@ -5,7 +5,7 @@ use utoipa::ToSchema;
 use uuid::Uuid;
 
 use crate::can::CanSnapshot;
-use crate::server::pipeline::{GuidanceSummary, ModelInfo};
+use crate::model::{GuidanceSummary, ModelInfo};
 
 /// Per-request model options; each falls back to the pack's or the server's default.
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize, ToSchema)]

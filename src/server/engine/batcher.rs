@@ -34,7 +34,7 @@ pub fn triage(jobs: Vec<Job>, now: Instant, item_cost: Duration) -> Triage {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::server::pipeline::test_item;
+    use crate::model::test_item;
     use std::time::Duration;
     use tokio::sync::oneshot;
 

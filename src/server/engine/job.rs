@@ -5,7 +5,7 @@ use std::time::Instant;
 use tokio::sync::oneshot;
 use uuid::Uuid;
 
-use crate::server::pipeline::{ItemError, ItemOutput, PreparedItem};
+use crate::model::{ItemError, ItemOutput, PreparedItem};
 
 /// Why the engine answered without a model output.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -18,8 +18,8 @@ pub use job::{JobError, JobOutput, JobResult};
 pub use queue::{Refused, Reservation};
 pub use worker::{ms_between, BatchPolicy};
 
+use crate::model::{PipelineFactory, PreparedItem};
 use crate::server::metrics::Metrics;
-use crate::server::pipeline::{PipelineFactory, PreparedItem};
 use job::Job;
 use queue::JobQueue;
 use worker::WorkerPool;

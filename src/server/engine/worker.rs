@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 use super::batcher::triage;
 use super::job::{Job, JobError, JobOutput};
 use super::queue::JobQueue;
+use crate::model::{ItemError, ItemOutput, Pipeline, PipelineFactory, PreparedItem};
 use crate::server::metrics::{Metrics, Refusal};
-use crate::server::pipeline::{ItemError, ItemOutput, Pipeline, PipelineFactory, PreparedItem};
 
 /// Batch formation limits.
 #[derive(Debug, Clone, Copy)]

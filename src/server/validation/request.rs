@@ -9,10 +9,10 @@ use uuid::Uuid;
 
 use super::image::{decode_frame, ImageLimits};
 use crate::can::{CanSnapshot, PromptTemplate};
+use crate::model::{ItemOptions, ModelInfo, PreparedItem};
 use crate::server::api::types::{PredictOptions, PredictRequest};
 use crate::server::api::ApiError;
 use crate::server::config::ServerConfig;
-use crate::server::pipeline::{ItemOptions, ModelInfo, PreparedItem};
 
 /// Longest accepted `vehicle_id`.
 const MAX_VEHICLE_ID_LEN: usize = 128;

@@ -35,7 +35,10 @@ use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
 use crate::can::PromptTemplate;
-use crate::server::pipeline::ModelInfo;
+use crate::model::ModelInfo;
+
+mod embedded_default;
+pub use embedded_default::default_pack;
 
 pub const MANIFEST_FILE: &str = "lkalert-pack.toml";
 

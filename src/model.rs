@@ -1,9 +1,13 @@
-//! The seam between the service and the model: what a worker hands the model for one batch
-//! and what it gets back.
+//! The seam between whoever runs the model (the service's worker pool, the eval runner) and the
+//! model: what a worker hands the model for one batch and what it gets back.
 //!
-//! The real pipeline (LaneNet guidance, then the VLM, on the whole batch) implements
-//! [`Pipeline`], and a [`PipelineFactory`] makes one per worker; the engine only batches,
-//! times, and answers. The factory loads the weights once and hands each worker a pipeline
+//! Nothing here knows HTTP: the service maps these types to its answers and status codes, the
+//! eval runner to its reports. (Some derive `ToSchema` so the service's OpenAPI document can
+//! describe them as they are.)
+//!
+//! The real pipeline (`lkalert::pipeline`: LaneNet guidance, then the VLM, on the whole batch)
+//! implements [`Pipeline`], and a [`PipelineFactory`] makes one per worker; the engine only
+//! batches, times, and answers. The factory loads the weights once and hands each worker a pipeline
 //! sharing them (candle tensors are reference-counted, so a model clone is cheap), while
 //! per-worker mutable state such as KV caches lives in each pipeline (`&mut self`). A worker
 //! replaced after a panic gets a fresh pipeline, so no half-updated cache survives.
@@ -98,15 +102,15 @@ pub struct ItemOutput {
 /// Why the model could not answer one item.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ItemError {
-    /// The input passed validation but the model cannot use it (answered 422).
+    /// The input passed validation but the model cannot use it (the service answers 422).
     #[error("{field}: {reason}")]
     Invalid { field: String, reason: String },
-    /// The model failed (answered 500).
+    /// The model failed (the service answers 500).
     #[error("model failure: {0}")]
     Model(String),
 }
 
-/// Describes what is loaded, for `GET /v1/model` and every answer.
+/// Describes what is loaded (the service shows it at `GET /v1/model` and in every answer).
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct ModelInfo {
     /// Model pack name.

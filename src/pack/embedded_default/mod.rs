@@ -2,7 +2,7 @@
 
 use anyhow::Result;
 
-use crate::server::pack::ModelPack;
+use crate::pack::ModelPack;
 
 macro_rules! checkpoint_file {
     ($pack_path:literal, $fixture:literal) => {
@@ -53,7 +53,7 @@ static FILES: &[(&str, &[u8])] = &[
     ),
 ];
 
-/// The embedded default pack.
-pub fn pack() -> Result<ModelPack> {
+/// The embedded default pack: what `lkalert serve` runs with no `--model-pack`.
+pub fn default_pack() -> Result<ModelPack> {
     ModelPack::embedded(FILES)
 }
