@@ -8,6 +8,11 @@ ARG DEBIAN_RELEASE=bookworm
 
 # --- build: the Rust toolchain image (gcc is there for the oniguruma C sources) -------------
 FROM rust:${RUST_VERSION}-${DEBIAN_RELEASE} AS build
+# libjpeg-turbo's static TurboJPEG library: JPEG frames decode exactly as PIL and OpenCV decode
+# them. Linked statically (build.rs), so the runtime image needs no JPEG library.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libturbojpeg0-dev \
+ && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 # .dockerignore keeps target/, .git and the Python tools out; the embedded default model pack
 # is compiled in from tests/fixtures/vlm, so that folder stays in the context.

@@ -1,6 +1,8 @@
 //! lkalert: warns a driver 1–3 s before Lane Keeping Assist is about to fail, and says why.
 //!
 //! The data path, one module per hop:
+//! - [`decode`]: frames decoded exactly as the reference pipelines decode them (JPEG through
+//!   libjpeg-turbo, as PIL and OpenCV).
 //! - [`can`]: the vehicle's CAN/openpilot snapshot, typed, read from OpenLKA CSVs, and turned into
 //!   prompt text.
 //! - [`guidance`]: LaneNet (BiSeNetV2) lane masks, the "surrogate guidance" images.
@@ -19,12 +21,13 @@
 //! - [`cli`]: the `lkalert` command line; the one place that composes a pack, a pipeline and
 //!   the service or the eval runner.
 //!
-//! Layering, from the bottom: `can`, `guidance`, `vlm` → `model` → `pack` → `pipeline`; `server`
+//! Layering, from the bottom: `decode`, `can`, `guidance`, `vlm` → `model` → `pack` → `pipeline`; `server`
 //! and `eval` each build on `model` (and `pack`) and never on each other; `cli` on all of them.
 //! `tests/layering.rs` holds the code to it.
 
 pub mod can;
 pub mod cli;
+pub mod decode;
 pub mod eval;
 pub mod guidance;
 pub mod model;

@@ -26,7 +26,11 @@ fn resize_matches_opencv_on_real_frames() {
             FIXTURES
         };
         let path = format!("{root}/{}", case["path"].as_str().unwrap());
-        let mut frame = image::open(&path).unwrap().to_rgb8();
+        // Decoded as OpenCV decodes it, so only the resize is under test.
+        let bytes = std::fs::read(&path).unwrap();
+        let mut frame = lkalert::decode::decode_image(&bytes, u64::MAX)
+            .unwrap()
+            .to_rgb8();
         if let Some(c) = case.get("crop") {
             let dim = |k: &str| c[k].as_u64().unwrap() as u32;
             frame =

@@ -1,7 +1,7 @@
 //! The module layering of `src/`, read from the source: every `crate::<module>` path a module
 //! names (in `use` items, paths and doc links alike) must point to a module it may build on.
 //!
-//! From the bottom: `can`, `guidance`, `vlm` → `model` (the seam) → `pack` → `pipeline` (the real
+//! From the bottom: `decode`, `can`, `guidance`, `vlm` → `model` (the seam) → `pack` → `pipeline` (the real
 //! model); `server` and `eval` build on those and never on each other; `cli` and the binaries
 //! compose everything.
 
@@ -13,18 +13,22 @@ use regex::Regex;
 /// The top-level modules each module may name. A module may always name itself.
 fn allowed() -> BTreeMap<&'static str, &'static [&'static str]> {
     BTreeMap::from([
+        ("decode", &[][..]),
         ("can", &[][..]),
-        ("guidance", &[][..]),
-        ("vlm", &[][..]),
+        ("guidance", &["decode"][..]),
+        ("vlm", &["decode"][..]),
         ("model", &["can"][..]),
         ("pack", &["can", "model"][..]),
-        ("pipeline", &["can", "guidance", "vlm", "model", "pack"][..]),
-        ("server", &["can", "model"][..]),
-        ("eval", &["can", "model", "pack"][..]),
+        (
+            "pipeline",
+            &["decode", "can", "guidance", "vlm", "model", "pack"][..],
+        ),
+        ("server", &["decode", "can", "model"][..]),
+        ("eval", &["decode", "can", "model", "pack"][..]),
         (
             "cli",
             &[
-                "can", "guidance", "vlm", "model", "pack", "pipeline", "server", "eval",
+                "decode", "can", "guidance", "vlm", "model", "pack", "pipeline", "server", "eval",
             ][..],
         ),
     ])

@@ -93,18 +93,11 @@ fn facade_matches_transformers_end_to_end() {
                 );
                 assert_eq!(g.token_ids, ids(&row["generated_ids"]), "{what}");
                 assert_eq!(g.text, row["generated_text"].as_str().unwrap(), "{what}");
-                // Without resampling the pixels are exact; a resized image may differ from PIL by
-                // one grey level on some pixels (the image processor's tolerance), which moves
-                // the probability slightly but not the tokens.
-                let resized = row["images"]
-                    .as_array()
-                    .unwrap()
-                    .iter()
-                    .any(|n| n != "synthetic");
-                let tolerance = if resized { 2e-3 } else { 1e-5 };
+                // JPEG frames decode as PIL decodes them and resize exactly, so the pixels are
+                // transformers' own; only the f32 arithmetic differs.
                 let p = row["yes_probability"].as_f64().unwrap();
                 assert!(
-                    (g.yes_probability - p).abs() < tolerance,
+                    (g.yes_probability - p).abs() < 1e-5,
                     "{what}: {} vs {p}",
                     g.yes_probability
                 );
@@ -234,4 +227,78 @@ fn cli_reports_bad_input() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not exist"));
+}
+
+/// A checkpoint as transformers 5 saves it: the fixture's weights and model configs, and only
+/// the files `processor.save_pretrained` wrote (`tests/fixtures/vlm/layouts/transformers5/`:
+/// `processor_config.json`, `chat_template.jinja`, tokenizer files; no
+/// `preprocessor_config.json`, no `chat_template.json`).
+fn transformers5_checkpoint(kind: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("transformers5_{kind}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    for entry in std::fs::read_dir(fixtures().join(kind)).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_str().unwrap().to_string();
+        if name.contains("safetensors") || name == "config.json" || name == "generation_config.json"
+        {
+            std::fs::copy(&path, dir.join(&name)).unwrap();
+        }
+    }
+    let layout = fixtures().join("layouts/transformers5").join(kind);
+    for entry in std::fs::read_dir(&layout).unwrap() {
+        let path = entry.unwrap().path();
+        if path.file_name().unwrap() != "expected.json" {
+            std::fs::copy(&path, dir.join(path.file_name().unwrap())).unwrap();
+        }
+    }
+    for absent in ["preprocessor_config.json", "chat_template.json"] {
+        assert!(!dir.join(absent).exists());
+    }
+    dir
+}
+
+/// The transformers-5 layout gives transformers' own tokens and yes_probability (the fixture's
+/// expected outputs: transformers 5.27 loads this layout to the same inputs and weights, see
+/// `tools/make_layout_fixtures.py`).
+#[test]
+fn transformers5_layout_matches_transformers() {
+    for kind in ["qwen2_5_vl_tiny", "qwen2_vl_tiny"] {
+        let dir = transformers5_checkpoint(kind);
+        let vlm = Vlm::load(&dir, None, DType::F32, &Device::Cpu).unwrap();
+        let rows: Vec<Value> = (0..2)
+            .map(|r| expected_row(kind, "base", "c_batch", r))
+            .chain([expected_row(kind, "base", "b_single", 0)])
+            .collect();
+        let requests: Vec<Request> = rows.iter().map(request).collect();
+        for (res, row) in vlm.generate_batch(&requests).into_iter().zip(&rows) {
+            let g = res.unwrap();
+            assert_eq!(
+                g.prompt_tokens as u64,
+                row["prompt_tokens"].as_u64().unwrap(),
+                "{kind}"
+            );
+            assert_eq!(g.token_ids, ids(&row["generated_ids"]), "{kind}");
+            let p = row["yes_probability"].as_f64().unwrap();
+            assert!(
+                (g.yes_probability - p).abs() < 1e-5,
+                "{kind}: {} vs {p}",
+                g.yes_probability
+            );
+        }
+        // The same numbers as the checkpoint's own layout, exactly.
+        let original = Vlm::load(&fixtures().join(kind), None, DType::F32, &Device::Cpu).unwrap();
+        for (a, b) in vlm
+            .generate_batch(&requests)
+            .into_iter()
+            .zip(original.generate_batch(&requests))
+        {
+            let (a, b) = (a.unwrap(), b.unwrap());
+            assert_eq!(
+                (a.token_ids, a.yes_probability),
+                (b.token_ids, b.yes_probability)
+            );
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }

@@ -219,17 +219,12 @@ fn resize_and_normalise_exact_from_the_same_decoded_pixels() {
     }
 }
 
-/// From the JPEG files themselves. The `image` crate decodes JPEG with zune-jpeg, not
-/// libjpeg-turbo (PIL's decoder): different IDCT, colour-conversion and chroma-upsampling rounding.
-/// Measured on these files: decoded pixels differ by up to 4 levels (on 0.1–9 % of the values);
-/// after the (averaging) downscale at most 2 levels remain, on up to 12.2 % of the values.
+/// From the JPEG files themselves: decoded as PIL decodes them (libjpeg-turbo, see
+/// `lkalert::decode`), so the resized pixels and pixel_values are transformers' own.
 #[test]
-fn resized_jpegs_within_two_grey_levels() {
-    const DECODE_LEVELS: u8 = 4;
-    const JPEG_LEVELS: u8 = 2;
+fn resize_and_normalise_exact_from_the_jpeg_files() {
     for ckpt in CHECKPOINTS {
         let processor = ImageProcessor::from_dir(fixtures().join(ckpt)).unwrap();
-        let cfg = processor.config().clone();
         let expected = Tensors::load(
             &fixtures()
                 .join("expected")
@@ -238,37 +233,24 @@ fn resized_jpegs_within_two_grey_levels() {
         );
         for name in ["frame", "binary", "instance"] {
             let img = open_image(image_path(name)).unwrap();
-            let (decode_max, decode_count) = u8_diff(&img.to_rgb8(), &pil_decoded(name).to_rgb8());
+            assert_eq!(
+                u8_diff(&img.to_rgb8(), &pil_decoded(name).to_rgb8()),
+                (0, 0),
+                "{ckpt}/{name}: JPEG decode differs from PIL"
+            );
             let resized = processor.resize(&img).unwrap();
             let (max, count) = u8_diff(&resized, &expected.rgb(&format!("{name}.resized_u8")));
-            let total = resized.as_raw().len();
-            eprintln!(
-                "{ckpt}/{name}: decode vs PIL max {decode_max} ({decode_count} values), \
-                 resized vs PIL max {max} ({count} of {total} values)"
-            );
-            assert!(
-                decode_max <= DECODE_LEVELS,
-                "{ckpt}/{name}: JPEG decode differs by {decode_max}"
-            );
-            assert!(
-                max <= JPEG_LEVELS,
+            assert_eq!(
+                (max, count),
+                (0, 0),
                 "{ckpt}/{name}: resized image differs by {max} levels"
             );
-            assert!(
-                count * 100 < total * 15,
-                "{ckpt}/{name}: {count} of {total} values differ"
-            );
-
             let out = processor.preprocess(&img).unwrap();
-            let level = (1.0 / 255.0) / cfg.image_std.iter().cloned().fold(f32::MAX, f32::min);
             let diff = max_abs_diff(
                 &out.pixel_values,
                 &expected.f32(&format!("{name}.pixel_values")),
             );
-            assert!(
-                diff <= JPEG_LEVELS as f32 * level * 1.0001,
-                "{ckpt}/{name}: pixel_values differ by {diff}"
-            );
+            assert!(diff <= 1e-5, "{ckpt}/{name}: pixel_values differ by {diff}");
         }
     }
 }
@@ -632,4 +614,127 @@ fn prompt_errors_are_clear() {
     let rendered = prompter.render_user_turn(2, "two images").unwrap();
     let err = format!("{:#}", prompter.encode(&rendered, &[4]).unwrap_err());
     assert!(err.contains("2 image placeholder(s)"), "{err}");
+}
+
+/// A scratch checkpoint: the configs of `ckpt` (no weights) with `extra` files written over.
+fn scratch_with(ckpt: &str, tag: &str, extra: &[(&str, String)]) -> PathBuf {
+    let dir = scratch_copy(ckpt, tag);
+    for (name, text) in extra {
+        let path = dir.join(name);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, text).unwrap();
+    }
+    dir
+}
+
+#[test]
+fn transformers5_processor_config_is_read_and_wins_over_preprocessor_config() {
+    // What `processor.save_pretrained` wrote with transformers 5.27 (tests/fixtures/vlm/layouts).
+    for ckpt in CHECKPOINTS {
+        let layout = fixtures().join("layouts/transformers5").join(ckpt);
+        let saved = PreprocessorConfig::from_file(layout.join("processor_config.json")).unwrap();
+        let original = PreprocessorConfig::from_file(fixtures().join(ckpt)).unwrap();
+        assert_eq!(saved, original, "{ckpt}");
+
+        // Only processor_config.json: read from the directory.
+        let dir = scratch_copy(ckpt, "processor_config_only");
+        std::fs::remove_file(dir.join("preprocessor_config.json")).unwrap();
+        std::fs::copy(
+            layout.join("processor_config.json"),
+            dir.join("processor_config.json"),
+        )
+        .unwrap();
+        assert_eq!(PreprocessorConfig::from_file(&dir).unwrap(), original);
+        std::fs::remove_dir_all(dir).ok();
+    }
+    // Both files: the nested `image_processor` wins (transformers 5 never reads the other).
+    let mut nested =
+        read_json(&fixtures().join("layouts/transformers5/qwen2_vl_tiny/processor_config.json"));
+    nested["image_processor"]["size"]["longest_edge"] = Value::from(50176);
+    let dir = scratch_with(
+        "qwen2_vl_tiny",
+        "processor_config_wins",
+        &[("processor_config.json", nested.to_string())],
+    );
+    assert_eq!(
+        PreprocessorConfig::from_file(&dir).unwrap().max_pixels,
+        50176
+    );
+    // A processor_config.json without `image_processor` (4.x wrote one for other attributes)
+    // falls back to preprocessor_config.json.
+    std::fs::write(
+        dir.join("processor_config.json"),
+        r#"{"processor_class": "X"}"#,
+    )
+    .unwrap();
+    assert_eq!(
+        PreprocessorConfig::from_file(&dir).unwrap().max_pixels,
+        37632
+    );
+    // Neither: a clear error naming both files.
+    std::fs::remove_file(dir.join("preprocessor_config.json")).unwrap();
+    let err = format!("{:#}", PreprocessorConfig::from_file(&dir).unwrap_err());
+    assert!(
+        err.contains("processor_config.json") && err.contains("preprocessor_config.json"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn chat_templates_follow_the_processors_order_of_precedence() {
+    let marker = |tag: &str| format!("{{{{- '{tag}' -}}}}");
+    let render = |dir: &Path| {
+        Prompter::from_dir(dir)
+            .unwrap()
+            .render_user_turn(0, "hi")
+            .unwrap()
+    };
+
+    // processor_config.json's chat_template beats chat_template.json and .jinja.
+    let processor = serde_json::json!({"chat_template": marker("processor")}).to_string();
+    let json = serde_json::json!({"chat_template": marker("json")}).to_string();
+    let dir = scratch_with(
+        "qwen2_vl_tiny",
+        "template_order",
+        &[
+            ("processor_config.json", processor),
+            ("chat_template.json", json),
+            ("chat_template.jinja", marker("jinja")),
+        ],
+    );
+    let p = Prompter::from_dir(&dir).unwrap();
+    assert!(matches!(
+        p.template_source(),
+        TemplateSource::ProcessorConfig(_)
+    ));
+    assert_eq!(render(&dir), "processor");
+    // chat_template.json beats chat_template.jinja.
+    std::fs::remove_file(dir.join("processor_config.json")).unwrap();
+    assert_eq!(render(&dir), "json");
+    // then chat_template.jinja, over additional_chat_templates/default.jinja.
+    std::fs::remove_file(dir.join("chat_template.json")).unwrap();
+    std::fs::create_dir_all(dir.join("additional_chat_templates")).unwrap();
+    std::fs::write(
+        dir.join("additional_chat_templates/default.jinja"),
+        marker("additional"),
+    )
+    .unwrap();
+    assert_eq!(render(&dir), "jinja");
+    // Without chat_template.jinja, the additional folder's default.
+    std::fs::remove_file(dir.join("chat_template.jinja")).unwrap();
+    let p = Prompter::from_dir(&dir).unwrap();
+    assert!(matches!(
+        p.template_source(),
+        TemplateSource::AdditionalDefault(_)
+    ));
+    assert_eq!(render(&dir), "additional");
+    // A folder of named templates with no default is an error, not a silent pick.
+    std::fs::rename(
+        dir.join("additional_chat_templates/default.jinja"),
+        dir.join("additional_chat_templates/tool_use.jinja"),
+    )
+    .unwrap();
+    assert!(load_err(&dir).contains("default"), "{}", load_err(&dir));
+    std::fs::remove_dir_all(dir).ok();
 }

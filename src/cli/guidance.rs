@@ -57,7 +57,12 @@ pub fn run(args: GuidanceArgs) -> Result<()> {
         let frames = paths
             .iter()
             .map(|p| {
-                Ok(image::open(p)
+                let frame = std::fs::read(p)
+                    .map_err(anyhow::Error::from)
+                    .and_then(|bytes| {
+                        crate::decode::decode_image(&bytes, crate::decode::NO_PIXEL_LIMIT)
+                    });
+                Ok(frame
                     .with_context(|| format!("reading frame {}", p.display()))?
                     .to_rgb8())
             })

@@ -86,16 +86,63 @@ impl Default for PreprocessorConfig {
     }
 }
 
+/// The processor file transformers 5 writes: sub-processor settings nested by name.
+pub const PROCESSOR_CONFIG: &str = "processor_config.json";
+/// The image processor's own file (transformers 4.x, and 5.x checkpoints saved the old way).
+pub const PREPROCESSOR_CONFIG: &str = "preprocessor_config.json";
+
 impl PreprocessorConfig {
-    /// Reads `<dir>/preprocessor_config.json` (or the file itself when given a file).
+    /// The image processor settings of a checkpoint directory, in transformers 5's order:
+    /// the `image_processor` object of `processor_config.json` when there is one (what
+    /// `processor.save_pretrained` writes from 5.0 on; it wins over any other file), else
+    /// `preprocessor_config.json` (transformers 4.x and LLaMA-Factory exports on it). Given a
+    /// file, reads that file, either layout.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
-        let mut path = path.as_ref().to_path_buf();
-        if path.is_dir() {
-            path = path.join("preprocessor_config.json");
+        let path = path.as_ref();
+        if !path.is_dir() {
+            return Self::from_config_file(path);
         }
-        let text = std::fs::read_to_string(&path)
+        let processor = path.join(PROCESSOR_CONFIG);
+        if processor.is_file() {
+            let text = std::fs::read_to_string(&processor)
+                .with_context(|| format!("reading {}", processor.display()))?;
+            let value: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("malformed JSON in {}", processor.display()))?;
+            if let Some(nested) = value.get("image_processor") {
+                return Self::from_value(nested.clone()).with_context(|| {
+                    format!("parsing `image_processor` of {}", processor.display())
+                });
+            }
+        }
+        let legacy = path.join(PREPROCESSOR_CONFIG);
+        if !legacy.is_file() {
+            bail!(
+                "no image processor config in {}: expected {PROCESSOR_CONFIG} with an \
+                 `image_processor` entry, or {PREPROCESSOR_CONFIG}",
+                path.display()
+            );
+        }
+        Self::from_config_file(&legacy)
+    }
+
+    /// One file: `preprocessor_config.json`, or a `processor_config.json` (its nested
+    /// `image_processor`).
+    fn from_config_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
             .with_context(|| format!("reading image processor config {}", path.display()))?;
-        Self::from_json(&text).with_context(|| format!("parsing {}", path.display()))
+        let value: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("malformed JSON in {}", path.display()))?;
+        let value = match value.get("image_processor") {
+            Some(nested) => nested.clone(),
+            None => value,
+        };
+        Self::from_value(value).with_context(|| format!("parsing {}", path.display()))
+    }
+
+    fn from_value(value: serde_json::Value) -> Result<Self> {
+        let raw: RawPreprocessorConfig =
+            serde_json::from_value(value).context("malformed image processor config")?;
+        Self::from_raw(raw)
     }
 
     pub fn from_json(text: &str) -> Result<Self> {
@@ -249,7 +296,7 @@ impl ImageProcessor {
         Self { cfg }
     }
 
-    /// The processor of a checkpoint directory (`preprocessor_config.json`).
+    /// The processor of a checkpoint directory (see [`PreprocessorConfig::from_file`]).
     pub fn from_dir(dir: impl AsRef<Path>) -> Result<Self> {
         Ok(Self::new(PreprocessorConfig::from_file(dir)?))
     }
@@ -372,10 +419,11 @@ impl ImageProcessor {
     }
 }
 
-/// Decodes an image file's bytes; `what` names it in the error.
+/// Decodes an image file's bytes (JPEG as PIL decodes it, see [`crate::decode`]); `what` names
+/// it in the error.
 pub fn decode_image(bytes: &[u8], what: &str) -> Result<DynamicImage> {
-    let img =
-        image::load_from_memory(bytes).with_context(|| format!("cannot decode image {what}"))?;
+    let img = crate::decode::decode_image(bytes, crate::decode::NO_PIXEL_LIMIT)
+        .with_context(|| format!("cannot decode image {what}"))?;
     ensure!(
         img.width() > 0 && img.height() > 0,
         "image {what} has zero size ({}x{})",

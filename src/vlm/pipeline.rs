@@ -47,7 +47,7 @@ pub struct Vlm {
 
 impl Vlm {
     /// Loads `model_dir` (config.json, safetensors, tokenizer, chat template,
-    /// preprocessor_config.json) and merges the PEFT adapter in `adapter_dir`, if given.
+    /// image processor config) and merges the PEFT adapter in `adapter_dir`, if given.
     pub fn load(
         model_dir: &Path,
         adapter_dir: Option<&Path>,
@@ -57,8 +57,7 @@ impl Vlm {
         if !model_dir.is_dir() {
             bail!("model directory {} does not exist", model_dir.display());
         }
-        let processor_cfg =
-            PreprocessorConfig::from_file(model_dir.join("preprocessor_config.json"))?;
+        let processor_cfg = PreprocessorConfig::from_file(model_dir)?;
         let processor = ImageProcessor::new(processor_cfg);
         let prompter = Prompter::from_dir(model_dir)?;
         let adapter = adapter_dir

@@ -45,14 +45,19 @@ pub struct SpecialTokens {
     pub no: u32,
 }
 
-/// Where the chat template came from (transformers' processor looks in this order).
+/// Where the chat template came from (transformers 5's processor looks in this order).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum TemplateSource {
-    /// `chat_template.json` (`{"chat_template": "..."}`), the processor's legacy file: it wins.
+    /// The `chat_template` entry of `processor_config.json`: it wins over every file.
+    ProcessorConfig(PathBuf),
+    /// `chat_template.json` (`{"chat_template": "..."}`), the processor's legacy file.
     ChatTemplateJson(PathBuf),
-    /// `chat_template.jinja`, the current format.
+    /// `chat_template.jinja`, what transformers 4.52+ and 5.x write.
     ChatTemplateJinja(PathBuf),
-    /// The `chat_template` entry of `tokenizer_config.json` (older checkpoints).
+    /// `additional_chat_templates/default.jinja`, when there is no `chat_template.jinja`.
+    AdditionalDefault(PathBuf),
+    /// The `chat_template` entry of `tokenizer_config.json` (older checkpoints; transformers 5's
+    /// processor no longer falls back to it, its tokenizer and 4.x processors do).
     TokenizerConfig(PathBuf),
 }
 
@@ -248,14 +253,31 @@ fn read_optional_json<T: for<'de> Deserialize<'de> + Default>(path: &Path) -> Re
     serde_json::from_str(&text).with_context(|| format!("malformed JSON in {}", path.display()))
 }
 
-/// The chat template, in the processor's order of precedence: `chat_template.json`, then
-/// `chat_template.jinja`, then `tokenizer_config.json`'s `chat_template`. (transformers' tokenizer
-/// alone prefers `chat_template.jinja` over `tokenizer_config.json` too; only the processor reads
-/// `chat_template.json`.)
+/// The chat template, in transformers 5's processor order (`ProcessorMixin.get_processor_dict`):
+/// `processor_config.json`'s `chat_template`, then `chat_template.json`, then
+/// `chat_template.jinja`, then `additional_chat_templates/default.jinja`; last, for checkpoints
+/// older than any of those files, `tokenizer_config.json`'s `chat_template`.
 fn load_template(
     dir: &Path,
     tokenizer_config: &TokenizerConfig,
 ) -> Result<(String, TemplateSource)> {
+    let processor_path = dir.join("processor_config.json");
+    if processor_path.is_file() {
+        let text = std::fs::read_to_string(&processor_path)
+            .with_context(|| format!("reading {}", processor_path.display()))?;
+        let value: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("malformed JSON in {}", processor_path.display()))?;
+        match value.get("chat_template") {
+            None | Some(serde_json::Value::Null) => {}
+            Some(serde_json::Value::String(t)) => {
+                return Ok((t.clone(), TemplateSource::ProcessorConfig(processor_path)));
+            }
+            Some(_) => bail!(
+                "{}: chat_template is not a string",
+                processor_path.display()
+            ),
+        }
+    }
     let json_path = dir.join("chat_template.json");
     if json_path.is_file() {
         let text = std::fs::read_to_string(&json_path)
@@ -276,6 +298,20 @@ fn load_template(
         let template = std::fs::read_to_string(&jinja_path)
             .with_context(|| format!("reading {}", jinja_path.display()))?;
         return Ok((template, TemplateSource::ChatTemplateJinja(jinja_path)));
+    }
+    let additional = dir.join("additional_chat_templates");
+    if additional.is_dir() {
+        let default = additional.join("default.jinja");
+        if !default.is_file() {
+            bail!(
+                "{} holds no default.jinja and there is no chat_template.jinja: no default \
+                 chat template",
+                additional.display()
+            );
+        }
+        let template = std::fs::read_to_string(&default)
+            .with_context(|| format!("reading {}", default.display()))?;
+        return Ok((template, TemplateSource::AdditionalDefault(default)));
     }
     let config_path = dir.join("tokenizer_config.json");
     match &tokenizer_config.chat_template {
@@ -304,8 +340,8 @@ fn load_template(
             config_path.display()
         ),
         None => bail!(
-            "no chat template in {}: expected chat_template.json, chat_template.jinja or a \
-             chat_template entry in tokenizer_config.json",
+            "no chat template in {}: expected chat_template.jinja, chat_template.json, a \
+             chat_template entry in processor_config.json or tokenizer_config.json",
             dir.display()
         ),
     }

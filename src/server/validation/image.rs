@@ -54,6 +54,15 @@ pub fn decode_frame(bytes: &[u8], limits: &ImageLimits, field: &str) -> Result<R
             "the JPEG is truncated (no end-of-image marker)",
         ));
     }
+    if format == ImageFormat::Jpeg {
+        // libjpeg-turbo, as PIL and OpenCV decode it (crate::decode): header first.
+        let (width, height) = crate::decode::jpeg_dimensions(bytes)
+            .map_err(|e| ApiError::invalid(field, format!("{e:#}")))?;
+        check_dimensions(width, height, limits, field)?;
+        let pixels = u64::from(width) * u64::from(height);
+        return crate::decode::decode_jpeg(bytes, pixels)
+            .map_err(|e| ApiError::invalid(field, format!("the frame cannot be decoded: {e:#}")));
+    }
     let (width, height) = ImageReader::with_format(Cursor::new(bytes), format)
         .into_dimensions()
         .map_err(|e| ApiError::invalid(field, format!("the frame header cannot be read: {e}")))?;

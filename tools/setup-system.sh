@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Installs the system packages lkalert builds against, when they are missing (Debian/Ubuntu,
+# as root): a C compiler (the tokenizer's vendored oniguruma) and libjpeg-turbo's static
+# TurboJPEG library (JPEG frames decode exactly as PIL and OpenCV decode them; see build.rs).
+# Installs nothing when both are there. Used by README's commands and by .ci/run.
+set -euo pipefail
+
+need=()
+command -v cc >/dev/null || need+=(build-essential)
+libdir="$(pkg-config --variable=libdir libturbojpeg 2>/dev/null || true)"
+[[ -n "$libdir" && -f "$libdir/libturbojpeg.a" ]] || need+=(libturbojpeg0-dev pkg-config)
+if ((${#need[@]})); then
+  echo "setup-system: installing ${need[*]}" >&2
+  apt-get update
+  DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "${need[@]}"
+fi
