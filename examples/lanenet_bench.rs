@@ -1,92 +1,249 @@
-//! LaneNet throughput on CPU: network (f32, 512x256) at batch 1 and 8, plus the per-frame
-//! post-process and OpenLKA rendering. Numbers go to BENCHMARKS.md (LaneNet section), next to
-//! `tools/lanenet/bench_tf.py` run on the same machine.
+//! LaneNet guidance speed on CPU, for BENCHMARKS.md ("LaneNet"), next to
+//! `tools/lanenet/bench_tf.py` run on the same machine in the same session:
 //!
-//!     cargo run --example lanenet_bench -- [--weights FILE] [--iters N]
+//! - the network alone (f32, 512x256) at batch 1 and 8, for the CPU graph and the candle graph;
+//! - the whole guidance stage per frame (JPEG decode, resize, network, post-process, plain
+//!   rendering) over real frames of `../shared/data`, at batch 1 and 8;
+//! - the post-process on every frame of the sample (the embedded default's random-weights
+//!   LaneNet masks, and the dataset's own binary masks with their embedding images) and on
+//!   synthetic worst cases: empty, all lane, one huge blob, random speckle, stripes.
+//!
+//!     cargo run --release --example lanenet_bench -- [--weights FILE] [--iters N] [--frames N]
 
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::Device;
 use lkalert::guidance::render::{render, Style};
-use lkalert::guidance::{Guidance, LaneNet, PostprocessConfig, INPUT_HEIGHT, INPUT_WIDTH};
+use lkalert::guidance::{Graph, Guidance, LaneNet, PostprocessConfig, INPUT_HEIGHT, INPUT_WIDTH};
+
+const DATA: &str = "../shared/data";
+
+fn flag(args: &[String], name: &str) -> Option<String> {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .cloned()
+}
+
+/// Every file under `dir` whose name starts with `prefix` and ends with `.jpg`, sorted.
+fn files(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) -> Result<()> {
+    for entry in std::fs::read_dir(dir)? {
+        let path = entry?.path();
+        if path.is_dir() {
+            files(&path, prefix, out)?;
+        } else if path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with(prefix) && n.ends_with(".jpg"))
+        {
+            out.push(path);
+        }
+    }
+    out.sort();
+    Ok(())
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+fn summary(name: &str, mut ms: Vec<f64>) {
+    ms.sort_by(f64::total_cmp);
+    println!(
+        "{name}: n {} p50 {:.2} ms p99 {:.2} ms max {:.2} ms",
+        ms.len(),
+        percentile(&ms, 0.5),
+        percentile(&ms, 0.99),
+        ms[ms.len() - 1]
+    );
+}
+
+fn timed<T>(f: impl FnOnce() -> Result<T>) -> Result<(T, f64)> {
+    let start = Instant::now();
+    let out = f()?;
+    Ok((out, start.elapsed().as_secs_f64() * 1e3))
+}
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let flag = |name: &str| {
-        args.iter()
-            .position(|a| a == name)
-            .and_then(|i| args.get(i + 1))
-            .cloned()
-    };
-    let iters: usize = flag("--iters").map_or(Ok(5), |v| v.parse())?;
+    let iters: usize = flag(&args, "--iters").map_or(Ok(5), |v| v.parse())?;
+    let max_frames: usize = flag(&args, "--frames").map_or(Ok(32), |v| v.parse())?;
     let device = Device::Cpu;
-    let lanenet = match flag("--weights") {
-        Some(path) => LaneNet::load(path.as_ref(), &device)?,
-        None => LaneNet::random(0, &device)?,
+    let load = |graph| match flag(&args, "--weights") {
+        Some(path) => LaneNet::load_with(path.as_ref(), &device, graph),
+        // The embedded default pack's seed.
+        None => LaneNet::random_with(20260112, &device, graph),
     };
+    println!("rayon threads: {}", rayon::current_num_threads());
+
+    // --- network alone ------------------------------------------------------------------
     let frame = image::open("tests/fixtures/lanenet/openlka_frame_0004.png")?.to_rgb8();
-    println!("threads: {}", candle_core::utils::get_num_threads());
-    for batch in [1usize, 8] {
-        let frames = vec![frame.clone(); batch];
-        let bgr = lkalert::guidance::preprocess::resize_frame_bgr(&frame)?;
-        let views = vec![bgr.as_slice(); batch];
-        lanenet.forward_resized_bgr(&views)?; // warm-up
-        let start = Instant::now();
-        for _ in 0..iters {
-            lanenet.forward_resized_bgr(&views)?;
+    let bgr = lkalert::guidance::preprocess::resize_frame_bgr(&frame)?;
+    for graph in [Graph::Cpu, Graph::Candle] {
+        let lanenet = load(graph)?;
+        for batch in [1usize, 8] {
+            let views = vec![bgr.as_slice(); batch];
+            lanenet.forward_resized_bgr(&views)?; // warm-up
+            let start = Instant::now();
+            for _ in 0..iters {
+                lanenet.forward_resized_bgr(&views)?;
+            }
+            let per_frame = start.elapsed().as_secs_f64() / (iters * batch) as f64;
+            println!(
+                "network {graph:?} batch {batch}: {:.2} frames/s ({:.1} ms/frame)",
+                1.0 / per_frame,
+                per_frame * 1e3
+            );
         }
-        let net = start.elapsed().as_secs_f64() / (iters * batch) as f64;
-        let start = Instant::now();
-        for _ in 0..iters {
-            lanenet.run_batch(&frames)?;
-        }
-        let full = start.elapsed().as_secs_f64() / (iters * batch) as f64;
-        println!("batch {batch}: network {:.1} frames/s ({:.1} ms/frame); run_batch incl. resize + post-process {:.1} frames/s", 1.0 / net, net * 1e3, 1.0 / full);
     }
-    // Post-process on the random network's (dense) mask, and on a real OpenLKA mask (the
-    // post-process fixture's largest case: ~10k lane pixels, 4 lanes).
-    let g = lanenet.run_batch(std::slice::from_ref(&frame))?.remove(0);
-    let cfg = PostprocessConfig::default();
-    let fixture = candle_core::safetensors::load(
-        "tests/fixtures/lanenet/postprocess_reference.safetensors",
-        &device,
+
+    // --- the whole stage over real frames ---------------------------------------------
+    let lanenet = load(Graph::Cpu)?;
+    let mut frames = Vec::new();
+    files(
+        Path::new(DATA).join("openlka-failure-sample").as_path(),
+        "frame_",
+        &mut frames,
     )?;
-    let masks = fixture["masks_0"].flatten_all()?.to_vec1::<u8>()?;
-    let rgb = fixture["embedding_0"].flatten_all()?.to_vec1::<u8>()?;
-    let real_mask: Vec<u8> = masks.iter().map(|m| m & 1).collect();
-    let real_embedding: Vec<f32> = rgb
-        .chunks_exact(3)
-        .flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.0])
-        .collect();
-    for (name, mask, embedding) in [
-        ("random-weights mask", &g.binary, &g.embedding),
-        ("OpenLKA mask", &real_mask, &real_embedding),
-    ] {
+    let all_frames = frames.clone();
+    frames.truncate(max_frames);
+    let jpegs: Vec<Vec<u8>> = frames
+        .iter()
+        .map(std::fs::read)
+        .collect::<std::io::Result<_>>()?;
+    for batch in [1usize, 8] {
         let start = Instant::now();
-        let mut lanes = 0;
-        for _ in 0..iters {
-            lanes = Guidance::new(mask.clone(), embedding.clone(), 4, &cfg)?
-                .summary
-                .lane_count;
+        for chunk in jpegs.chunks(batch) {
+            let decoded = chunk
+                .iter()
+                .map(|j| lkalert::decode::decode_jpeg(j, u64::MAX))
+                .collect::<Result<Vec<_>>>()?;
+            for g in lanenet.run_batch(&decoded)? {
+                render(&g, Style::Plain)?;
+            }
         }
-        let ms = start.elapsed().as_secs_f64() / iters as f64 * 1e3;
-        let fraction =
-            mask.iter().map(|&b| b as f64).sum::<f64>() / (INPUT_WIDTH * INPUT_HEIGHT) as f64;
+        let per_frame = start.elapsed().as_secs_f64() * 1e3 / jpegs.len() as f64;
         println!(
-            "post-process, {name}: {ms:.1} ms/frame (lane fraction {fraction:.3}, {lanes} lanes)"
+            "whole stage (decode, resize, network, post-process, plain render) batch {batch}: \
+             {per_frame:.1} ms/frame over {} frames",
+            jpegs.len()
         );
     }
-    for style in [Style::Plain, Style::OpenLka] {
-        render(&g, style)?; // builds the chrome once
-        let start = Instant::now();
-        for _ in 0..iters {
-            render(&g, style)?;
+
+    // --- post-process: every sample frame ---------------------------------------------
+    let cfg = PostprocessConfig::default();
+    let mut random_masks = Vec::new();
+    let mut worst = (0.0, String::new());
+    for path in &all_frames {
+        let decoded = lkalert::decode::decode_jpeg(&std::fs::read(path)?, u64::MAX)?;
+        let g = lanenet.run_batch(std::slice::from_ref(&decoded))?.remove(0);
+        let (_, ms) = timed(|| Guidance::new(g.binary.clone(), g.embedding.clone(), 4, &cfg))?;
+        if ms > worst.0 {
+            worst = (ms, path.display().to_string());
         }
-        println!(
-            "render {style:?}: {:.2} ms/frame (both images)",
-            start.elapsed().as_secs_f64() / iters as f64 * 1e3
+        random_masks.push(ms);
+    }
+    summary(
+        "post-process, random-weights LaneNet masks of every sample frame",
+        random_masks,
+    );
+    println!("  slowest: {:.2} ms on {}", worst.0, worst.1);
+
+    // The dataset's own figures: 640x480 renders of the public LaneNet's outputs; the plot
+    // area is cut out and resized back to 512x256 (mask: any bright pixel; embedding: RGB).
+    let mut binaries = Vec::new();
+    files(Path::new(DATA), "binary_", &mut binaries)?;
+    let mut real = Vec::new();
+    for path in &binaries {
+        let instance = PathBuf::from(path.to_string_lossy().replace("binary_", "instance_"));
+        let (mask, embedding) = dataset_guidance(path, &instance)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let (_, ms) = timed(|| Guidance::new(mask.clone(), embedding.clone(), 4, &cfg))?;
+        real.push(ms);
+    }
+    summary("post-process, the dataset's own masks", real);
+
+    // --- post-process: synthetic worst cases --------------------------------------------
+    let n = INPUT_WIDTH * INPUT_HEIGHT;
+    let mut rng = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng
+    };
+    let noise: Vec<f32> = (0..n * 4).map(|_| (next() % 1000) as f32 / 100.0).collect();
+    let blob: Vec<u8> = (0..n)
+        .map(|i| {
+            let (x, y) = (
+                (i % INPUT_WIDTH) as f64 - 256.0,
+                (i / INPUT_WIDTH) as f64 - 128.0,
+            );
+            u8::from(x * x / 4.0 + y * y < 90.0 * 90.0)
+        })
+        .collect();
+    let stripes: Vec<u8> = (0..n)
+        .map(|i| u8::from((i % INPUT_WIDTH) % 16 < 6))
+        .collect();
+    let speckle: Vec<u8> = (0..n).map(|_| u8::from(next() % 100 < 30)).collect();
+    let smooth: Vec<f32> = (0..n)
+        .flat_map(|i| {
+            let (x, y) = ((i % INPUT_WIDTH) as f32, (i / INPUT_WIDTH) as f32);
+            [x / 50.0, y / 25.0, (x + y) / 80.0, 1.0]
+        })
+        .collect();
+    for (name, mask, embedding) in [
+        ("empty", vec![0u8; n], &noise),
+        ("all lane, noise embedding", vec![1u8; n], &noise),
+        ("all lane, smooth embedding", vec![1u8; n], &smooth),
+        ("one blob (~25k px), noise embedding", blob.clone(), &noise),
+        ("one blob (~25k px), smooth embedding", blob, &smooth),
+        ("stripes (37 %), smooth embedding", stripes, &smooth),
+        ("speckle (30 %), noise embedding", speckle, &noise),
+    ] {
+        let mut ms = Vec::new();
+        let mut last = None;
+        for _ in 0..iters {
+            let (g, t) = timed(|| Guidance::new(mask.clone(), embedding.clone(), 4, &cfg))?;
+            ms.push(t);
+            last = Some(g.summary);
+        }
+        let s = last.unwrap();
+        summary(
+            &format!(
+                "post-process, synthetic {name} (lane px {}, lanes {}, clustered {})",
+                s.lane_pixels, s.lane_count, !s.clustering_skipped
+            ),
+            ms,
         );
     }
     Ok(())
+}
+
+/// A dataset figure pair → (0/1 mask, HWC embedding with a zero 4th channel) at 512x256.
+fn dataset_guidance(binary: &Path, instance: &Path) -> Result<(Vec<u8>, Vec<f32>)> {
+    // The plot area of the 640x480 figures: 496x248 at (80, 118) (the axes box, to the
+    // pixel), scaled back to 512x256. Nearest-neighbour is rough at the edges, which does not
+    // matter for timing: the mask's size and shape do.
+    let cut = |path: &Path| -> Result<image::RgbImage> {
+        let img = lkalert::decode::decode_jpeg(&std::fs::read(path)?, u64::MAX)?;
+        let plot = image::imageops::crop_imm(&img, 80, 118, 496, 248).to_image();
+        Ok(image::imageops::resize(
+            &plot,
+            INPUT_WIDTH as u32,
+            INPUT_HEIGHT as u32,
+            image::imageops::FilterType::Nearest,
+        ))
+    };
+    let mask = cut(binary)?
+        .pixels()
+        .map(|p| u8::from(p.0.iter().any(|&c| c > 127)))
+        .collect();
+    let embedding = cut(instance)?
+        .pixels()
+        .flat_map(|p| [p.0[0] as f32, p.0[1] as f32, p.0[2] as f32, 0.0])
+        .collect();
+    Ok((mask, embedding))
 }

@@ -3,7 +3,7 @@
 //! TuSimple and OpenLKA frames).
 
 use candle_core::{DType, Device, Tensor};
-use lkalert::guidance::{network::binary_argmax, LaneNet, INPUT_HEIGHT, INPUT_WIDTH};
+use lkalert::guidance::{network::binary_argmax, Graph, LaneNet, INPUT_HEIGHT, INPUT_WIDTH};
 
 const FIXTURES: &str = "tests/fixtures/lanenet";
 
@@ -12,23 +12,52 @@ fn load(name: &str) -> std::collections::HashMap<String, Tensor> {
 }
 
 #[test]
-fn network_matches_tensorflow() {
-    let lanenet = LaneNet::load(
+fn cpu_graph_matches_tensorflow() {
+    network_matches_tensorflow(Graph::Cpu);
+}
+
+#[test]
+fn candle_graph_matches_tensorflow() {
+    network_matches_tensorflow(Graph::Candle);
+}
+
+#[test]
+fn the_cpu_device_runs_the_cpu_graph() {
+    let lanenet = LaneNet::random(1, &Device::Cpu).unwrap();
+    assert_eq!(lanenet.graph(), Graph::Cpu);
+}
+
+fn network_matches_tensorflow(graph: Graph) {
+    let lanenet = LaneNet::load_with(
         format!("{FIXTURES}/weights_f16.safetensors").as_ref(),
         &Device::Cpu,
+        graph,
     )
     .unwrap();
+    assert_eq!(lanenet.graph(), graph);
     let tf = load("parity_tf.safetensors");
     let frames = tf["input_bgr"].dim(0).unwrap();
-    let inputs: Vec<Vec<u8>> = (0..frames)
-        .map(|i| {
-            tf["input_bgr"]
-                .get(i)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<u8>()
-                .unwrap()
+    // From the JPEG files themselves, as the public script reads them (cv2.imread, then
+    // cv2.resize): our decode and resize must give TF's input bytes exactly.
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(format!("{FIXTURES}/parity.json")).unwrap())
+            .unwrap();
+    let paths = meta["parity_frames"].as_array().unwrap();
+    assert_eq!(paths.len(), frames);
+    let inputs: Vec<Vec<u8>> = paths
+        .iter()
+        .enumerate()
+        .map(|(i, rel)| {
+            let bytes = std::fs::read(format!("../shared/data/{}", rel.as_str().unwrap())).unwrap();
+            let frame = lkalert::decode::decode_jpeg(&bytes, u64::MAX).unwrap();
+            let ours = lkalert::guidance::preprocess::resize_frame_bgr(&frame).unwrap();
+            let theirs = tf["input_bgr"].get(i).unwrap().flatten_all().unwrap();
+            assert_eq!(
+                ours,
+                theirs.to_vec1::<u8>().unwrap(),
+                "{rel}: input differs from TF's"
+            );
+            ours
         })
         .collect();
     let views: Vec<&[u8]> = inputs.iter().map(|v| v.as_slice()).collect();
@@ -56,7 +85,9 @@ fn network_matches_tensorflow() {
     };
     let logits_diff = max_diff(&nhwc(&out.binary_logits), &tf["binary_logits_rows"]);
     let embedding_diff = max_diff(&nhwc(&out.embedding), &tf["embedding_rows"]);
-    println!("max |logits - tf| = {logits_diff:e}, max |embedding - tf| = {embedding_diff:e}");
+    println!(
+        "{graph:?}: max |logits - tf| = {logits_diff:e}, max |embedding - tf| = {embedding_diff:e}"
+    );
     assert!(
         logits_diff <= 1e-4,
         "binary logits differ from TF by {logits_diff}"
@@ -138,4 +169,62 @@ fn lanenet_can_be_shared_across_worker_threads() {
         .to_scalar::<f32>()
         .unwrap();
     assert_eq!(diff, 0.0, "random weights must be deterministic per seed");
+}
+
+#[test]
+fn cpu_graph_batched_equals_alone_and_the_candle_graph() {
+    let device = Device::Cpu;
+    let cpu = LaneNet::random_with(3, &device, Graph::Cpu).unwrap();
+    let candle = LaneNet::random_with(3, &device, Graph::Candle).unwrap();
+    let frames: Vec<Vec<u8>> = (0..3u32)
+        .map(|f| {
+            (0..INPUT_WIDTH * INPUT_HEIGHT * 3)
+                .map(|i| ((i as u32 * (7 + f) + f * 31) % 251) as u8)
+                .collect()
+        })
+        .collect();
+    let views: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+    let max_diff = |a: &Tensor, b: &Tensor| {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    // Both graphs are held to TF at 1e-4 above; here, on random weights and frames far from
+    // the fixture's (outputs larger and more chaotic than a trained net's), only that they
+    // compute the same network: a structural slip differs by the outputs' own scale.
+    let relative = |a: &Tensor, b: &Tensor| {
+        let scale = b
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(scale > 0.0);
+        max_diff(a, b) / scale
+    };
+    let batched = cpu.forward_resized_bgr(&views).unwrap();
+    let reference = candle.forward_resized_bgr(&views).unwrap();
+    let logits = relative(&batched.binary_logits, &reference.binary_logits);
+    let embedding = relative(&batched.embedding, &reference.embedding);
+    println!("cpu vs candle graph, relative: logits {logits:e}, embedding {embedding:e}");
+    assert!(logits <= 1e-3 && embedding <= 1e-3);
+    for (i, frame) in views.iter().enumerate() {
+        let alone = cpu.forward_resized_bgr(&[frame]).unwrap();
+        let row = |t: &Tensor| t.narrow(0, i, 1).unwrap();
+        // The batch only changes how rows are split into GEMM tasks (so, at most, the order
+        // of f32 sums, which random weights amplify); a frame mixed into another would differ
+        // by the outputs' own scale.
+        let logits = relative(&alone.binary_logits, &row(&batched.binary_logits));
+        let embedding = relative(&alone.embedding, &row(&batched.embedding));
+        println!(
+            "frame {i}: batched vs alone, relative: logits {logits:e}, embedding {embedding:e}"
+        );
+        assert!(logits <= 1e-4 && embedding <= 1e-4);
+    }
 }

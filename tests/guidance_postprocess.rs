@@ -138,3 +138,33 @@ fn empty_mask_has_no_lanes_and_bad_sizes_error() {
         .to_string();
     assert!(err.contains("4x2x4"), "{err}");
 }
+
+#[test]
+fn a_mask_over_the_work_budget_is_reported_unclustered() {
+    // The fixture's first real mask clusters into lanes with the default budget, and is
+    // reported as not clustered (every lane pixel noise, no lanes) with a tiny one.
+    let (t, _) = fixture();
+    let masks = vec_u8(&t["masks_0"]);
+    let binary: Vec<u8> = masks.iter().map(|m| m & 1).collect();
+    let embedding: Vec<f32> = vec_u8(&t["embedding_0"])
+        .chunks_exact(3)
+        .flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.0])
+        .collect();
+    let run = |cfg: &PostprocessConfig| {
+        summarise(
+            &cluster_lanes(&binary, &embedding, 4, 512, 256, cfg).unwrap(),
+            512,
+            256,
+        )
+    };
+    let full = run(&PostprocessConfig::default());
+    assert!(!full.clustering_skipped && full.lane_count == 4, "{full:?}");
+    let starved = run(&PostprocessConfig {
+        max_cluster_work: 10_000,
+        ..Default::default()
+    });
+    assert!(starved.clustering_skipped, "{starved:?}");
+    assert_eq!(starved.lane_count, 0);
+    assert_eq!(starved.noise_pixels, full.lane_pixels);
+    assert_eq!(starved.lane_pixels, full.lane_pixels);
+}

@@ -15,7 +15,7 @@ use super::ops::{
 use super::weights::Weights;
 
 /// TF `tf.layers.batch_normalization` default epsilon.
-const BN_EPS: f64 = 1e-3;
+pub(crate) const BN_EPS: f64 = 1e-3;
 
 /// Hyper-parameters of the public `config/tusimple_lanenet.yaml` that shape the graph.
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
@@ -145,23 +145,23 @@ impl DepthwiseBn {
 /// (output channels, stride, repeats) of one detail-branch block.
 type Block = (usize, usize, usize);
 
+/// (stage, [(channels, stride, repeats)]) from `_build_detail_branch_hyper_params`.
+pub(crate) const DETAIL_STAGES: [(&str, [Block; 2]); 3] = [
+    ("stage_1", [(64, 2, 1), (64, 1, 1)]),
+    ("stage_2", [(64, 2, 1), (64, 1, 2)]),
+    ("stage_3", [(128, 2, 1), (128, 1, 2)]),
+];
+
 /// Detail branch: three stages of 3x3 conv blocks, 1/8 resolution, 128 channels.
 struct DetailBranch {
     blocks: Vec<ConvBlock>,
 }
 
 impl DetailBranch {
-    /// (stage, [(channels, stride, repeats)]) from `_build_detail_branch_hyper_params`.
-    const STAGES: [(&'static str, [Block; 2]); 3] = [
-        ("stage_1", [(64, 2, 1), (64, 1, 1)]),
-        ("stage_2", [(64, 2, 1), (64, 1, 2)]),
-        ("stage_3", [(128, 2, 1), (128, 1, 2)]),
-    ];
-
     fn new(vb: &Weights) -> Result<Self> {
         let mut blocks = vec![];
         let mut c_in = 3;
-        for (stage, params) in Self::STAGES {
+        for (stage, params) in DETAIL_STAGES {
             for (b, (c_out, stride, repeats)) in params.into_iter().enumerate() {
                 for r in 0..repeats {
                     let scope = vb

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 /// `POSTPROCESS` of the public config (and `postprocess`'s `min_area_threshold` default).
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default)]
 pub struct PostprocessConfig {
     pub min_area: usize,
     pub dbscan_eps: f64,
@@ -19,6 +20,12 @@ pub struct PostprocessConfig {
     /// noise, `clustering_skipped`): exact DBSCAN is superlinear and such masks are not lane
     /// images (the OpenLKA sample's largest has ~10k of 131k pixels).
     pub max_cluster_pixels: usize,
+    /// Work DBSCAN may spend on one mask, in grid steps (a distance computed or a cell visited
+    /// is one, a neighbour-cell lookup four; about 2.7 ns each on a 2-core 2.6 GHz Xeon). A mask
+    /// that needs more is not clustered either (`clustering_skipped`): this bounds the
+    /// post-process on every mask, whatever its shape, and the rule is deterministic (the
+    /// work a mask needs does not depend on timing or threads).
+    pub max_cluster_work: u64,
 }
 
 impl Default for PostprocessConfig {
@@ -28,6 +35,7 @@ impl Default for PostprocessConfig {
             dbscan_eps: 0.35,
             dbscan_min_samples: 1000,
             max_cluster_pixels: 30_000,
+            max_cluster_work: DEFAULT_CLUSTER_WORK,
         }
     }
 }
@@ -62,7 +70,8 @@ fn morph(mask: &[u8], width: usize, height: usize, grow: bool) -> Vec<u8> {
 }
 
 /// OR (`grow`) or AND of the 0/1 values within `radius` along rows (`step` 1) or columns
-/// (`step` = width), over the in-image part of the window, via running sums.
+/// (`step` = width), over the in-image part of the window. Columns are done a whole row at a
+/// time (the OR/AND of the rows in the window), so memory is read in order.
 fn window_pass(
     src: &[u8],
     width: usize,
@@ -71,27 +80,24 @@ fn window_pass(
     step: usize,
     grow: bool,
 ) -> Vec<u8> {
-    let (lines, len, line_step) = if step == 1 {
-        (height, width, width)
-    } else {
-        (width, height, 1)
-    };
+    let combine = |a: u8, b: u8| if grow { a | b } else { a & b };
     let mut out = vec![0u8; src.len()];
-    let mut prefix = vec![0u32; len + 1];
-    for line in 0..lines {
-        let base = line * line_step;
-        for i in 0..len {
-            prefix[i + 1] = prefix[i] + src[base + i * step] as u32;
+    if step == 1 {
+        for (row, dst) in src.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
+            for (i, d) in dst.iter_mut().enumerate() {
+                let (lo, hi) = (i.saturating_sub(radius), (i + radius).min(width - 1));
+                *d = row[lo..=hi].iter().fold(row[i], |acc, &v| combine(acc, v));
+            }
         }
-        for i in 0..len {
-            let (lo, hi) = (i.saturating_sub(radius), (i + radius).min(len - 1));
-            let ones = prefix[hi + 1] - prefix[lo];
-            let hit = if grow {
-                ones > 0
-            } else {
-                ones as usize == hi - lo + 1
-            };
-            out[base + i * step] = hit as u8;
+    } else {
+        for (y, dst) in out.chunks_exact_mut(width).enumerate() {
+            let (lo, hi) = (y.saturating_sub(radius), (y + radius).min(height - 1));
+            dst.copy_from_slice(&src[y * width..(y + 1) * width]);
+            for row in src[lo * width..(hi + 1) * width].chunks_exact(width) {
+                dst.iter_mut()
+                    .zip(row)
+                    .for_each(|(d, &v)| *d = combine(*d, v));
+            }
         }
     }
     out
@@ -173,12 +179,65 @@ pub fn standardise(features: &[f32], dims: usize) -> Vec<f32> {
 /// Label of a DBSCAN noise point.
 pub const NOISE: i32 = -1;
 
+/// [`PostprocessConfig::max_cluster_work`]'s default, about 30 ms on two cores: the OpenLKA
+/// sample's own masks (the public LaneNet's outputs, up to ~10k lane pixels) need at most
+/// 10.4M steps; a random network's 29k-pixel masks need 24M.
+pub const DEFAULT_CLUSTER_WORK: u64 = 11_000_000;
+
+/// Grid steps a hash lookup of a neighbour cell costs (a distance or a cell visit costs one):
+/// measured, a lookup takes about four times as long.
+const LOOKUP_STEPS: usize = 4;
+
+/// A shared count of DBSCAN's remaining grid steps. Threads spend from it as they go and stop
+/// once it is spent; whether it runs out depends only on the total, not on the order.
+struct Budget(std::sync::atomic::AtomicI64);
+
+impl Budget {
+    fn new(steps: u64) -> Self {
+        Self(std::sync::atomic::AtomicI64::new(
+            steps.min(i64::MAX as u64) as i64,
+        ))
+    }
+
+    /// Spends `steps`; false once the budget is spent.
+    fn spend(&self, steps: usize) -> bool {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.0.fetch_sub(steps as i64, Relaxed) - steps as i64 >= 0
+    }
+
+    fn spent(&self) -> bool {
+        self.0.load(std::sync::atomic::Ordering::Relaxed) < 0
+    }
+}
+
 /// DBSCAN with sklearn's semantics: a point is core when at least `min_samples` points
 /// (itself included) lie within distance `eps` (inclusive); clusters are numbered in the order
 /// of their lowest-index core point, and a border point joins the first cluster that reaches
-/// it. Points are bucketed in a grid whose cells have diagonal `eps`, so a whole cell is either
-/// within reach of a point, out of reach, or checked point by point.
+/// it.
+///
+/// Exact, and fast where the public code's brute force is not:
+/// 1. a coarse grid (cells of side `2·eps`) bounds every point's neighbour count from above by
+///    the points of the few coarse cells its `eps`-box overlaps; a point whose bound is below
+///    `min_samples` cannot be core (on a random network's masks that is every point, and the
+///    whole clustering ends here);
+/// 2. the remaining candidates are counted on a fine grid (cells of diagonal `eps`), where a
+///    whole cell is within reach of a point, out of reach, or checked point by point; a fine
+///    cell's neighbour list is built only when a point in it needs one;
+/// 3. border points are looked for only near core points, and clusters grow from core points
+///    over the cells not yet claimed.
 pub fn dbscan(points: &[f32], dims: usize, eps: f64, min_samples: usize) -> Result<Vec<i32>> {
+    Ok(dbscan_within(points, dims, eps, min_samples, u64::MAX)?.expect("an unbounded budget"))
+}
+
+/// [`dbscan`] with at most `max_work` grid steps (see [`PostprocessConfig::max_cluster_work`]);
+/// `None` when the points need more.
+pub fn dbscan_within(
+    points: &[f32],
+    dims: usize,
+    eps: f64,
+    min_samples: usize,
+    max_work: u64,
+) -> Result<Option<Vec<i32>>> {
     if dims == 0 || dims > MAX_DIMS || !points.len().is_multiple_of(dims) {
         bail!(
             "dbscan: {} values do not form points of 1..={MAX_DIMS} dims (got {dims})",
@@ -193,36 +252,40 @@ pub fn dbscan(points: &[f32], dims: usize, eps: f64, min_samples: usize) -> Resu
             q
         })
         .collect();
-    let grid = Grid::new(&points, dims, eps);
     let n = points.len();
-    let eps2 = eps * eps;
-    // Per point, independent and most of the work, so split across threads: whether it is core
-    // (a cell of diagonal eps holding min_samples points makes all of them core at once) and,
-    // for the others, whether any core point can reach them (border) or none (noise).
-    let parallel = |f: &(dyn Fn(usize) -> bool + Sync)| -> Vec<bool> {
-        let threads = std::thread::available_parallelism()
-            .map_or(1, |t| t.get())
-            .min(8);
-        let chunk = n.div_ceil(threads).max(1);
-        std::thread::scope(|scope| {
-            let jobs: Vec<_> = (0..n)
-                .step_by(chunk)
-                .map(|start| {
-                    scope.spawn(move || (start..(start + chunk).min(n)).map(f).collect::<Vec<_>>())
-                })
-                .collect();
-            jobs.into_iter()
-                .flat_map(|j| j.join().expect("DBSCAN worker panicked"))
-                .collect()
-        })
-    };
-    let core = parallel(&|p| {
-        grid.members[grid.cell_of[p]].len() >= min_samples
-            || grid.count_within(&points, p, eps2, min_samples) >= min_samples
-    });
-    let reachable = parallel(&|p| core[p] || grid.any_core_within(&points, &core, p, eps2));
-
     let mut labels = vec![NOISE; n];
+    let eps2 = eps * eps;
+    let budget = Budget::new(max_work);
+
+    let everyone = vec![true; n];
+    let coarse = CoarseGrid::new(&points, dims, eps, &everyone);
+    let candidate = parallel(n, &|p| coarse.bound(&points[p]) >= min_samples);
+    if !candidate.contains(&true) {
+        return Ok(Some(labels));
+    }
+    let grid = Grid::new(&points, dims, eps, &budget);
+    // A fine cell of diagonal eps holding min_samples points makes all of them core at once.
+    let core = parallel(n, &|p| {
+        candidate[p]
+            && (grid.members[grid.cell_of[p]].len() >= min_samples
+                || grid.count_within(&points, p, eps2, min_samples) >= min_samples)
+    });
+    if budget.spent() {
+        return Ok(None);
+    }
+    if !core.contains(&true) {
+        return Ok(Some(labels));
+    }
+    // A border point has a core point within eps, so its coarse box holds one.
+    let near_core = CoarseGrid::new(&points, dims, eps, &core);
+    let reachable = parallel(n, &|p| {
+        core[p]
+            || (near_core.bound(&points[p]) > 0 && grid.any_core_within(&points, &core, p, eps2))
+    });
+    if budget.spent() {
+        return Ok(None);
+    }
+
     // Per cell, the points no cluster has claimed yet that some cluster will: expansion only
     // ever looks at these, so noise is never revisited.
     let mut pending: Vec<Vec<u32>> = grid
@@ -245,13 +308,16 @@ pub fn dbscan(points: &[f32], dims: usize, eps: f64, min_samples: usize) -> Resu
         pending[grid.cell_of[seed]].retain(|&q| q as usize != seed);
         stack.push(seed);
         while let Some(p) = stack.pop() {
-            for &cell in &grid.neighbours[grid.cell_of[p]] {
+            for &cell in grid.neighbours(grid.cell_of[p]) {
                 if pending[cell].is_empty() {
                     continue;
                 }
                 let reach = grid.reach(&points[p], cell, eps2);
                 if reach == Reach::None {
                     continue;
+                }
+                if !budget.spend(pending[cell].len()) {
+                    return Ok(None);
                 }
                 pending[cell].retain(|&q| {
                     let q = q as usize;
@@ -268,11 +334,19 @@ pub fn dbscan(points: &[f32], dims: usize, eps: f64, min_samples: usize) -> Resu
         }
         cluster += 1;
     }
-    Ok(labels)
+    Ok(Some(labels))
+}
+
+/// `f(0..n)` on the caller's rayon pool (per point, independent: most of DBSCAN's work; in
+/// the service that is the worker's own pool, so it never competes with another stage).
+fn parallel(n: usize, f: &(dyn Fn(usize) -> bool + Sync)) -> Vec<bool> {
+    use rayon::prelude::*;
+    (0..n).into_par_iter().with_min_len(512).map(f).collect()
 }
 
 const MAX_DIMS: usize = 4;
 type Point = [f64; MAX_DIMS];
+type Key = [i64; MAX_DIMS];
 
 fn distance2(a: &Point, b: &Point) -> f64 {
     let mut sum = 0.0;
@@ -283,6 +357,87 @@ fn distance2(a: &Point, b: &Point) -> f64 {
     sum
 }
 
+/// A fast hasher for grid keys (std's SipHash costs more than the distance tests it saves).
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl std::hash::Hasher for KeyHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut word = [0u8; 8];
+            word[..chunk.len()].copy_from_slice(chunk);
+            self.0 = (self.0.rotate_left(5) ^ u64::from_le_bytes(word))
+                .wrapping_mul(0x517c_c1b7_2722_0a95);
+        }
+    }
+
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+type KeyMap<V> = HashMap<Key, V, std::hash::BuildHasherDefault<KeyHasher>>;
+
+fn key_of(p: &Point, side: f64) -> Key {
+    p.map(|v| (v / side).floor() as i64)
+}
+
+/// Counts of (some) points in cubic cells of side `2·eps`: a point's `eps`-box spans at most
+/// two of them per axis, so summing those cells bounds how many points lie within `eps`.
+struct CoarseGrid {
+    side: f64,
+    eps: f64,
+    dims: usize,
+    counts: KeyMap<usize>,
+}
+
+impl CoarseGrid {
+    /// Counts the points where `include` is true.
+    fn new(points: &[Point], dims: usize, eps: f64, include: &[bool]) -> Self {
+        let side = 2.0 * eps;
+        let mut counts = KeyMap::default();
+        for (p, _) in points.iter().zip(include).filter(|(_, &i)| i) {
+            *counts.entry(key_of(p, side)).or_insert(0) += 1;
+        }
+        Self {
+            side,
+            eps,
+            dims,
+            counts,
+        }
+    }
+
+    /// Counted points in the coarse cells that `p`'s `eps`-box overlaps: at least the number
+    /// within `eps` of `p`.
+    fn bound(&self, p: &Point) -> usize {
+        // A hair wider than eps, so rounding at a cell boundary cannot drop a neighbour.
+        let reach = self.eps * (1.0 + 1e-9);
+        let (mut lo, mut hi) = (key_of(p, self.side), key_of(p, self.side));
+        for axis in 0..self.dims {
+            lo[axis] = ((p[axis] - reach) / self.side).floor() as i64;
+            hi[axis] = ((p[axis] + reach) / self.side).floor() as i64;
+        }
+        let mut key = lo;
+        let mut total = 0;
+        // Odometer over the box of cells lo..=hi in the first `dims` axes.
+        loop {
+            total += self.counts.get(&key).copied().unwrap_or(0);
+            let mut axis = 0;
+            loop {
+                if axis == self.dims {
+                    return total;
+                }
+                if key[axis] < hi[axis] {
+                    key[axis] += 1;
+                    break;
+                }
+                key[axis] = lo[axis];
+                axis += 1;
+            }
+        }
+    }
+}
+
 #[derive(PartialEq)]
 enum Reach {
     None,
@@ -290,26 +445,34 @@ enum Reach {
     All,
 }
 
-/// Points bucketed into cubic cells of diagonal `eps`, with each cell's list of cells that
-/// hold points within `eps` of it (box distance).
-struct Grid {
+/// Points bucketed into cubic cells of diagonal `eps`. Each cell's list of cells that hold
+/// points within `eps` of it (box distance) is built on first use. Every step is paid from a
+/// [`Budget`]; once it is spent, the answers are cut short (and the caller discards them).
+struct Grid<'b> {
+    budget: &'b Budget,
     side: f64,
-    keys: Vec<[i64; MAX_DIMS]>,
+    keys: Vec<Key>,
+    index: KeyMap<usize>,
     cell_of: Vec<usize>,
     members: Vec<Vec<u32>>,
-    neighbours: Vec<Vec<usize>>,
+    /// Each cell's points, copied next to each other in cell order (`member_points[c]` is
+    /// `members[c]`'s coordinates): the distance loops then read memory in order.
+    member_points: Vec<Vec<Point>>,
+    /// Key offsets whose cell box lies within eps of the origin cell's box.
+    offsets: Vec<Key>,
+    neighbours: Vec<std::sync::OnceLock<Vec<usize>>>,
 }
 
-impl Grid {
-    fn new(points: &[Point], dims: usize, eps: f64) -> Self {
+impl<'b> Grid<'b> {
+    fn new(points: &[Point], dims: usize, eps: f64, budget: &'b Budget) -> Self {
         let side = eps / (dims as f64).sqrt();
-        let mut index: HashMap<[i64; MAX_DIMS], usize> = HashMap::new();
-        let (mut members, mut keys): (Vec<Vec<u32>>, Vec<[i64; MAX_DIMS]>) = (vec![], vec![]);
+        let mut index = KeyMap::default();
+        let (mut members, mut keys): (Vec<Vec<u32>>, Vec<Key>) = (vec![], vec![]);
         let cell_of = points
             .iter()
             .enumerate()
             .map(|(i, p)| {
-                let key = p.map(|v| (v / side).floor() as i64);
+                let key = key_of(p, side);
                 let cell = *index.entry(key).or_insert_with(|| {
                     members.push(Vec::new());
                     keys.push(key);
@@ -319,33 +482,46 @@ impl Grid {
                 cell
             })
             .collect();
-        // Two cells can hold points within eps when their boxes are: at most
-        // ceil(sqrt(d)) cells apart per axis and the gap between the boxes is <= eps.
-        let eps2 = eps * eps;
-        let neighbours = keys
+        let neighbours = (0..keys.len())
+            .map(|_| std::sync::OnceLock::new())
+            .collect();
+        let member_points = members
             .iter()
-            .map(|a| {
-                (0..keys.len())
-                    .filter(|&j| {
-                        let gap2: f64 = (0..MAX_DIMS)
-                            .map(|d| ((a[d] - keys[j][d]).abs() - 1).max(0) as f64 * side)
-                            .map(|g| g * g)
-                            .sum();
-                        gap2 <= eps2
-                    })
-                    .collect()
-            })
+            .map(|m| m.iter().map(|&q| points[q as usize]).collect())
             .collect();
         Self {
+            budget,
             side,
+            offsets: neighbour_offsets(dims, side, eps * eps),
             keys,
+            index,
             cell_of,
             members,
+            member_points,
             neighbours,
         }
     }
 
+    /// The occupied cells whose boxes lie within eps of `cell`'s box (itself included).
+    fn neighbours(&self, cell: usize) -> &[usize] {
+        self.neighbours[cell].get_or_init(|| {
+            if !self.budget.spend(LOOKUP_STEPS * self.offsets.len()) {
+                return Vec::new();
+            }
+            let key = self.keys[cell];
+            self.offsets
+                .iter()
+                .filter_map(|o| {
+                    let mut k = key;
+                    k.iter_mut().zip(o).for_each(|(k, o)| *k += o);
+                    self.index.get(&k).copied()
+                })
+                .collect()
+        })
+    }
+
     /// Whether none, some or all of `cell`'s box lies within `eps` of `p`.
+    #[inline]
     fn reach(&self, p: &Point, cell: usize, eps2: f64) -> Reach {
         let (mut near, mut far) = (0.0, 0.0);
         for (&v, &key) in p.iter().zip(&self.keys[cell]) {
@@ -367,35 +543,88 @@ impl Grid {
 
     /// Whether a core point lies within `eps` of point `p`.
     fn any_core_within(&self, points: &[Point], core: &[bool], p: usize, eps2: f64) -> bool {
-        self.neighbours[self.cell_of[p]].iter().any(|&cell| {
+        let mut steps = 0;
+        let found = self.neighbours(self.cell_of[p]).iter().any(|&cell| {
+            steps += 1;
             match self.reach(&points[p], cell, eps2) {
                 Reach::None => false,
                 Reach::All => self.members[cell].iter().any(|&q| core[q as usize]),
-                Reach::Some => self.members[cell].iter().any(|&q| {
-                    core[q as usize] && distance2(&points[p], &points[q as usize]) <= eps2
-                }),
+                Reach::Some => self.members[cell]
+                    .iter()
+                    .zip(&self.member_points[cell])
+                    .any(|(&q, at)| {
+                        steps += 1;
+                        core[q as usize] && distance2(&points[p], at) <= eps2
+                    }),
             }
-        })
+        });
+        self.budget.spend(steps) && found
     }
 
     /// Points within `eps` of point `p` (itself included), counting stops at `enough`.
+    /// Stops early, too, once the cells left cannot bring the count to `enough`.
     fn count_within(&self, points: &[Point], p: usize, eps2: f64, enough: usize) -> usize {
-        let mut count = 0;
-        for &cell in &self.neighbours[self.cell_of[p]] {
-            count += match self.reach(&points[p], cell, eps2) {
-                Reach::None => 0,
-                Reach::All => self.members[cell].len(),
-                Reach::Some => self.members[cell]
-                    .iter()
-                    .filter(|&&q| distance2(&points[p], &points[q as usize]) <= eps2)
-                    .count(),
-            };
-            if count >= enough {
+        let cells = self.neighbours(self.cell_of[p]);
+        let mut left: usize = cells.iter().map(|&c| self.members[c].len()).sum();
+        let (mut count, mut steps) = (0, cells.len());
+        for &cell in cells {
+            if count >= enough || count + left < enough {
                 break;
             }
+            let members = &self.member_points[cell];
+            left -= members.len();
+            count += match self.reach(&points[p], cell, eps2) {
+                Reach::None => 0,
+                Reach::All => members.len(),
+                Reach::Some => {
+                    steps += members.len();
+                    let here = &points[p];
+                    members
+                        .iter()
+                        .filter(|at| distance2(here, at) <= eps2)
+                        .count()
+                }
+            };
         }
-        count
+        if self.budget.spend(steps) {
+            count
+        } else {
+            0
+        }
     }
+}
+
+/// Squared gap between the boxes of two cells of side `side` (0 when they touch).
+fn box_gap2(a: &Key, b: &Key, side: f64) -> f64 {
+    (0..MAX_DIMS)
+        .map(|d| ((a[d] - b[d]).abs() - 1).max(0) as f64 * side)
+        .map(|g| g * g)
+        .sum()
+}
+
+/// Every key offset (in the first `dims` axes) whose cell box lies within `eps` of the origin
+/// cell's box.
+fn neighbour_offsets(dims: usize, side: f64, eps2: f64) -> Vec<Key> {
+    // A gap of (|o| - 1) * side <= eps on one axis bounds |o|.
+    let reach = (eps2.sqrt() / side).ceil() as i64 + 1;
+    let span = 2 * reach + 1;
+    let total = (span as usize).pow(dims as u32);
+    let mut offsets: Vec<Key> = (0..total)
+        .map(|mut i| {
+            let mut o = [0i64; MAX_DIMS];
+            for axis in o.iter_mut().take(dims) {
+                *axis = (i % span as usize) as i64 - reach;
+                i /= span as usize;
+            }
+            o
+        })
+        .filter(|o| box_gap2(o, &[0; MAX_DIMS], side) <= eps2)
+        .collect();
+    // Nearest cells first: a count that stops at `min_samples` stops sooner.
+    offsets.sort_by(|a, b| {
+        box_gap2(a, &[0; MAX_DIMS], side).total_cmp(&box_gap2(b, &[0; MAX_DIMS], side))
+    });
+    offsets
 }
 
 /// One lane (DBSCAN cluster) in the 512x256 mask.
@@ -459,7 +688,7 @@ pub fn cluster_lanes(
         remove_small_components(&close(binary, width, height), width, height, cfg.min_area);
     let lane: Vec<usize> = (0..cleaned.len()).filter(|&i| cleaned[i] != 0).collect();
     let mut labels = vec![BACKGROUND; cleaned.len()];
-    let skipped = lane.len() > cfg.max_cluster_pixels;
+    let mut skipped = lane.len() > cfg.max_cluster_pixels;
     if skipped {
         lane.iter().for_each(|&i| labels[i] = NOISE);
     } else if !lane.is_empty() {
@@ -467,13 +696,20 @@ pub fn cluster_lanes(
             .iter()
             .flat_map(|&i| embedding[i * dims..(i + 1) * dims].iter().copied())
             .collect();
-        let clusters = dbscan(
+        let clusters = dbscan_within(
             &standardise(&feats, dims),
             dims,
             cfg.dbscan_eps,
             cfg.dbscan_min_samples,
+            cfg.max_cluster_work,
         )?;
-        lane.iter().zip(clusters).for_each(|(&i, c)| labels[i] = c);
+        match clusters {
+            Some(clusters) => lane.iter().zip(clusters).for_each(|(&i, c)| labels[i] = c),
+            None => {
+                skipped = true;
+                lane.iter().for_each(|&i| labels[i] = NOISE);
+            }
+        }
     }
     Ok(Clustering {
         cleaned,
@@ -539,5 +775,94 @@ pub fn summarise(clustering: &Clustering, width: usize, height: usize) -> LaneSu
         nearest_right_offset: offsets(false),
         lanes,
         clustering_skipped: clustering.skipped,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// sklearn's DBSCAN by brute force: core points by counting every pair, clusters grown
+    /// from core points in index order, a border point taken by the first cluster to reach it.
+    fn brute_force(points: &[f32], dims: usize, eps: f64, min_samples: usize) -> Vec<i32> {
+        let n = points.len() / dims;
+        let p = |i: usize| &points[i * dims..(i + 1) * dims];
+        let within = |a: usize, b: usize| {
+            let d2: f64 = p(a)
+                .iter()
+                .zip(p(b))
+                .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+                .sum();
+            d2 <= eps * eps
+        };
+        let core: Vec<bool> = (0..n)
+            .map(|a| (0..n).filter(|&b| within(a, b)).count() >= min_samples)
+            .collect();
+        let mut labels = vec![NOISE; n];
+        let mut cluster = 0;
+        for seed in 0..n {
+            if labels[seed] != NOISE || !core[seed] {
+                continue;
+            }
+            labels[seed] = cluster;
+            let mut stack = vec![seed];
+            while let Some(a) = stack.pop() {
+                for b in 0..n {
+                    if labels[b] == NOISE && within(a, b) {
+                        labels[b] = cluster;
+                        if core[b] {
+                            stack.push(b);
+                        }
+                    }
+                }
+            }
+            cluster += 1;
+        }
+        labels
+    }
+
+    #[test]
+    fn grid_dbscan_equals_brute_force() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut uniform = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        // Blobs of different spread plus uniform background, in 2 and 4 dimensions, with
+        // thresholds from "everything core" to "nothing core".
+        for dims in [2usize, 4] {
+            let mut points = Vec::new();
+            for blob in 0..4 {
+                let centre: Vec<f64> = (0..dims).map(|_| uniform() * 4.0).collect();
+                let spread = 0.1 + 0.15 * blob as f64;
+                for _ in 0..150 {
+                    points.extend(
+                        centre
+                            .iter()
+                            .map(|c| (c + (uniform() - 0.5) * spread) as f32),
+                    );
+                }
+            }
+            for _ in 0..200 {
+                points.extend((0..dims).map(|_| (uniform() * 4.0) as f32));
+            }
+            for (eps, min_samples) in [(0.35, 10), (0.35, 60), (0.2, 30), (0.5, 150), (0.35, 2000)]
+            {
+                let got = dbscan(&points, dims, eps, min_samples).unwrap();
+                let want = brute_force(&points, dims, eps, min_samples);
+                assert_eq!(got, want, "dims {dims} eps {eps} min_samples {min_samples}");
+            }
+            // A budget either suffices (the same labels) or not (none), the same every run.
+            let exact = dbscan(&points, dims, 0.35, 60).unwrap();
+            for _ in 0..3 {
+                assert_eq!(dbscan_within(&points, dims, 0.35, 60, 1000).unwrap(), None);
+                assert_eq!(
+                    dbscan_within(&points, dims, 0.35, 60, 50_000_000).unwrap(),
+                    Some(exact.clone())
+                );
+            }
+        }
     }
 }

@@ -134,6 +134,12 @@ pub fn resize_frame_bgr(frame: &RgbImage) -> Result<Vec<u8>> {
     resize_linear_u8(&bgr, w, h, INPUT_WIDTH, INPUT_HEIGHT)
 }
 
+/// `image / 127.5 - 1.0` (the public script computes it in float64, then feeds float32), in
+/// place order (HWC).
+pub fn normalise_hwc(bgr: &[u8]) -> impl Iterator<Item = f32> + '_ {
+    bgr.iter().map(|&v| (v as f64 / 127.5 - 1.0) as f32)
+}
+
 /// `image / 127.5 - 1.0` (the public script computes it in float64, then feeds float32), HWC → CHW.
 pub fn normalise_chw(bgr: &[u8], width: usize, height: usize) -> Vec<f32> {
     let plane = width * height;

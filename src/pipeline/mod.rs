@@ -213,6 +213,7 @@ fn summary(g: &Guidance) -> GuidanceSummary {
     GuidanceSummary {
         lane_pixel_fraction: s.lane_pixels as f32 / pixels,
         lane_count: s.lane_count as u32,
+        clustered: !s.clustering_skipped,
         coverage_left: s.coverage_left,
         coverage_right: s.coverage_right,
         nearest_left_offset: s.nearest_left_offset,

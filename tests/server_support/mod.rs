@@ -181,6 +181,7 @@ fn guidance(frame: &RgbImage, with_images: bool) -> GuidanceOutput {
         summary: GuidanceSummary {
             lane_pixel_fraction: bright as f32 / (frame.width() * frame.height()) as f32,
             lane_count: 0,
+            clustered: true,
             coverage_left: 0.0,
             coverage_right: 0.0,
             nearest_left_offset: None,
