@@ -9,6 +9,7 @@
 //!   synthetic worst cases: empty, all lane, one huge blob, random speckle, stripes.
 //!
 //!     cargo run --release --example lanenet_bench -- [--weights FILE] [--iters N] [--frames N]
+//!         [--network-only] (the CPU graph's network alone, e.g. under a profiler)
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -81,7 +82,13 @@ fn main() -> Result<()> {
     // --- network alone ------------------------------------------------------------------
     let frame = image::open("tests/fixtures/lanenet/openlka_frame_0004.png")?.to_rgb8();
     let bgr = lkalert::guidance::preprocess::resize_frame_bgr(&frame)?;
-    for graph in [Graph::Cpu, Graph::Candle] {
+    let network_only = args.iter().any(|a| a == "--network-only");
+    let graphs: &[Graph] = if network_only {
+        &[Graph::Cpu]
+    } else {
+        &[Graph::Cpu, Graph::Candle]
+    };
+    for &graph in graphs {
         let lanenet = load(graph)?;
         for batch in [1usize, 8] {
             let views = vec![bgr.as_slice(); batch];
@@ -97,6 +104,10 @@ fn main() -> Result<()> {
                 per_frame * 1e3
             );
         }
+    }
+
+    if network_only {
+        return Ok(());
     }
 
     // --- the whole stage over real frames ---------------------------------------------

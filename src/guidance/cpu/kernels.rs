@@ -86,14 +86,15 @@ fn rows_per_task(total_rows: usize, budget_rows: usize) -> usize {
     budget_rows.clamp(1, for_balance)
 }
 
-/// Reductions at most this long run in f64. They are the 1x1 convolutions (and the 3-channel
-/// first layer): cheap, yet where f32 rounding moved our outputs furthest from TensorFlow's
-/// (measured on the parity fixture: f64 there halves the distance, f64 everywhere else does
-/// not help).
-const F64_MAX_REDUCTION: usize = 128;
+/// 1x1 convolutions over at most this many input channels run in f64: they are cheap, yet
+/// they are where f32 rounding moved our outputs furthest from TensorFlow's (measured on the
+/// parity fixture: f64 there brings the largest logit/embedding difference from 7.3e-5/1.06e-4
+/// down to 4.7e-5/6.5e-5; f64 in the 3x3 convolutions does not help).
+const F64_MAX_POINTWISE: usize = 128;
 
-/// `dst += lhs · rhs`, all row-major and contiguous: `[m, k] · [k, n]`, on this thread.
-fn matmul_accumulate<T: 'static + Copy + From<f32>>(
+/// `dst = lhs · rhs`, all row-major and contiguous: `[m, k] · [k, n]`, on this thread (what
+/// `dst` held is neither read nor kept).
+fn matmul<T: 'static + Copy + From<f32>>(
     m: usize,
     n: usize,
     k: usize,
@@ -112,14 +113,14 @@ fn matmul_accumulate<T: 'static + Copy + From<f32>>(
             dst.as_mut_ptr(),
             1,
             n as isize,
-            true,
+            false,
             lhs.as_ptr(),
             1,
             k as isize,
             rhs.as_ptr(),
             1,
             n as isize,
-            T::from(1.0),
+            T::from(0.0),
             T::from(1.0),
             false,
             false,
@@ -141,7 +142,7 @@ pub struct Conv {
     c_out: usize,
     /// `[k*k*c_in, c_out]`, rows ordered (ky, kx, c_in) like the patches.
     weight: Vec<f32>,
-    /// The same in f64, for a reduction of at most [`F64_MAX_REDUCTION`].
+    /// The same in f64, for a 1x1 convolution of at most [`F64_MAX_POINTWISE`] inputs.
     weight_f64: Option<Vec<f64>>,
     /// The affine after the convolution, applied to the GEMM's output while it is in cache.
     scale: Vec<f32>,
@@ -194,7 +195,7 @@ impl Conv {
                 }
             }
         }
-        let weight_f64 = (kk * c_in <= F64_MAX_REDUCTION)
+        let weight_f64 = (kernel == 1 && c_in <= F64_MAX_POINTWISE)
             .then(|| weight.iter().map(|&v| f64::from(v)).collect());
         Self {
             kernel,
@@ -225,42 +226,44 @@ impl Conv {
         out.data
             .par_chunks_mut(rows * row_len)
             .enumerate()
-            .for_each_init(Scratch::default, |scratch, (task, dst)| {
-                let first = task * rows;
-                let count = dst.len() / row_len;
-                let m = count * ow;
-                let patches = &mut scratch.patches;
-                let lhs: &[f32] = if pointwise {
-                    // Output row r reads input row r: the rows are one contiguous block.
-                    &x.data[first * ow * kkc..(first + count) * ow * kkc]
-                } else {
-                    patches.resize(m * kkc, 0.0);
-                    for r in 0..count {
-                        self.gather_row(x, first + r, oh, ow, &mut patches[r * ow * kkc..]);
+            .for_each(|(task, dst)| {
+                // The thread's own buffers, kept across calls: a fresh megabyte per task
+                // would cost page faults on every forward pass.
+                SCRATCH.with_borrow_mut(|scratch| {
+                    let first = task * rows;
+                    let count = dst.len() / row_len;
+                    let m = count * ow;
+                    let patches = &mut scratch.patches;
+                    let lhs: &[f32] = if pointwise {
+                        // Output row r reads input row r: the rows are one contiguous block.
+                        &x.data[first * ow * kkc..(first + count) * ow * kkc]
+                    } else {
+                        patches.resize(m * kkc, 0.0);
+                        for r in 0..count {
+                            self.gather_row(x, first + r, oh, ow, &mut patches[r * ow * kkc..]);
+                        }
+                        patches
+                    };
+                    if let Some(weight) = &self.weight_f64 {
+                        scratch.lhs.clear();
+                        scratch
+                            .lhs
+                            .extend(lhs[..m * kkc].iter().map(|&v| f64::from(v)));
+                        scratch.dst.resize(m * self.c_out, 0.0);
+                        matmul(m, self.c_out, kkc, &mut scratch.dst, &scratch.lhs, weight);
+                        dst.iter_mut()
+                            .zip(&scratch.dst)
+                            .for_each(|(d, &v)| *d = v as f32);
+                    } else {
+                        matmul(m, self.c_out, kkc, dst, lhs, &self.weight);
                     }
-                    patches
-                };
-                if let Some(weight) = &self.weight_f64 {
-                    scratch.lhs.clear();
-                    scratch
-                        .lhs
-                        .extend(lhs[..m * kkc].iter().map(|&v| f64::from(v)));
-                    scratch.dst.clear();
-                    scratch.dst.resize(m * self.c_out, 0.0);
-                    matmul_accumulate(m, self.c_out, kkc, &mut scratch.dst, &scratch.lhs, weight);
-                    dst.iter_mut()
-                        .zip(&scratch.dst)
-                        .for_each(|(d, &v)| *d = v as f32);
-                } else {
-                    dst.fill(0.0);
-                    matmul_accumulate(m, self.c_out, kkc, dst, lhs, &self.weight);
-                }
-                let floor = if self.relu { 0.0 } else { f32::NEG_INFINITY };
-                for px in dst.chunks_exact_mut(self.c_out) {
-                    for ((v, s), b) in px.iter_mut().zip(&self.scale).zip(&self.bias) {
-                        *v = (*v * s + b).max(floor);
+                    let floor = if self.relu { 0.0 } else { f32::NEG_INFINITY };
+                    for px in dst.chunks_exact_mut(self.c_out) {
+                        for ((v, s), b) in px.iter_mut().zip(&self.scale).zip(&self.bias) {
+                            *v = (*v * s + b).max(floor);
+                        }
                     }
-                }
+                })
             });
         out
     }
@@ -303,6 +306,10 @@ impl Conv {
             }
         }
     }
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
 }
 
 /// Per-thread buffers of a convolution task, reused across its tasks.
@@ -575,24 +582,24 @@ pub fn resize_affine_relu_project(
     out
 }
 
-/// A dot product accumulated in f64 in eight independent lanes (vectorisable without
-/// reassociating one long sum; the wider sum keeps the 128-term projection close to TF's).
+/// A dot product in eight independent f32 lanes (so the compiler vectorises it without
+/// reassociating one long sum).
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut lanes = [0f64; 8];
+    let mut lanes = [0f32; 8];
     let mut ca = a.chunks_exact(8);
     let mut cb = b.chunks_exact(8);
     for (x, y) in (&mut ca).zip(&mut cb) {
         for i in 0..8 {
-            lanes[i] += f64::from(x[i] * y[i]);
+            lanes[i] += x[i] * y[i];
         }
     }
-    let tail: f64 = ca
+    let tail: f32 = ca
         .remainder()
         .iter()
         .zip(cb.remainder())
-        .map(|(x, y)| f64::from(x * y))
+        .map(|(x, y)| x * y)
         .sum();
-    (lanes.iter().sum::<f64>() + tail) as f32
+    lanes.iter().sum::<f32>() + tail
 }
 
 #[cfg(test)]
