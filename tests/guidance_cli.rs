@@ -52,3 +52,26 @@ fn guidance_cli_writes_images_and_summary() {
     assert!(String::from_utf8_lossy(&missing.stderr).contains("no/such/frame.jpg"));
     std::fs::remove_dir_all(&out).ok();
 }
+
+#[test]
+fn device_flag_names_the_device_and_refuses_cuda_without_it() {
+    if candle_core::utils::cuda_is_available() {
+        return; // a CUDA build runs there instead
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_lkalert"))
+        .args(["guidance", "--device", "cuda:0", "--frame"])
+        .arg("tests/fixtures/lanenet/openlka_frame_0004.png")
+        .arg("--out")
+        .arg(std::env::temp_dir().join("lkalert-guidance-cuda"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("built without CUDA"), "{stderr}");
+    let out = Command::new(env!("CARGO_BIN_EXE_lkalert"))
+        .args(["serve", "--device", "tpu"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a device"));
+}

@@ -6,12 +6,13 @@
 //! transformers on the same input and runs this binary next to it. One JSON line per setting:
 //! `{"impl","dtype","batch","vision_s","prefill_s","decode_s_per_step"}`.
 //!
-//! Usage: `bench_vlm --model DIR [--dtype f32|bf16] [--batch N]... [--steps K] [--repeats R]`
+//! Usage: `bench_vlm --model DIR [--dtype f32|bf16] [--batch N]... [--steps K] [--repeats R]
+//! [--device cpu|cuda:N]`
 
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device};
+use candle_core::DType;
 use lkalert::vlm::{greedy_batch, DecodeTokens, PromptInput, Qwen2Vl};
 
 /// Patch grids of the three LKAlert images after smart_resize (max_pixels 12845056).
@@ -25,6 +26,7 @@ struct Args {
     batches: Vec<usize>,
     steps: usize,
     repeats: usize,
+    device: lkalert::cli::device::DeviceChoice,
 }
 
 fn parse_args() -> Result<Args> {
@@ -34,6 +36,7 @@ fn parse_args() -> Result<Args> {
         batches: Vec::new(),
         steps: 8,
         repeats: 1,
+        device: lkalert::cli::device::DeviceChoice::Cpu,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -49,6 +52,7 @@ fn parse_args() -> Result<Args> {
             "--batch" => args.batches.push(value()?.parse()?),
             "--steps" => args.steps = value()?.parse()?,
             "--repeats" => args.repeats = value()?.parse()?,
+            "--device" => args.device = value()?.parse().map_err(anyhow::Error::msg)?,
             other => bail!("unknown argument {other}"),
         }
     }
@@ -95,7 +99,7 @@ fn lkalert_prompt(model: &Qwen2Vl, grids: &[[usize; 3]]) -> PromptInput {
 
 fn main() -> Result<()> {
     let args = parse_args()?;
-    let device = Device::Cpu;
+    let device = args.device.open()?;
     for &dtype in &args.dtypes {
         let model = Qwen2Vl::load(&args.model, None, dtype, &device)?;
         let prompt = lkalert_prompt(&model, &GRIDS);

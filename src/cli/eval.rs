@@ -15,6 +15,8 @@ pub struct EvalArgs {
     /// Model pack directory (with lkalert-pack.toml); the embedded default pack when absent.
     #[arg(long, env = "LKALERT_MODEL_PACK")]
     pub model_pack: Option<PathBuf>,
+    #[command(flatten)]
+    pub device: super::device::DeviceArgs,
     /// An OpenLKA folder (clip folders, annotation.json, clip CSVs) or a .jsonl manifest.
     #[arg(long)]
     pub data: PathBuf,
@@ -105,7 +107,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
         None => crate::pack::default_pack()?,
     };
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let factory = ModelFactory::load(&pack, &candle_core::Device::Cpu, threads)
+    let device = args.device.device.open()?;
+    let factory = ModelFactory::load(&pack, &device, threads)
         .with_context(|| format!("loading model pack `{}`", pack.manifest.name))?;
     if factory.info().untrained {
         eprintln!(

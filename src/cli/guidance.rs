@@ -11,6 +11,8 @@ use crate::guidance::{Guidance, LaneNet};
 
 #[derive(Debug, clap::Args)]
 pub struct GuidanceArgs {
+    #[command(flatten)]
+    pub device: super::device::DeviceArgs,
     /// Dash-cam frames (JPEG or PNG, any size; resized to 512x256 like the public LaneNet).
     #[arg(long = "frame", required = true, num_args = 1..)]
     pub frames: Vec<PathBuf>,
@@ -39,7 +41,7 @@ pub fn run(args: GuidanceArgs) -> Result<()> {
     if args.batch == 0 {
         bail!("--batch must be at least 1");
     }
-    let device = candle_core::Device::Cpu;
+    let device = args.device.device.open()?;
     let lanenet = match &args.weights {
         Some(path) => LaneNet::load(path, &device)?,
         None => {

@@ -18,6 +18,8 @@ pub struct ServeArgs {
     /// Model pack directory (with lkalert-pack.toml); the embedded default pack when absent.
     #[arg(long, env = "LKALERT_MODEL_PACK")]
     pub model_pack: Option<PathBuf>,
+    #[command(flatten)]
+    pub device: super::device::DeviceArgs,
 }
 
 pub fn run(args: ServeArgs) -> Result<()> {
@@ -27,17 +29,21 @@ pub fn run(args: ServeArgs) -> Result<()> {
         Some(dir) => ModelPack::open_dir(dir)?,
         None => crate::pack::default_pack()?,
     };
-    let factory = build_pipeline(&pack, &config)?;
+    let device = args.device.device.open()?;
+    let factory = build_pipeline(&pack, &config, &device)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(serve(config, factory, pack))
 }
 
 /// Loads LaneNet and the VLM of `pack` once; the factory gives each worker a pipeline sharing
 /// the weights (`config.threads_per_worker` sizes each worker's compute threads).
-fn build_pipeline(pack: &ModelPack, config: &ServerConfig) -> Result<Arc<dyn PipelineFactory>> {
-    let device = candle_core::Device::Cpu;
+fn build_pipeline(
+    pack: &ModelPack,
+    config: &ServerConfig,
+    device: &candle_core::Device,
+) -> Result<Arc<dyn PipelineFactory>> {
     let started = std::time::Instant::now();
-    let factory = ModelFactory::load(pack, &device, config.threads_per_worker)?;
+    let factory = ModelFactory::load(pack, device, config.threads_per_worker)?;
     let info = factory.info();
     tracing::info!(
         pack = %info.name,
@@ -108,6 +114,9 @@ mod tests {
         ServeArgs {
             config: ConfigArgs::default(),
             model_pack,
+            device: crate::cli::device::DeviceArgs {
+                device: crate::cli::device::DeviceChoice::Cpu,
+            },
         }
     }
 
@@ -134,7 +143,8 @@ mod tests {
     #[test]
     fn the_embedded_default_pack_loads_and_says_it_is_untrained() {
         let pack = crate::pack::default_pack().unwrap();
-        let factory = build_pipeline(&pack, &ServerConfig::default()).unwrap();
+        let factory =
+            build_pipeline(&pack, &ServerConfig::default(), &candle_core::Device::Cpu).unwrap();
         let info = factory.info();
         assert!(info.untrained);
         assert!(info.guided);

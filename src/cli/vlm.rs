@@ -2,8 +2,8 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
-use candle_core::{DType, Device};
+use anyhow::Result;
+use candle_core::DType;
 use clap::{Args, Subcommand, ValueEnum};
 
 use crate::vlm::image_processor::open_image;
@@ -34,6 +34,8 @@ impl From<DtypeArg> for DType {
 
 #[derive(Debug, Args)]
 pub struct GenerateArgs {
+    #[command(flatten)]
+    pub device: super::device::DeviceArgs,
     /// Checkpoint directory (config.json, safetensors, tokenizer, chat template, preprocessor).
     #[arg(long)]
     pub model: PathBuf,
@@ -62,7 +64,7 @@ pub fn run(cmd: VlmCommand) -> Result<()> {
 }
 
 fn generate(args: GenerateArgs) -> Result<()> {
-    let device = Device::cuda_if_available(0).context("opening the compute device")?;
+    let device = args.device.device.open()?;
     let vlm = Vlm::load(
         &args.model,
         args.adapter.as_deref(),
