@@ -53,7 +53,7 @@ pub struct GuidanceSummary {
     /// Number of lane instances found by clustering the embedding.
     pub lane_count: u32,
     /// False when the mask was not clustered: it had more lane pixels, or needed more
-    /// clustering work, than the post-process's bounds allow (30 000 pixels; about 30 ms of
+    /// clustering work, than the post-process's bounds allow (20 000 pixels; about 30 ms of
     /// DBSCAN), which only masks that are no lane image do. `lane_count` is then 0 and the
     /// nearest-lane offsets are absent; the coverage numbers still hold.
     pub clustered: bool,

@@ -173,6 +173,12 @@ fn lanenet_can_be_shared_across_worker_threads() {
 
 #[test]
 fn cpu_graph_batched_equals_alone_and_the_candle_graph() {
+    // On a one-thread pool (as a worker with one compute thread has) the batch of three must
+    // give the same bits as the default pool gives each frame alone.
+    let one_thread = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
     let device = Device::Cpu;
     let cpu = LaneNet::random_with(3, &device, Graph::Cpu).unwrap();
     let candle = LaneNet::random_with(3, &device, Graph::Candle).unwrap();
@@ -208,7 +214,7 @@ fn cpu_graph_batched_equals_alone_and_the_candle_graph() {
         assert!(scale > 0.0);
         max_diff(a, b) / scale
     };
-    let batched = cpu.forward_resized_bgr(&views).unwrap();
+    let batched = one_thread.install(|| cpu.forward_resized_bgr(&views).unwrap());
     let reference = candle.forward_resized_bgr(&views).unwrap();
     let logits = relative(&batched.binary_logits, &reference.binary_logits);
     let embedding = relative(&batched.embedding, &reference.embedding);
@@ -217,14 +223,12 @@ fn cpu_graph_batched_equals_alone_and_the_candle_graph() {
     for (i, frame) in views.iter().enumerate() {
         let alone = cpu.forward_resized_bgr(&[frame]).unwrap();
         let row = |t: &Tensor| t.narrow(0, i, 1).unwrap();
-        // The batch only changes how rows are split into GEMM tasks (so, at most, the order
-        // of f32 sums, which random weights amplify); a frame mixed into another would differ
-        // by the outputs' own scale.
-        let logits = relative(&alone.binary_logits, &row(&batched.binary_logits));
-        let embedding = relative(&alone.embedding, &row(&batched.embedding));
-        println!(
-            "frame {i}: batched vs alone, relative: logits {logits:e}, embedding {embedding:e}"
+        // A frame's work is split into the same tasks whatever the batch and the thread
+        // count, so its outputs are the same bits.
+        assert_eq!(
+            max_diff(&alone.binary_logits, &row(&batched.binary_logits)),
+            0.0
         );
-        assert!(logits <= 1e-4 && embedding <= 1e-4);
+        assert_eq!(max_diff(&alone.embedding, &row(&batched.embedding)), 0.0);
     }
 }

@@ -190,7 +190,8 @@ fn expected_in_process(samples: &[Sample]) -> Vec<(f32, String)> {
     samples
         .iter()
         .map(|s| {
-            let frame: RgbImage = image::load_from_memory(&s.frame_jpeg).unwrap().to_rgb8();
+            // Decoded as the server decodes it (libjpeg-turbo).
+            let frame: RgbImage = lkalert::decode::decode_jpeg(&s.frame_jpeg, u64::MAX).unwrap();
             let item = PreparedItem {
                 request_id: uuid::Uuid::new_v4(),
                 frame: Arc::new(frame),

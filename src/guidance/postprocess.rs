@@ -34,7 +34,8 @@ impl Default for PostprocessConfig {
             min_area: 100,
             dbscan_eps: 0.35,
             dbscan_min_samples: 1000,
-            max_cluster_pixels: 30_000,
+            // Twice the sample's largest real mask.
+            max_cluster_pixels: 20_000,
             max_cluster_work: DEFAULT_CLUSTER_WORK,
         }
     }

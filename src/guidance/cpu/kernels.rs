@@ -78,12 +78,12 @@ pub fn same_padding(size: usize, kernel: usize, stride: usize) -> (usize, usize)
     (total / 2, total - total / 2)
 }
 
-/// Output rows per task: enough tasks for every thread (and some slack for balance), at most
-/// `budget_rows` rows each.
-fn rows_per_task(total_rows: usize, budget_rows: usize) -> usize {
-    let threads = rayon::current_num_threads().max(1);
-    let for_balance = total_rows.div_ceil(4 * threads).max(1);
-    budget_rows.clamp(1, for_balance)
+/// Output rows per task of one frame: at most `budget_rows`, and at least eight tasks per frame
+/// for balance. It depends on neither the batch nor the thread count, and tasks never straddle
+/// frames: gemm's blocking depends on a product's size, so a frame's outputs are then the same
+/// bits whatever it is batched with and however many threads run it.
+fn rows_per_task(frame_rows: usize, budget_rows: usize) -> usize {
+    budget_rows.clamp(1, frame_rows.div_ceil(8).max(1))
 }
 
 /// 1x1 convolutions over at most this many input channels run in f64: they are cheap, yet
@@ -222,49 +222,52 @@ impl Conv {
         let kkc = k * k * self.c_in;
         let pointwise = k == 1 && s == 1;
         let row_len = ow * self.c_out;
-        let rows = rows_per_task(x.n * oh, PATCH_BUDGET / (ow * kkc).max(1));
-        out.data
-            .par_chunks_mut(rows * row_len)
-            .enumerate()
-            .for_each(|(task, dst)| {
-                // The thread's own buffers, kept across calls: a fresh megabyte per task
-                // would cost page faults on every forward pass.
-                SCRATCH.with_borrow_mut(|scratch| {
-                    let first = task * rows;
-                    let count = dst.len() / row_len;
-                    let m = count * ow;
-                    let patches = &mut scratch.patches;
-                    let lhs: &[f32] = if pointwise {
-                        // Output row r reads input row r: the rows are one contiguous block.
-                        &x.data[first * ow * kkc..(first + count) * ow * kkc]
-                    } else {
-                        patches.resize(m * kkc, 0.0);
-                        for r in 0..count {
-                            self.gather_row(x, first + r, oh, ow, &mut patches[r * ow * kkc..]);
-                        }
-                        patches
-                    };
-                    if let Some(weight) = &self.weight_f64 {
-                        scratch.lhs.clear();
-                        scratch
-                            .lhs
-                            .extend(lhs[..m * kkc].iter().map(|&v| f64::from(v)));
-                        scratch.dst.resize(m * self.c_out, 0.0);
-                        matmul(m, self.c_out, kkc, &mut scratch.dst, &scratch.lhs, weight);
-                        dst.iter_mut()
-                            .zip(&scratch.dst)
-                            .for_each(|(d, &v)| *d = v as f32);
-                    } else {
-                        matmul(m, self.c_out, kkc, dst, lhs, &self.weight);
+        let rows = rows_per_task(oh, PATCH_BUDGET / (ow * kkc).max(1));
+        // (first output row, its block of the output), frame by frame.
+        let mut tasks: Vec<(usize, &mut [f32])> = Vec::new();
+        for (frame, block) in out.data.chunks_mut(oh * row_len).enumerate() {
+            for (b, dst) in block.chunks_mut(rows * row_len).enumerate() {
+                tasks.push((frame * oh + b * rows, dst));
+            }
+        }
+        tasks.into_par_iter().for_each(|(first, dst)| {
+            // The thread's own buffers, kept across calls: a fresh megabyte per task
+            // would cost page faults on every forward pass.
+            SCRATCH.with_borrow_mut(|scratch| {
+                let count = dst.len() / row_len;
+                let m = count * ow;
+                let patches = &mut scratch.patches;
+                let lhs: &[f32] = if pointwise {
+                    // Output row r reads input row r: the rows are one contiguous block.
+                    &x.data[first * ow * kkc..(first + count) * ow * kkc]
+                } else {
+                    patches.resize(m * kkc, 0.0);
+                    for r in 0..count {
+                        self.gather_row(x, first + r, oh, ow, &mut patches[r * ow * kkc..]);
                     }
-                    let floor = if self.relu { 0.0 } else { f32::NEG_INFINITY };
-                    for px in dst.chunks_exact_mut(self.c_out) {
-                        for ((v, s), b) in px.iter_mut().zip(&self.scale).zip(&self.bias) {
-                            *v = (*v * s + b).max(floor);
-                        }
+                    patches
+                };
+                if let Some(weight) = &self.weight_f64 {
+                    scratch.lhs.clear();
+                    scratch
+                        .lhs
+                        .extend(lhs[..m * kkc].iter().map(|&v| f64::from(v)));
+                    scratch.dst.resize(m * self.c_out, 0.0);
+                    matmul(m, self.c_out, kkc, &mut scratch.dst, &scratch.lhs, weight);
+                    dst.iter_mut()
+                        .zip(&scratch.dst)
+                        .for_each(|(d, &v)| *d = v as f32);
+                } else {
+                    matmul(m, self.c_out, kkc, dst, lhs, &self.weight);
+                }
+                let floor = if self.relu { 0.0 } else { f32::NEG_INFINITY };
+                for px in dst.chunks_exact_mut(self.c_out) {
+                    for ((v, s), b) in px.iter_mut().zip(&self.scale).zip(&self.bias) {
+                        *v = (*v * s + b).max(floor);
                     }
-                })
-            });
+                }
+            })
+        });
         out
     }
 
