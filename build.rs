@@ -22,6 +22,7 @@ fn pkg_config_libdir() -> Option<PathBuf> {
 
 fn main() {
     println!("cargo:rerun-if-env-changed=LKALERT_TURBOJPEG_LIB_DIR");
+    println!("cargo:rerun-if-env-changed=PKG_CONFIG_PATH");
     println!("cargo:rerun-if-changed=build.rs");
     let arch = std::env::var("CARGO_CFG_TARGET_ARCH").unwrap_or_default();
     let multiarch = format!("/usr/lib/{arch}-linux-gnu");

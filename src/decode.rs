@@ -152,7 +152,8 @@ pub fn decode_jpeg(jpeg: &[u8], max_pixels: u64) -> Result<RgbImage> {
         )
     };
     // A warning (say, stray bytes between markers) still decodes the image, and PIL and
-    // OpenCV accept it too.
+    // OpenCV accept it too. (TurboJPEG 2.x reports a fatal error that follows a warning as a
+    // warning too; the service refuses truncated uploads, the likely such case, before this.)
     // SAFETY: the handle is live.
     if rc != 0 && unsafe { ffi::tjGetErrorCode(decompressor.0) } != ffi::ERROR_WARNING {
         bail!("the JPEG cannot be decoded: {}", decompressor.error());

@@ -245,6 +245,9 @@ pub fn dbscan_within(
             points.len()
         );
     }
+    if !(eps.is_finite() && eps > 0.0) {
+        bail!("dbscan: eps must be a positive number, got {eps}");
+    }
     let points: Vec<Point> = points
         .chunks_exact(dims)
         .map(|p| {
@@ -317,7 +320,7 @@ pub fn dbscan_within(
                 if reach == Reach::None {
                     continue;
                 }
-                if !budget.spend(pending[cell].len()) {
+                if !budget.spend(1 + pending[cell].len()) {
                     return Ok(None);
                 }
                 pending[cell].retain(|&q| {
@@ -334,6 +337,11 @@ pub fn dbscan_within(
             }
         }
         cluster += 1;
+    }
+    // A neighbour list the budget could not pay for came back empty and cut the expansion
+    // short: then the labels are not DBSCAN's.
+    if budget.spent() {
+        return Ok(None);
     }
     Ok(Some(labels))
 }
@@ -544,6 +552,9 @@ impl<'b> Grid<'b> {
 
     /// Whether a core point lies within `eps` of point `p`.
     fn any_core_within(&self, points: &[Point], core: &[bool], p: usize, eps2: f64) -> bool {
+        if self.budget.spent() {
+            return false;
+        }
         let mut steps = 0;
         let found = self.neighbours(self.cell_of[p]).iter().any(|&cell| {
             steps += 1;
@@ -565,6 +576,9 @@ impl<'b> Grid<'b> {
     /// Points within `eps` of point `p` (itself included), counting stops at `enough`.
     /// Stops early, too, once the cells left cannot bring the count to `enough`.
     fn count_within(&self, points: &[Point], p: usize, eps2: f64, enough: usize) -> usize {
+        if self.budget.spent() {
+            return 0;
+        }
         let cells = self.neighbours(self.cell_of[p]);
         let mut left: usize = cells.iter().map(|&c| self.members[c].len()).sum();
         let (mut count, mut steps) = (0, cells.len());
@@ -855,8 +869,22 @@ mod tests {
                 let want = brute_force(&points, dims, eps, min_samples);
                 assert_eq!(got, want, "dims {dims} eps {eps} min_samples {min_samples}");
             }
-            // A budget either suffices (the same labels) or not (none), the same every run.
+            // A budget either suffices (the same labels) or not (none), the same every run,
+            // wherever it runs out (during counting, the border search or the expansion).
             let exact = dbscan(&points, dims, 0.35, 60).unwrap();
+            let mut budget = 500u64;
+            let (mut refused, mut answered) = (0, 0);
+            while budget < 50_000_000 {
+                match dbscan_within(&points, dims, 0.35, 60, budget).unwrap() {
+                    None => refused += 1,
+                    Some(labels) => {
+                        assert_eq!(labels, exact, "budget {budget}");
+                        answered += 1;
+                    }
+                }
+                budget = budget * 5 / 4;
+            }
+            assert!(refused > 0 && answered > 0);
             for _ in 0..3 {
                 assert_eq!(dbscan_within(&points, dims, 0.35, 60, 1000).unwrap(), None);
                 assert_eq!(

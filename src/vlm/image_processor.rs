@@ -134,6 +134,9 @@ impl PreprocessorConfig {
             .with_context(|| format!("malformed JSON in {}", path.display()))?;
         let value = match value.get("image_processor") {
             Some(nested) => nested.clone(),
+            None if path.file_name().is_some_and(|n| n == PROCESSOR_CONFIG) => {
+                bail!("{} has no `image_processor` entry", path.display())
+            }
             None => value,
         };
         Self::from_value(value).with_context(|| format!("parsing {}", path.display()))
