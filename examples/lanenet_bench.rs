@@ -186,15 +186,20 @@ fn main() -> Result<()> {
         rng
     };
     let noise: Vec<f32> = (0..n * 4).map(|_| (next() % 1000) as f32 / 100.0).collect();
-    let blob: Vec<u8> = (0..n)
-        .map(|i| {
-            let (x, y) = (
-                (i % INPUT_WIDTH) as f64 - 256.0,
-                (i / INPUT_WIDTH) as f64 - 128.0,
-            );
-            u8::from(x * x / 4.0 + y * y < 90.0 * 90.0)
-        })
-        .collect();
+    let ellipse = |r: f64| -> Vec<u8> {
+        (0..n)
+            .map(|i| {
+                let (x, y) = (
+                    (i % INPUT_WIDTH) as f64 - 256.0,
+                    (i / INPUT_WIDTH) as f64 - 128.0,
+                );
+                u8::from(x * x / 4.0 + y * y < r * r)
+            })
+            .collect()
+    };
+    let blob = ellipse(90.0);
+    // Just under the 20 000-pixel cap, so it is clustered: the costliest masks still clustered.
+    let near_cap = ellipse(55.0);
     let stripes: Vec<u8> = (0..n)
         .map(|i| u8::from((i % INPUT_WIDTH) % 16 < 6))
         .collect();
@@ -209,8 +214,14 @@ fn main() -> Result<()> {
         ("empty", vec![0u8; n], &noise),
         ("all lane, noise embedding", vec![1u8; n], &noise),
         ("all lane, smooth embedding", vec![1u8; n], &smooth),
-        ("one blob (~25k px), noise embedding", blob.clone(), &noise),
-        ("one blob (~25k px), smooth embedding", blob, &smooth),
+        ("one blob (~51k px), noise embedding", blob.clone(), &noise),
+        ("one blob (~51k px), smooth embedding", blob, &smooth),
+        (
+            "one blob (~19k px), smooth embedding",
+            near_cap.clone(),
+            &smooth,
+        ),
+        ("one blob (~19k px), noise embedding", near_cap, &noise),
         ("stripes (37 %), smooth embedding", stripes, &smooth),
         ("speckle (30 %), noise embedding", speckle, &noise),
     ] {
