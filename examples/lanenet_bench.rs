@@ -30,10 +30,16 @@ fn flag(args: &[String], name: &str) -> Option<String> {
 
 /// Every file under `dir` whose name starts with `prefix` and ends with `.jpg`, sorted.
 fn files(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) -> Result<()> {
+    collect(dir, prefix, out)?;
+    out.sort();
+    Ok(())
+}
+
+fn collect(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) -> Result<()> {
     for entry in std::fs::read_dir(dir)? {
         let path = entry?.path();
         if path.is_dir() {
-            files(&path, prefix, out)?;
+            collect(&path, prefix, out)?;
         } else if path
             .file_name()
             .and_then(|n| n.to_str())
@@ -42,7 +48,6 @@ fn files(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) -> Result<()> {
             out.push(path);
         }
     }
-    out.sort();
     Ok(())
 }
 

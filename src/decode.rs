@@ -161,25 +161,23 @@ pub fn decode_jpeg(jpeg: &[u8], max_pixels: u64) -> Result<RgbImage> {
     RgbImage::from_raw(width, height, rgb).context("JPEG buffer of the wrong size")
 }
 
-/// Any supported image file: JPEG through libjpeg-turbo (as RGB), the rest through `image`
-/// (keeping its channels, so callers see PNG alpha).
-pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<DynamicImage> {
+/// Any supported image, with no size limit (for files the operator chose: datasets, command
+/// line arguments; the service checks sizes itself, header first): JPEG through libjpeg-turbo
+/// (as RGB), the rest through `image` (keeping its channels, so callers see PNG alpha).
+pub fn decode_image(bytes: &[u8]) -> Result<DynamicImage> {
     if is_jpeg(bytes) {
-        return Ok(DynamicImage::ImageRgb8(decode_jpeg(bytes, max_pixels)?));
+        return Ok(DynamicImage::ImageRgb8(decode_jpeg(bytes, u64::MAX)?));
     }
-    let image = image::load_from_memory(bytes)?;
-    if u64::from(image.width()) * u64::from(image.height()) > max_pixels {
-        bail!(
-            "the image is {}x{}; at most {max_pixels} pixels are decoded",
-            image.width(),
-            image.height()
-        );
-    }
-    Ok(image)
+    Ok(image::load_from_memory(bytes)?)
 }
 
-/// No limit for files the operator chose (datasets, CLI arguments): `u32::MAX` squared.
-pub const NO_PIXEL_LIMIT: u64 = u64::MAX;
+/// [`decode_image`] of a file; errors name the file.
+pub fn open_image(path: &std::path::Path) -> Result<DynamicImage> {
+    std::fs::read(path)
+        .map_err(anyhow::Error::from)
+        .and_then(|bytes| decode_image(&bytes))
+        .with_context(|| format!("reading image {}", path.display()))
+}
 
 #[cfg(test)]
 mod tests {
@@ -224,6 +222,6 @@ mod tests {
             decode_jpeg(b"\xFF\xD8\xFFnot really", 100).unwrap_err()
         );
         assert!(err.contains("header"), "{err}");
-        assert!(decode_image(b"neither", 100).is_err());
+        assert!(decode_image(b"neither").is_err());
     }
 }

@@ -94,9 +94,7 @@ fn the_decoders_of_every_entry_point_are_libjpeg_turbo() {
     let path = Path::new(DATA).join(rel);
     let bytes = std::fs::read(&path).unwrap();
     let exact = lkalert::decode::decode_jpeg(&bytes, u64::MAX).unwrap();
-    let generic = lkalert::decode::decode_image(&bytes, u64::MAX)
-        .unwrap()
-        .to_rgb8();
+    let generic = lkalert::decode::decode_image(&bytes).unwrap().to_rgb8();
     assert_eq!(generic, exact);
     let vlm = lkalert::vlm::image_processor::open_image(&path)
         .unwrap()

@@ -7,6 +7,18 @@ use lkalert::guidance::{network::binary_argmax, Graph, LaneNet, INPUT_HEIGHT, IN
 
 const FIXTURES: &str = "tests/fixtures/lanenet";
 
+/// The largest absolute difference between two tensors of one shape.
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 fn load(name: &str) -> std::collections::HashMap<String, Tensor> {
     candle_core::safetensors::load(format!("{FIXTURES}/{name}"), &Device::Cpu).unwrap()
 }
@@ -69,18 +81,6 @@ fn network_matches_tensorflow(graph: Graph) {
         t.index_select(&rows, 2)
             .unwrap()
             .permute((0, 2, 3, 1))
-            .unwrap()
-    };
-    let max_diff = |a: &Tensor, b: &Tensor| {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
             .unwrap()
     };
     let logits_diff = max_diff(&nhwc(&out.binary_logits), &tf["binary_logits_rows"]);
@@ -190,16 +190,6 @@ fn cpu_graph_batched_equals_alone_and_the_candle_graph() {
         })
         .collect();
     let views: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-    let max_diff = |a: &Tensor, b: &Tensor| {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    };
     // Both graphs are held to TF at 1e-4 above; here, on random weights and frames far from
     // the fixture's (outputs larger and more chaotic than a trained net's), only that they
     // compute the same network: a structural slip differs by the outputs' own scale.

@@ -28,9 +28,7 @@ fn resize_matches_opencv_on_real_frames() {
         let path = format!("{root}/{}", case["path"].as_str().unwrap());
         // Decoded as OpenCV decodes it, so only the resize is under test.
         let bytes = std::fs::read(&path).unwrap();
-        let mut frame = lkalert::decode::decode_image(&bytes, u64::MAX)
-            .unwrap()
-            .to_rgb8();
+        let mut frame = lkalert::decode::decode_image(&bytes).unwrap().to_rgb8();
         if let Some(c) = case.get("crop") {
             let dim = |k: &str| c[k].as_u64().unwrap() as u32;
             frame =

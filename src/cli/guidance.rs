@@ -58,16 +58,7 @@ pub fn run(args: GuidanceArgs) -> Result<()> {
     for (paths, names) in args.frames.chunks(args.batch).zip(names.chunks(args.batch)) {
         let frames = paths
             .iter()
-            .map(|p| {
-                let frame = std::fs::read(p)
-                    .map_err(anyhow::Error::from)
-                    .and_then(|bytes| {
-                        crate::decode::decode_image(&bytes, crate::decode::NO_PIXEL_LIMIT)
-                    });
-                Ok(frame
-                    .with_context(|| format!("reading frame {}", p.display()))?
-                    .to_rgb8())
-            })
+            .map(|p| Ok(crate::decode::open_image(p)?.to_rgb8()))
             .collect::<Result<Vec<_>>>()?;
         for ((guidance, name), path) in lanenet.run_batch(&frames)?.iter().zip(names).zip(paths) {
             write_outputs(&args, guidance, name, path)?;

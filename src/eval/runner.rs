@@ -244,9 +244,7 @@ fn progress_bar(len: usize, visible: bool) -> ProgressBar {
 
 /// The item the service would build for this sample: decoded frame, rendered prompt.
 fn prepare(sample: &Sample, prompt: &PromptTemplate, options: ItemOptions) -> Result<PreparedItem> {
-    let frame = std::fs::read(&sample.image)
-        .map_err(anyhow::Error::from)
-        .and_then(|bytes| crate::decode::decode_image(&bytes, crate::decode::NO_PIXEL_LIMIT))
+    let frame = crate::decode::open_image(&sample.image)
         .with_context(|| format!("sample {}: decoding {}", sample.id, sample.image.display()))?
         .to_rgb8();
     let prompt = prompt

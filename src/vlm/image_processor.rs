@@ -425,7 +425,7 @@ impl ImageProcessor {
 /// Decodes an image file's bytes (JPEG as PIL decodes it, see [`crate::decode`]); `what` names
 /// it in the error.
 pub fn decode_image(bytes: &[u8], what: &str) -> Result<DynamicImage> {
-    let img = crate::decode::decode_image(bytes, crate::decode::NO_PIXEL_LIMIT)
+    let img = crate::decode::decode_image(bytes)
         .with_context(|| format!("cannot decode image {what}"))?;
     ensure!(
         img.width() > 0 && img.height() > 0,

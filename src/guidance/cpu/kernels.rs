@@ -11,6 +11,8 @@
 
 use rayon::prelude::*;
 
+use crate::guidance::ops::same_padding;
+
 /// An NHWC activation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Act {
@@ -70,13 +72,6 @@ const PARALLEL_CHUNK: usize = 1 << 14;
 /// Patch floats a convolution task gathers before its GEMM: about 1 MiB, well inside a core's
 /// L2, so the patches are still in cache when the GEMM reads them.
 const PATCH_BUDGET: usize = 1 << 18;
-
-/// TF `SAME` padding for one spatial dimension: (before, after).
-pub fn same_padding(size: usize, kernel: usize, stride: usize) -> (usize, usize) {
-    let out = size.div_ceil(stride);
-    let total = ((out - 1) * stride + kernel).saturating_sub(size);
-    (total / 2, total - total / 2)
-}
 
 /// Output rows per task of one frame: at most `budget_rows`, and at least eight tasks per frame
 /// for balance. It depends on neither the batch nor the thread count, and tasks never straddle
