@@ -45,6 +45,8 @@ impl PipelineFactory for FixedCost {
             untrained: true,
             backbone: "none (synthetic cost)".into(),
             dtype: "f32".into(),
+            requested_dtype: "f32".into(),
+            dtype_note: None,
             device: "cpu".into(),
             adapter: None,
             guidance: None,

@@ -1,6 +1,7 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    lkalert::cli::allocator::tune_for_tensors();
     let cli = lkalert::cli::Cli::parse();
     match lkalert::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,

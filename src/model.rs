@@ -127,8 +127,13 @@ pub struct ModelInfo {
     pub untrained: bool,
     /// VLM backbone, e.g. `Qwen2.5-VL-3B-Instruct`.
     pub backbone: String,
-    /// Weight dtype, e.g. `bf16`.
+    /// Dtype the VLM computes in, e.g. `bf16`.
     pub dtype: String,
+    /// Dtype the pack asked for on this device; differs from `dtype` where the device cannot
+    /// compute in it (half precision on the CPU runs in f32).
+    pub requested_dtype: String,
+    /// Why `dtype` differs from `requested_dtype`, if it does.
+    pub dtype_note: Option<String>,
     /// Device the model runs on, e.g. `cpu`, `cuda:0`.
     pub device: String,
     /// LoRA adapter merged into the decoder, if any.

@@ -21,6 +21,8 @@ fn info() -> ModelInfo {
         untrained: true,
         backbone: "none".into(),
         dtype: "f32".into(),
+        requested_dtype: "f32".into(),
+        dtype_note: None,
         device: "cpu".into(),
         adapter: None,
         guidance: Some("random:0".into()),

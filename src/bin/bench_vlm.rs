@@ -4,7 +4,8 @@
 //!
 //! `tools/bench_vlm_transformers.py` writes the random checkpoint this reads, times
 //! transformers on the same input and runs this binary next to it. One JSON line per setting:
-//! `{"impl","dtype","batch","vision_s","prefill_s","decode_s_per_step"}`.
+//! `{"impl","dtype","computes","batch","vision_s","prefill_s","decode_s_per_step"}`; `dtype` is the
+//! one asked for, `computes` the one the service would use on this device (see `vlm::dtype`).
 //!
 //! Usage: `bench_vlm --model DIR [--dtype f32|bf16] [--batch N]... [--steps K] [--repeats R]
 //! [--device cpu|cuda:N]`
@@ -98,9 +99,12 @@ fn lkalert_prompt(model: &Qwen2Vl, grids: &[[usize; 3]]) -> PromptInput {
 }
 
 fn main() -> Result<()> {
+    lkalert::cli::allocator::tune_for_tensors();
     let args = parse_args()?;
     let device = args.device.open()?;
-    for &dtype in &args.dtypes {
+    for &requested in &args.dtypes {
+        // What the service would compute in on this device (half precision on the CPU: f32).
+        let dtype = lkalert::vlm::dtype::plan(requested, &device).computes;
         let model = Qwen2Vl::load(&args.model, None, dtype, &device)?;
         let prompt = lkalert_prompt(&model, &GRIDS);
         // No stop tokens: every row decodes exactly `steps` more tokens.
@@ -124,7 +128,8 @@ fn main() -> Result<()> {
             }
             let line = serde_json::json!({
                 "impl": "candle",
-                "dtype": format!("{dtype:?}").to_lowercase(),
+                "dtype": lkalert::vlm::dtype::name(requested),
+                "computes": lkalert::vlm::dtype::name(dtype),
                 "batch": batch,
                 "prompt_tokens": prompt.input_ids.len(),
                 "vision_s": vision,

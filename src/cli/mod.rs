@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod allocator;
 pub mod device;
 pub mod eval;
 pub mod guidance;

@@ -65,8 +65,35 @@ pub struct VlmSection {
     pub checkpoint: String,
     /// Optional LoRA adapter folder.
     pub adapter: Option<String>,
-    /// Weight dtype to run in (`f32`, `bf16`, `f16`); the pipeline's default when absent.
-    pub dtype: Option<String>,
+    /// Dtype to run in: one for every device (`dtype = "bf16"`), or one per device kind
+    /// (`dtype = { cpu = "f32", cuda = "bf16" }`); f32 where absent.
+    pub dtype: Option<DtypeSetting>,
+}
+
+/// `vlm.dtype` of a manifest.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum DtypeSetting {
+    Every(String),
+    PerDevice(PerDeviceDtype),
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerDeviceDtype {
+    pub cpu: Option<String>,
+    pub cuda: Option<String>,
+}
+
+impl DtypeSetting {
+    /// The dtype named for a device kind (`cpu` or `cuda`), if any.
+    pub fn for_device(&self, cuda: bool) -> Option<&str> {
+        match self {
+            DtypeSetting::Every(d) => Some(d),
+            DtypeSetting::PerDevice(p) if cuda => p.cuda.as_deref(),
+            DtypeSetting::PerDevice(p) => p.cpu.as_deref(),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -193,6 +220,8 @@ impl ModelPack {
             untrained: m.untrained,
             backbone: backbone.to_string(),
             dtype: dtype.to_string(),
+            requested_dtype: dtype.to_string(),
+            dtype_note: None,
             device: device.to_string(),
             adapter: m.vlm.adapter.clone(),
             guidance: m.guidance.lanenet.clone(),
@@ -348,6 +377,28 @@ threshold = 0.5
         assert_eq!(info.guidance.as_deref(), Some("random:7"));
         assert_eq!((info.alert_threshold, info.max_new_tokens_limit), (0.5, 64));
         assert!(pack.path("vlm").is_none());
+    }
+
+    #[test]
+    fn dtype_is_one_for_every_device_or_one_per_device() {
+        let parse = |dtype: &str| -> VlmSection {
+            toml::from_str(&format!("checkpoint = \"vlm\"\ndtype = {dtype}")).unwrap()
+        };
+        let every = parse("\"bf16\"").dtype.unwrap();
+        assert_eq!(
+            (every.for_device(false), every.for_device(true)),
+            (Some("bf16"), Some("bf16"))
+        );
+        let split = parse("{ cpu = \"f32\", cuda = \"bf16\" }").dtype.unwrap();
+        assert_eq!(
+            (split.for_device(false), split.for_device(true)),
+            (Some("f32"), Some("bf16"))
+        );
+        let cuda_only = parse("{ cuda = \"f16\" }").dtype.unwrap();
+        assert_eq!(cuda_only.for_device(false), None);
+        let typo: Result<VlmSection, _> =
+            toml::from_str("checkpoint = \"vlm\"\ndtype = { gpu = \"bf16\" }");
+        assert!(typo.is_err());
     }
 
     #[test]

@@ -25,6 +25,7 @@ use crate::model::{
 };
 use crate::pack::{LaneNetWeights, ModelPack, PackSource};
 use crate::vlm::config::Family;
+use crate::vlm::dtype;
 use crate::vlm::pipeline::{Request, Vlm};
 
 /// Weights shared by every worker (candle tensors are reference-counted and read-only).
@@ -46,11 +47,12 @@ impl ModelFactory {
     /// compute thread pool each worker runs its batches on.
     pub fn load(pack: &ModelPack, device: &Device, threads_per_worker: usize) -> Result<Self> {
         let manifest = &pack.manifest;
-        let dtype = match manifest.vlm.dtype.as_deref() {
-            None | Some("f32") => DType::F32,
-            Some("bf16") => DType::BF16,
-            Some("f16") => DType::F16,
-            Some(other) => bail!("manifest `vlm.dtype` = {other:?}: expected f32, bf16 or f16"),
+        let named = (manifest.vlm.dtype.as_ref()).and_then(|d| d.for_device(device.is_cuda()));
+        let dtype = match named {
+            None => DType::F32,
+            Some(name) => dtype::parse(name).with_context(|| {
+                format!("manifest `vlm.dtype` = {name:?}: expected f32, bf16 or f16")
+            })?,
         };
         let files = PackFiles::open(pack)?;
         let lanenet = match manifest.guidance.lanenet_weights()? {
@@ -66,7 +68,14 @@ impl ModelFactory {
             device,
         )
         .with_context(|| format!("loading the VLM of model pack `{}`", manifest.name))?;
-        let info = pack.model_info(&backbone(&vlm), dtype_name(dtype), &device_name(device));
+        let plan = vlm.dtype();
+        let mut info = pack.model_info(
+            &backbone(&vlm),
+            dtype::name(plan.computes),
+            &device_name(device),
+        );
+        info.requested_dtype = dtype::name(plan.requested).to_string();
+        info.dtype_note = plan.reason.map(str::to_string);
         Ok(Self {
             shared: Arc::new(Shared {
                 vlm,
@@ -244,14 +253,6 @@ fn backbone(vlm: &Vlm) -> String {
         "{family} (text hidden {}, {} layers; vision width {}, {} blocks)",
         cfg.text.hidden_size, cfg.text.num_hidden_layers, cfg.vision.width, cfg.vision.depth
     )
-}
-
-fn dtype_name(dtype: DType) -> &'static str {
-    match dtype {
-        DType::BF16 => "bf16",
-        DType::F16 => "f16",
-        _ => "f32",
-    }
 }
 
 fn device_name(device: &Device) -> String {

@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
-use candle_core::Tensor;
+use candle_core::{Tensor, D};
 
 use super::model::{PromptInput, Qwen2Vl};
 
@@ -43,7 +43,8 @@ pub struct GreedyOutput {
     pub first_logits: Vec<f32>,
 }
 
-/// The id with the largest logit; the first one on ties, like `torch.argmax`.
+/// The id with the largest logit; the first one on ties, like `torch.argmax` (and candle's
+/// `argmax`, which the decoding steps use on the device).
 fn argmax(logits: &[f32]) -> u32 {
     let mut best = 0;
     for (i, &v) in logits.iter().enumerate() {
@@ -88,7 +89,7 @@ pub fn greedy_batch(
         .collect();
 
     let started = Instant::now();
-    let prefilled = model.prefill(prompts)?;
+    let prefilled = model.prefill(prompts, limits.iter().copied().max().unwrap_or(0))?;
     let first_logits = rows_of(&prefilled.logits)?;
     let mut timings = StageTimings {
         vision: prefilled.vision_time,
@@ -106,9 +107,9 @@ pub fn greedy_batch(
         .collect();
     let mut cache = prefilled.cache;
     let mut next_positions = prefilled.next_positions;
-    // Rows still generating, in cache order, and the logits each must pick from.
+    // Rows still generating, in cache order, and the token each picked from its last logits.
     let mut active: Vec<usize> = (0..prompts.len()).collect();
-    let mut step_logits: Vec<Vec<f32>> = outputs.iter().map(|o| o.first_logits.clone()).collect();
+    let mut picked: Vec<u32> = outputs.iter().map(|o| argmax(&o.first_logits)).collect();
 
     let decode_started = Instant::now();
     loop {
@@ -118,7 +119,7 @@ pub fn greedy_batch(
             if outputs[row].token_ids.len() >= limits[row] {
                 continue;
             }
-            let token = argmax(&step_logits[slot]);
+            let token = picked[slot];
             outputs[row].token_ids.push(token);
             let finished =
                 tokens.stop.contains(&token) || outputs[row].token_ids.len() >= limits[row];
@@ -139,7 +140,8 @@ pub fn greedy_batch(
             next_positions[row] += 1;
         }
         let logits = model.decode_step(&step_tokens, &positions, &mut cache)?;
-        step_logits = rows_of(&logits)?;
+        // The choice is made where the logits are: only the ids come back to the host.
+        picked = logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
         timings.decode_steps += 1;
     }
     timings.generate = decode_started.elapsed();

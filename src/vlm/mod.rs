@@ -1,20 +1,26 @@
 //! Qwen2-VL / Qwen2.5-VL inference on candle, numerically equal to transformers.
 //!
 //! - [`config`]: `config.json` in both layouts.
+//! - [`dtype`]: the dtype computed in on each device.
 //! - [`weights`]: memory-mapped safetensors, both tensor-name conventions, shape checks.
 //! - [`lora`]: PEFT LoRA adapters merged into the decoder at load.
 //! - [`image_processor`]: transformers' Qwen2-VL image processor (smart_resize, patchify).
 //! - [`prompt`]: the checkpoint's tokenizer and chat template.
 //! - [`vision`]: the Qwen2-VL and Qwen2.5-VL vision towers.
 //! - [`rope_index`]: the 3-D M-RoPE positions of a prompt.
+//! - [`linear`]: the decoder's linear layers, with a matrix-vector path for decoding.
 //! - [`text`]: the Qwen2 decoder with M-RoPE and a KV cache.
 //! - [`model`]: vision + decoder over a left-padded batch.
 //! - [`generate`]: batched greedy decoding and the alert probability.
 //! - [`pipeline`]: the [`Vlm`] facade: checkpoint directory in, "images + text → answer".
 
+mod attention;
 pub mod config;
+pub mod dtype;
 pub mod generate;
 pub mod image_processor;
+mod kernels;
+pub mod linear;
 pub mod lora;
 pub mod model;
 pub mod pipeline;

@@ -104,8 +104,9 @@ impl Qwen2Vl {
         )
     }
 
-    /// Runs the vision tower and the decoder over all prompts at once (left-padded).
-    pub fn prefill(&self, prompts: &[PromptInput]) -> Result<Prefilled> {
+    /// Runs the vision tower and the decoder over all prompts at once (left-padded), with a
+    /// cache that has room for `new_tokens` more per row.
+    pub fn prefill(&self, prompts: &[PromptInput], new_tokens: usize) -> Result<Prefilled> {
         if prompts.is_empty() {
             bail!("no prompts to run");
         }
@@ -196,7 +197,7 @@ impl Qwen2Vl {
             None => token_embeds,
         };
         let embeds = embeds.reshape((batch, width, self.config.text.hidden_size))?;
-        let mut cache = KvCache::new(self.text.num_layers(), batch);
+        let mut cache = KvCache::new(self.text.num_layers(), batch, width + new_tokens);
         let hidden = self
             .text
             .forward(&embeds, &batch_positions, &valid, &mut cache)?;

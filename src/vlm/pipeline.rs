@@ -8,6 +8,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use image::DynamicImage;
 
+use super::dtype::{self, DtypePlan};
 use super::generate::{greedy_batch, DecodeTokens, StageTimings};
 use super::image_processor::{ImageProcessor, PreprocessorConfig};
 use super::lora::LoraAdapter;
@@ -40,6 +41,7 @@ pub struct Generation {
 
 pub struct Vlm {
     model: Qwen2Vl,
+    dtype: DtypePlan,
     processor: ImageProcessor,
     prompter: Prompter,
     tokens: DecodeTokens,
@@ -47,7 +49,9 @@ pub struct Vlm {
 
 impl Vlm {
     /// Loads `model_dir` (config.json, safetensors, tokenizer, chat template,
-    /// image processor config) and merges the PEFT adapter in `adapter_dir`, if given.
+    /// image processor config) and merges the PEFT adapter in `adapter_dir`, if given. `dtype`
+    /// is the one asked for; [`dtype::plan`] decides what `device` computes in (logged when it
+    /// differs).
     pub fn load(
         model_dir: &Path,
         adapter_dir: Option<&Path>,
@@ -66,7 +70,15 @@ impl Vlm {
                     .with_context(|| format!("loading LoRA adapter {}", dir.display()))
             })
             .transpose()?;
-        let model = Qwen2Vl::load(model_dir, adapter, dtype, device)?;
+        let plan = dtype::plan(dtype, device);
+        if let Some(reason) = plan.reason {
+            tracing::warn!(
+                requested = dtype::name(plan.requested),
+                computes = dtype::name(plan.computes),
+                "{reason}"
+            );
+        }
+        let model = Qwen2Vl::load(model_dir, adapter, plan.computes, device)?;
         let special = prompter.special();
         if special.image_pad != model.config.image_token_id {
             bail!(
@@ -86,10 +98,16 @@ impl Vlm {
         };
         Ok(Self {
             model,
+            dtype: plan,
             processor,
             prompter,
             tokens,
         })
+    }
+
+    /// The dtype asked for and the one computed in.
+    pub fn dtype(&self) -> DtypePlan {
+        self.dtype
     }
 
     pub fn model(&self) -> &Qwen2Vl {

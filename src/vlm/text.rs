@@ -4,10 +4,11 @@
 
 use anyhow::{bail, Result};
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Embedding, Linear, RmsNorm};
-use candle_transformers::utils::repeat_kv;
+use candle_nn::{Embedding, RmsNorm};
 
+use super::attention;
 use super::config::TextConfig;
+use super::linear::Linear;
 use super::weights::Weights;
 
 fn linear(w: &Weights, name: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
@@ -108,7 +109,9 @@ impl Attention {
         cos: &Tensor,
         sin: &Tensor,
         mask: Option<&Tensor>,
-        cache: &mut Option<(Tensor, Tensor)>,
+        key_valid: &[Vec<bool>],
+        past: usize,
+        cache: &mut LayerCache,
     ) -> Result<Tensor> {
         let (b, l, _) = xs.dims3()?;
         let split_heads = |t: Tensor, heads: usize| -> Result<Tensor> {
@@ -121,27 +124,47 @@ impl Attention {
         let v = split_heads(self.v_proj.forward(xs)?, self.num_kv_heads)?;
         let q = candle_nn::rotary_emb::rope(&q, cos, sin)?;
         let k = candle_nn::rotary_emb::rope(&k, cos, sin)?;
-        let (k, v) = match cache.take() {
-            Some((pk, pv)) => (Tensor::cat(&[&pk, &k], 2)?, Tensor::cat(&[&pv, &v], 2)?),
-            None => (k, v),
-        };
-        *cache = Some((k.clone(), v.clone()));
-        let n_rep = self.num_heads / self.num_kv_heads;
-        let k = repeat_kv(k, n_rep)?.contiguous()?;
-        let v = repeat_kv(v, n_rep)?.contiguous()?;
+        cache.append(&k, &v, past)?;
+        let total = past + l;
         let scale = (self.head_dim as f64).powf(-0.5);
+        let out = if l == 1 && attention::runs_on(&q) {
+            // Decoding: one query per head against the cache, read in place.
+            attention::decode(&q, cache.keys(), cache.values(), total, key_valid, scale)?
+        } else {
+            self.prompt_attention(&q, cache, total, mask, scale)?
+        };
+        let out = out
+            .transpose(1, 2)?
+            .reshape((b, l, self.num_heads * self.head_dim))?;
+        Ok(self.o_proj.forward(&out)?)
+    }
+
+    /// Grouped-query attention by matrix products, without repeating K/V per query head: the
+    /// `n_rep` query heads sharing a KV head are stacked as extra query rows. Returns
+    /// `(B, heads, L, hd)`.
+    fn prompt_attention(
+        &self,
+        q: &Tensor,
+        cache: &LayerCache,
+        total: usize,
+        mask: Option<&Tensor>,
+        scale: f64,
+    ) -> Result<Tensor> {
+        let (b, _, l, hd) = q.dims4()?;
+        let (nkv, n_rep) = (self.num_kv_heads, self.num_heads / self.num_kv_heads);
+        let k = cache.keys().narrow(2, 0, total)?.contiguous()?;
+        let v = cache.values().narrow(2, 0, total)?.contiguous()?;
+        let q = q.reshape((b, nkv, n_rep * l, hd))?;
         let scores = (q.matmul(&k.t()?)? * scale)?.to_dtype(DType::F32)?;
         let scores = match mask {
-            Some(mask) => scores.broadcast_add(mask)?,
+            Some(mask) => scores
+                .reshape((b, nkv, n_rep, l, total))?
+                .broadcast_add(&mask.unsqueeze(2)?)?
+                .reshape((b, nkv, n_rep * l, total))?,
             None => scores,
         };
         let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(q.dtype())?;
-        let out =
-            probs
-                .matmul(&v)?
-                .transpose(1, 2)?
-                .reshape((b, l, self.num_heads * self.head_dim))?;
-        Ok(self.o_proj.forward(&out)?)
+        Ok(probs.matmul(&v)?.reshape((b, self.num_heads, l, hd))?)
     }
 }
 
@@ -193,16 +216,69 @@ impl DecoderLayer {
     }
 }
 
+/// One layer's keys and values, `(B, kv_heads, capacity, hd)` each, of which the first
+/// `past + new` slots are filled. Allocated once for the whole generation (grown by doubling
+/// if a caller outruns its reservation), so a decoding step writes one slot instead of copying
+/// the cache.
+pub struct LayerCache {
+    kv: Option<(Tensor, Tensor)>,
+    capacity: usize,
+}
+
+impl LayerCache {
+    fn new(capacity: usize) -> Self {
+        Self { kv: None, capacity }
+    }
+
+    /// Writes `k`, `v` `(B, kv_heads, L, hd)` at slots `past..past + L`.
+    fn append(&mut self, k: &Tensor, v: &Tensor, past: usize) -> Result<()> {
+        let (b, heads, l, hd) = k.dims4()?;
+        let needed = past + l;
+        let grow = match &self.kv {
+            None => true,
+            Some((ck, _)) => ck.dim(2)? < needed,
+        };
+        if grow {
+            let capacity = match self.kv {
+                None => self.capacity.max(needed),
+                Some(_) => needed.max(2 * self.capacity),
+            };
+            let fresh = || Tensor::zeros((b, heads, capacity, hd), k.dtype(), k.device());
+            let (nk, nv) = (fresh()?, fresh()?);
+            if let Some((ok, ov)) = self.kv.take() {
+                nk.slice_set(&ok.narrow(2, 0, past)?.contiguous()?, 2, 0)?;
+                nv.slice_set(&ov.narrow(2, 0, past)?.contiguous()?, 2, 0)?;
+            }
+            self.kv = Some((nk, nv));
+            self.capacity = capacity;
+        }
+        let (ck, cv) = self.kv.as_ref().expect("allocated above");
+        ck.slice_set(&k.contiguous()?, 2, past)?;
+        cv.slice_set(&v.contiguous()?, 2, past)?;
+        Ok(())
+    }
+
+    fn keys(&self) -> &Tensor {
+        &self.kv.as_ref().expect("append runs before attention").0
+    }
+
+    fn values(&self) -> &Tensor {
+        &self.kv.as_ref().expect("append runs before attention").1
+    }
+}
+
 /// Keys and values of every layer, plus which cached slots are real tokens (not padding).
 pub struct KvCache {
-    layers: Vec<Option<(Tensor, Tensor)>>,
+    layers: Vec<LayerCache>,
     key_valid: Vec<Vec<bool>>,
 }
 
 impl KvCache {
-    pub fn new(num_layers: usize, batch: usize) -> Self {
+    /// A cache for `batch` rows that will hold up to `capacity` tokens (prompt width plus
+    /// generated tokens) without reallocating.
+    pub fn new(num_layers: usize, batch: usize, capacity: usize) -> Self {
         Self {
-            layers: vec![None; num_layers],
+            layers: (0..num_layers).map(|_| LayerCache::new(capacity)).collect(),
             key_valid: vec![Vec::new(); batch],
         }
     }
@@ -218,15 +294,14 @@ impl KvCache {
 
     /// Keeps only the batch rows `rows` (in that order), e.g. once the others have finished.
     pub fn retain_rows(&mut self, rows: &[usize]) -> Result<()> {
-        if let Some(first) = self.layers.first().and_then(|l| l.as_ref()) {
-            let index = Tensor::from_vec(
-                rows.iter().map(|&r| r as u32).collect(),
-                rows.len(),
-                first.0.device(),
-            )?;
-            for (k, v) in self.layers.iter_mut().flatten() {
-                *k = k.index_select(&index, 0)?;
-                *v = v.index_select(&index, 0)?;
+        for layer in &mut self.layers {
+            if let Some((k, v)) = layer.kv.take() {
+                let index = Tensor::from_vec(
+                    rows.iter().map(|&r| r as u32).collect(),
+                    rows.len(),
+                    k.device(),
+                )?;
+                layer.kv = Some((k.index_select(&index, 0)?, v.index_select(&index, 0)?));
             }
         }
         self.key_valid = rows.iter().map(|&r| self.key_valid[r].clone()).collect();
@@ -314,6 +389,8 @@ impl TextModel {
                 &cos,
                 &sin,
                 mask.as_ref(),
+                &cache.key_valid,
+                past,
                 kv,
             )?;
             xs = (xs + h)?;

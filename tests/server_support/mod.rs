@@ -100,6 +100,8 @@ impl PipelineFactory for TestFactory {
             untrained: true,
             backbone: "none (test pipeline)".into(),
             dtype: "f32".into(),
+            requested_dtype: "f32".into(),
+            dtype_note: None,
             device: "cpu".into(),
             adapter: None,
             guidance: Some("bright-pixel mask".into()),

@@ -228,7 +228,8 @@ pub struct Limits {
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 #[schema(example = json!({
     "model": {"name": "lkalert-qwen2.5-vl-3b-lora", "revision": "2026-01-20", "untrained": false,
-              "backbone": "Qwen2.5-VL-3B-Instruct", "dtype": "bf16", "device": "cuda:0",
+              "backbone": "Qwen2.5-VL-3B-Instruct", "dtype": "bf16", "requested_dtype": "bf16",
+              "dtype_note": null, "device": "cuda:0",
               "adapter": "lora", "guidance": "lanenet.safetensors", "guided": true,
               "alert_threshold": 0.5, "max_new_tokens_limit": 64},
     "limits": {"workers": 1, "max_batch_size": 8, "max_wait_ms": 5, "queue_capacity": 64,
