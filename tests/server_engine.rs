@@ -125,8 +125,11 @@ async fn passed_deadline_answers_504_and_the_work_is_not_started() {
     assert_eq!(metric(&text, "lkalert_samples_processed_total"), 2.0);
 }
 
+/// A batch that panics is run again item by item: the bystander is answered, only the item
+/// that panics alone gets a 500, naming only itself; the worker rebuilds its pipeline after
+/// each panic and keeps serving.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn model_panic_answers_its_batch_with_500_and_the_worker_is_replaced() {
+async fn a_panicking_item_fails_alone_and_the_worker_rebuilds_its_pipeline() {
     let config = ServerConfig {
         workers: 1,
         max_wait_ms: 100,
@@ -144,21 +147,18 @@ async fn model_panic_answers_its_batch_with_500_and_the_worker_is_replaced() {
     assert_eq!(r.status(), 200);
     let body: Value = r.json().await.unwrap();
     let results = body["results"].as_array().unwrap();
-    let ids: Vec<&str> = results
-        .iter()
-        .map(|r| r["error"]["request_id"].as_str().unwrap())
-        .collect();
-    for r in results {
-        assert_eq!(r["status"], 500);
-        assert_eq!(r["error"]["type"], "urn:lkalert:problem:model-panic");
-        let batch_ids: Vec<&str> = r["error"]["batch_request_ids"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_str().unwrap())
-            .collect();
-        assert_eq!(batch_ids, ids);
-    }
+    assert_eq!(results[0]["status"], 200, "{}", results[0]);
+    assert_eq!(results[0]["prediction"]["vehicle_id"], "bystander");
+    let failed = &results[1];
+    assert_eq!(failed["status"], 500);
+    assert_eq!(failed["error"]["type"], "urn:lkalert:problem:model-panic");
+    assert_eq!(
+        failed["error"]["batch_request_ids"],
+        json!([failed["error"]["request_id"]])
+    );
+    // The two ran together first, then each alone.
+    assert_eq!(*s.controls.batch_sizes.lock().unwrap(), vec![2, 1, 1]);
+
     // A single request that panics: 500 naming its own id.
     let r = s
         .post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE))
@@ -167,8 +167,8 @@ async fn model_panic_answers_its_batch_with_500_and_the_worker_is_replaced() {
     let problem = expect_problem(r, 500, None).await;
     assert_eq!(problem["batch_request_ids"], json!([header_id]));
 
-    // The replacement worker serves, and the service is ready.
-    wait_until(|| s.server.state.engine.workers_alive() == 1).await;
+    // The worker still serves, and the service is ready.
+    assert_eq!(s.server.state.engine.workers_alive(), 1);
     assert_eq!(
         s.client
             .get(s.url("/readyz"))
@@ -183,9 +183,10 @@ async fn model_panic_answers_its_batch_with_500_and_the_worker_is_replaced() {
         .await;
     assert_eq!(r.status(), 200);
     let text = s.metrics().await;
-    assert_eq!(metric(&text, "lkalert_worker_restarts_total"), 2.0);
-    // Each replacement got a fresh pipeline.
-    assert_eq!(s.controls.pipelines_built.load(Ordering::SeqCst), 3);
+    // Three panics (the batch, the item alone, the single request), three rebuilds.
+    assert_eq!(metric(&text, "lkalert_worker_restarts_total"), 3.0);
+    assert_eq!(s.controls.pipelines_built.load(Ordering::SeqCst), 4);
+    assert_eq!(metric(&text, "lkalert_workers_alive"), 1.0);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

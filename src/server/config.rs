@@ -26,6 +26,9 @@ pub struct ServerConfig {
     pub default_deadline_ms: u64,
     pub max_deadline_ms: u64,
     pub max_body_bytes: usize,
+    /// Bytes all request bodies being read or handled may hold at once; a request that would
+    /// exceed it is refused with 503 before its body is read.
+    pub max_inflight_body_bytes: usize,
     pub max_image_bytes: usize,
     pub max_image_width: u32,
     pub max_image_height: u32,
@@ -58,6 +61,7 @@ impl Default for ServerConfig {
             default_deadline_ms: 2000,
             max_deadline_ms: 30_000,
             max_body_bytes: 16 << 20,
+            max_inflight_body_bytes: 256 << 20,
             max_image_bytes: 8 << 20,
             max_image_width: 4096,
             max_image_height: 4096,
@@ -91,6 +95,7 @@ impl ServerConfig {
             ("max_batch_items", self.max_batch_items),
             ("default_max_new_tokens", self.default_max_new_tokens),
             ("max_body_bytes", self.max_body_bytes),
+            ("max_inflight_body_bytes", self.max_inflight_body_bytes),
             ("max_image_bytes", self.max_image_bytes),
         ];
         for (name, value) in positive {
@@ -103,6 +108,13 @@ impl ServerConfig {
                 "config `default_deadline_ms` = {} must be between 1 and `max_deadline_ms` = {}",
                 self.default_deadline_ms,
                 self.max_deadline_ms
+            );
+        }
+        if self.max_inflight_body_bytes < self.max_body_bytes {
+            bail!(
+                "config `max_inflight_body_bytes` = {} is below `max_body_bytes` = {}: a full-size body could never be read",
+                self.max_inflight_body_bytes,
+                self.max_body_bytes
             );
         }
         if self.max_batch_items > self.queue_capacity {
@@ -155,6 +167,9 @@ pub struct ConfigArgs {
     /// Largest request body, bytes.
     #[arg(long, env = "LKALERT_MAX_BODY_BYTES")]
     pub max_body_bytes: Option<usize>,
+    /// Bytes all request bodies in flight may hold at once.
+    #[arg(long, env = "LKALERT_MAX_INFLIGHT_BODY_BYTES")]
+    pub max_inflight_body_bytes: Option<usize>,
     /// Largest encoded frame, bytes.
     #[arg(long, env = "LKALERT_MAX_IMAGE_BYTES")]
     pub max_image_bytes: Option<usize>,
@@ -218,6 +233,7 @@ impl ConfigArgs {
             default_deadline_ms,
             max_deadline_ms,
             max_body_bytes,
+            max_inflight_body_bytes,
             max_image_bytes,
             max_image_width,
             max_image_height,

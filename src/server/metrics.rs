@@ -24,6 +24,12 @@ pub enum Refusal {
     Cancelled,
     Unauthorized,
     ShuttingDown,
+    /// Admission expected the answer after the deadline.
+    Overloaded,
+    /// No worker is alive to run the request.
+    NoWorkers,
+    /// The bytes of bodies being read are at their bound.
+    BodyBudget,
 }
 
 impl Refusal {
@@ -35,6 +41,9 @@ impl Refusal {
             Refusal::Cancelled => "cancelled",
             Refusal::Unauthorized => "unauthorized",
             Refusal::ShuttingDown => "shutting_down",
+            Refusal::Overloaded => "overloaded",
+            Refusal::NoWorkers => "no_workers",
+            Refusal::BodyBudget => "body_budget",
         }
     }
 }
@@ -51,11 +60,18 @@ pub struct Metrics {
     pub alerts: IntCounterVec,
     pub refusals: IntCounterVec,
     pub worker_restarts: IntCounter,
+    pub workers_alive: IntGauge,
     recent_samples: Mutex<VecDeque<(Instant, usize)>>,
 }
 
+/// Doubling from 1 ms, with the bounds a deadline is judged by (the 2 s default deadline, the
+/// 1 and 3 s edges of the alert horizon) added, so `le="2"` counts the answers in time.
 fn latency_buckets() -> Vec<f64> {
-    prometheus::exponential_buckets(0.001, 2.0, 15).expect("valid bucket layout")
+    let mut b = prometheus::exponential_buckets(0.001, 2.0, 15).expect("valid bucket layout");
+    b.extend([1.0, 1.5, 2.0, 3.0]);
+    b.sort_by(f64::total_cmp);
+    b.dedup();
+    b
 }
 
 impl Metrics {
@@ -86,8 +102,11 @@ impl Metrics {
                 .buckets(batch_buckets),
         )
         .expect("valid metric");
-        let queue_depth =
-            IntGauge::new("queue_depth", "Requests waiting for a worker").expect("valid metric");
+        let queue_depth = IntGauge::new(
+            "queue_depth",
+            "Items queued or holding a queue place, waiting for a worker",
+        )
+        .expect("valid metric");
         let in_flight = IntGauge::new("in_flight_requests", "HTTP requests being handled")
             .expect("valid metric");
         let samples = IntCounter::new(
@@ -112,9 +131,11 @@ impl Metrics {
         .expect("valid metric");
         let worker_restarts = IntCounter::new(
             "worker_restarts_total",
-            "Workers replaced after a panic in the model",
+            "Model pipelines rebuilt after a panic in the model",
         )
         .expect("valid metric");
+        let workers_alive = IntGauge::new("workers_alive", "Model workers able to run batches")
+            .expect("valid metric");
         let metrics = Metrics {
             registry,
             request_duration,
@@ -127,6 +148,7 @@ impl Metrics {
             alerts,
             refusals,
             worker_restarts,
+            workers_alive,
             recent_samples: Mutex::new(VecDeque::new()),
         };
         metrics.register_all();
@@ -134,7 +156,7 @@ impl Metrics {
     }
 
     fn register_all(&self) {
-        let collectors: [Box<dyn prometheus::core::Collector>; 10] = [
+        let collectors: [Box<dyn prometheus::core::Collector>; 11] = [
             Box::new(self.request_duration.clone()),
             Box::new(self.stage_duration.clone()),
             Box::new(self.batch_size.clone()),
@@ -145,6 +167,7 @@ impl Metrics {
             Box::new(self.alerts.clone()),
             Box::new(self.refusals.clone()),
             Box::new(self.worker_restarts.clone()),
+            Box::new(self.workers_alive.clone()),
         ];
         for c in collectors {
             self.registry.register(c).expect("metric names are unique");

@@ -37,6 +37,8 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     pub validator: Validator,
     pub model: ModelInfo,
+    /// Memory request bodies may hold while they are read and handled.
+    pub body_budget: api::body::BodyBudget,
     draining: AtomicBool,
 }
 
@@ -62,7 +64,13 @@ impl AppState {
         )
         .context("starting the model workers")?;
         let validator = Validator::new(&config, model.clone(), prompt);
+        let body_budget = api::body::BodyBudget::new(
+            config.max_inflight_body_bytes,
+            config.max_body_bytes,
+            config.retry_after_s,
+        );
         Ok(AppState {
+            body_budget,
             config,
             engine,
             metrics,

@@ -103,6 +103,9 @@ impl Attention {
         })
     }
 
+    // The layer's inputs, the shared masks and the layer's cache: grouping them in a struct
+    // would only move the list.
+    #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
         xs: &Tensor,

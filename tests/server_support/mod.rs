@@ -34,8 +34,10 @@ pub struct Controls {
     /// Extra time each batch takes.
     pub batch_delay: Mutex<Duration>,
     pub batches_started: AtomicUsize,
-    /// Pipelines built: one per worker, plus one per replaced worker.
+    /// Pipelines built: one per worker, plus one per rebuild after a panic.
     pub pipelines_built: AtomicUsize,
+    /// When set, building more pipelines than this fails (a model that cannot be reloaded).
+    pub build_limit: Mutex<Option<usize>>,
     /// Sizes of the batches run, and the vehicle ids of every item run.
     pub batch_sizes: Mutex<Vec<usize>>,
     pub vehicles_run: Mutex<Vec<Option<String>>>,
@@ -87,6 +89,10 @@ pub struct TestFactory {
 
 impl PipelineFactory for TestFactory {
     fn build(&self, _worker: usize) -> anyhow::Result<Box<dyn Pipeline>> {
+        let limit = *self.controls.build_limit.lock().unwrap();
+        if limit.is_some_and(|l| self.controls.pipelines_built.load(Ordering::SeqCst) >= l) {
+            anyhow::bail!("the test pipeline may not be built again");
+        }
         self.controls.pipelines_built.fetch_add(1, Ordering::SeqCst);
         Ok(Box::new(TestPipeline {
             controls: Arc::clone(&self.controls),

@@ -57,6 +57,7 @@ async fn predict_many(
     req: Request,
 ) -> Result<BatchResponse, ApiError> {
     let received = Instant::now();
+    let _body = state.body_budget.admit(req.headers())?;
     let max = state.config.max_batch_items;
     let max_image = state.config.max_image_bytes;
     let check_count = |n: usize| {
@@ -68,8 +69,15 @@ async fn predict_many(
         }
         Ok(())
     };
-    // JSON: the queue places are reserved before any frame is base64-decoded. Multipart: the
-    // item count is known only once the form is read; frames are still not decoded.
+    // The body is read first (holding no queue place), then the places are reserved for the
+    // latest deadline among the items, before any frame is base64-decoded or decoded.
+    let latest = |asked: &mut dyn Iterator<Item = Option<u64>>| -> Result<Instant, ApiError> {
+        let mut latest = received;
+        for ms in asked {
+            latest = latest.max(received + state.validator.deadline(ms).unwrap_or_default());
+        }
+        Ok(latest)
+    };
     let (mut slot, raws): (Slot, Vec<Result<RawItem, ApiError>>) = match body_kind(req.headers())? {
         BodyKind::Json => {
             let bytes =
@@ -77,7 +85,8 @@ async fn predict_many(
                     .await?;
             let batch: BatchRequest = parse_json(&bytes)?;
             check_count(batch.items.len())?;
-            let slot = reserve(state, batch.items.len())?;
+            let deadline = latest(&mut batch.items.iter().map(|i| i.deadline_ms))?;
+            let slot = reserve(state, batch.items.len(), deadline)?;
             let raws = batch
                 .items
                 .into_iter()
@@ -98,8 +107,9 @@ async fn predict_many(
             };
             let items = within_body_timeout(state, received, read).await?;
             check_count(items.len())?;
+            let deadline = latest(&mut items.iter().map(|i| i.deadline_ms))?;
             (
-                reserve(state, items.len())?,
+                reserve(state, items.len(), deadline)?,
                 items.into_iter().map(Ok).collect(),
             )
         }

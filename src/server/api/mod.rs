@@ -1,6 +1,7 @@
 //! The HTTP API: routes, wire types, problem documents, middleware and the OpenAPI document.
 
 mod batch;
+pub mod body;
 mod middleware;
 mod openapi;
 mod ops;

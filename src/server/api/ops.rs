@@ -19,13 +19,22 @@ type AppStateRef = State<Arc<AppState>>;
     get,
     path = "/healthz",
     tag = "operations",
-    summary = "The process is alive",
-    responses((status = 200, description = "Alive", body = Health))
+    summary = "The process is alive and at least one model worker can run work",
+    responses(
+        (status = 200, description = "Alive", body = Health),
+        (status = 503, description = "No model worker is alive: the process cannot answer and should be restarted", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:no-workers", "title": "No model worker is alive", "status": 503, "detail": "no model worker is alive", "retry_after_s": 1})),
+    )
 )]
-pub async fn healthz() -> Json<Health> {
+pub async fn healthz(State(state): AppStateRef) -> Response {
+    if state.engine.workers_alive() == 0 {
+        let retry_after_s = state.config.retry_after_s;
+        return ApiError::NoWorkers { retry_after_s }.into_response();
+    }
     Json(Health {
         status: "ok".into(),
     })
+    .into_response()
 }
 
 #[utoipa::path(

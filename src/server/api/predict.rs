@@ -1,11 +1,13 @@
-//! `POST /v1/predict` (and `/predict`): one frame. The handler reserves its queue place first,
-//! so a full queue refuses the request before its body is read or its frame decoded. The
-//! helpers here are shared with the batch route.
+//! `POST /v1/predict` (and `/predict`): one frame. The handler reads the body (bounded in time
+//! and in memory, holding no queue place: see [`super::body`]), then asks the engine for a
+//! queue place with the request's deadline, so a full queue or an expected wait past the
+//! deadline refuses the request before its frame is decoded. The helpers here are shared with
+//! the batch route.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use axum::body::{to_bytes, Body};
+use axum::body::Body;
 use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{header, HeaderMap};
 use axum::response::{IntoResponse, Response};
@@ -30,11 +32,27 @@ pub(super) fn fail(state: &AppState, id: RequestId, e: ApiError) -> Response {
     e.into_response_for(id.0)
 }
 
-pub(super) fn reserve(state: &AppState, slots: usize) -> Result<Slot, ApiError> {
-    let retry_after_s = state.config.retry_after_s;
-    state.engine.reserve(slots).map_err(|e| match e {
-        Refused::Full => ApiError::QueueFull { retry_after_s },
-        Refused::Closed => ApiError::ShuttingDown { retry_after_s },
+/// A queue place for `slots` items due at `deadline`, or the 503 that says why not.
+pub(super) fn reserve(state: &AppState, slots: usize, deadline: Instant) -> Result<Slot, ApiError> {
+    let floor = state.config.retry_after_s;
+    // Whole seconds, at least the configured minimum.
+    let secs = |d: Duration| floor.max(d.as_secs_f64().ceil() as u64);
+    let ms = |d: Duration| d.as_millis() as u64;
+    state.engine.reserve(slots, deadline).map_err(|e| match e {
+        Refused::Full { retry_after } => ApiError::QueueFull {
+            retry_after_s: secs(retry_after),
+        },
+        Refused::Closed => ApiError::ShuttingDown {
+            retry_after_s: floor,
+        },
+        Refused::NoWorkers => ApiError::NoWorkers {
+            retry_after_s: floor,
+        },
+        Refused::WouldMiss(miss) => ApiError::Overloaded {
+            retry_after_s: secs(miss.retry_after),
+            expected_ms: ms(miss.expected),
+            budget_ms: ms(deadline.saturating_duration_since(Instant::now())),
+        },
     })
 }
 
@@ -107,8 +125,11 @@ async fn predict_one(
     req: Request,
 ) -> Result<PredictResponse, ApiError> {
     let received = Instant::now();
-    let mut slot = reserve(state, 1)?;
-    let raw = within_body_timeout(state, received, read_single(state, req)).await?;
+    let _body = state.body_budget.admit(req.headers())?;
+    let incoming = within_body_timeout(state, received, read_single(state, req)).await?;
+    let deadline = received + state.validator.deadline(incoming.deadline_ms())?;
+    let mut slot = reserve(state, 1, deadline)?;
+    let raw = incoming.into_raw(state.config.max_image_bytes)?;
     let decode_started = Instant::now();
     let mut prepared = prepare_blocking(state, vec![(raw, id.0)]).await?;
     let prepared = prepared.remove(0)?;
@@ -247,42 +268,53 @@ pub(super) fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ApiError> {
     }
 }
 
-/// Bounds the time a request may take to send its body. Its queue place is held from the
-/// start, so a client trickling its body must not keep the place (and a shutdown waiting on
-/// it) for ever; the bound is the longest deadline a request may ask for.
+/// Bounds the time a request may take to send its body (see [`super::body::within`]).
 pub(super) async fn within_body_timeout<T>(
     state: &AppState,
     received: Instant,
     read: impl std::future::Future<Output = Result<T, ApiError>>,
 ) -> Result<T, ApiError> {
     let limit = Duration::from_millis(state.config.max_deadline_ms);
-    match tokio::time::timeout_at((received + limit).into(), read).await {
-        Ok(result) => result,
-        Err(_) => Err(ApiError::BodyTimeout {
-            seconds: limit.as_secs(),
-        }),
-    }
+    super::body::within(limit, received, read).await
 }
 
 pub(super) async fn read_json_body(
     state: &AppState,
     body: Body,
 ) -> Result<axum::body::Bytes, ApiError> {
-    let limit = state.config.max_body_bytes;
-    to_bytes(body, limit).await.map_err(|e| {
-        ApiError::too_large(
-            "body",
-            format!("the body exceeds {limit} bytes or could not be read: {e}"),
-        )
-    })
+    super::body::read_to_limit(body, state.config.max_body_bytes).await
 }
 
-pub(super) async fn read_single(state: &AppState, req: Request) -> Result<RawItem, ApiError> {
+/// A request body, read and parsed but with its frame still encoded (JSON: base64).
+pub(super) enum Incoming {
+    Json(Box<PredictRequest>),
+    Multipart(Box<RawItem>),
+}
+
+impl Incoming {
+    pub(super) fn deadline_ms(&self) -> Option<u64> {
+        match self {
+            Incoming::Json(r) => r.deadline_ms,
+            Incoming::Multipart(r) => r.deadline_ms,
+        }
+    }
+
+    pub(super) fn into_raw(self, max_image_bytes: usize) -> Result<RawItem, ApiError> {
+        match self {
+            Incoming::Json(r) => raw_from_json(*r, max_image_bytes),
+            Incoming::Multipart(r) => Ok(*r),
+        }
+    }
+}
+
+pub(super) async fn read_single(state: &AppState, req: Request) -> Result<Incoming, ApiError> {
     let max_image = state.config.max_image_bytes;
     match body_kind(req.headers())? {
         BodyKind::Json => {
             let bytes = read_json_body(state, req.into_body()).await?;
-            raw_from_json(parse_json::<PredictRequest>(&bytes)?, max_image)
+            Ok(Incoming::Json(Box::new(parse_json::<PredictRequest>(
+                &bytes,
+            )?)))
         }
         BodyKind::Multipart => {
             let form =
@@ -291,7 +323,8 @@ pub(super) async fn read_single(state: &AppState, req: Request) -> Result<RawIte
                     .map_err(|e| ApiError::Malformed {
                         detail: format!("malformed multipart body: {}", e.body_text()),
                     })?;
-            raw_from_multipart(form, max_image).await
+            let raw = raw_from_multipart(form, max_image).await?;
+            Ok(Incoming::Multipart(Box::new(raw)))
         }
     }
 }

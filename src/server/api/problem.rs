@@ -66,9 +66,19 @@ pub enum ApiError {
     QueueFull { retry_after_s: u64 },
     #[error("the service is shutting down")]
     ShuttingDown { retry_after_s: u64 },
+    #[error("the answer is expected in {expected_ms} ms, after the deadline in {budget_ms} ms: refused now rather than answered late")]
+    Overloaded {
+        retry_after_s: u64,
+        expected_ms: u64,
+        budget_ms: u64,
+    },
+    #[error("no model worker is alive")]
+    NoWorkers { retry_after_s: u64 },
+    #[error("too many request bodies are being received at once")]
+    BodyBudget { retry_after_s: u64 },
     #[error("the deadline passed before the answer was ready (work not started by then is never started)")]
     DeadlineExceeded,
-    #[error("the model failed on this request's batch")]
+    #[error("the model failed on this request")]
     WorkerPanic { batch_request_ids: Vec<Uuid> },
     #[error("{detail}")]
     Model { detail: String },
@@ -115,9 +125,11 @@ impl ApiError {
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
             ApiError::NotFound => StatusCode::NOT_FOUND,
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-            ApiError::QueueFull { .. } | ApiError::ShuttingDown { .. } => {
-                StatusCode::SERVICE_UNAVAILABLE
-            }
+            ApiError::QueueFull { .. }
+            | ApiError::ShuttingDown { .. }
+            | ApiError::Overloaded { .. }
+            | ApiError::NoWorkers { .. }
+            | ApiError::BodyBudget { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
             ApiError::WorkerPanic { .. } | ApiError::Model { .. } => {
                 StatusCode::INTERNAL_SERVER_ERROR
@@ -136,6 +148,9 @@ impl ApiError {
             ApiError::Unauthorized => Some(Refusal::Unauthorized),
             ApiError::QueueFull { .. } => Some(Refusal::QueueFull),
             ApiError::ShuttingDown { .. } => Some(Refusal::ShuttingDown),
+            ApiError::Overloaded { .. } => Some(Refusal::Overloaded),
+            ApiError::NoWorkers { .. } => Some(Refusal::NoWorkers),
+            ApiError::BodyBudget { .. } => Some(Refusal::BodyBudget),
             ApiError::DeadlineExceeded => Some(Refusal::Deadline),
             // Client disconnects are counted by the worker that drops the abandoned job.
             _ => None,
@@ -156,6 +171,9 @@ impl ApiError {
             ApiError::MethodNotAllowed => ("method-not-allowed", "Method not allowed"),
             ApiError::QueueFull { .. } => ("queue-full", "The queue is full"),
             ApiError::ShuttingDown { .. } => ("shutting-down", "The service is shutting down"),
+            ApiError::Overloaded { .. } => ("overloaded", "The answer would miss the deadline"),
+            ApiError::NoWorkers { .. } => ("no-workers", "No model worker is alive"),
+            ApiError::BodyBudget { .. } => ("body-budget", "Too many bodies in flight"),
             ApiError::DeadlineExceeded => ("deadline-exceeded", "Deadline exceeded"),
             ApiError::WorkerPanic { .. } => ("model-panic", "The model failed"),
             ApiError::Model { .. } => ("model-error", "The model failed"),
@@ -168,9 +186,11 @@ impl ApiError {
             ApiError::TooLarge { field, .. } | ApiError::Invalid { field, .. } => {
                 (Some(field.clone()), None, None)
             }
-            ApiError::QueueFull { retry_after_s } | ApiError::ShuttingDown { retry_after_s } => {
-                (None, Some(*retry_after_s), None)
-            }
+            ApiError::QueueFull { retry_after_s }
+            | ApiError::ShuttingDown { retry_after_s }
+            | ApiError::Overloaded { retry_after_s, .. }
+            | ApiError::NoWorkers { retry_after_s }
+            | ApiError::BodyBudget { retry_after_s } => (None, Some(*retry_after_s), None),
             ApiError::WorkerPanic { batch_request_ids } => {
                 (None, None, Some(batch_request_ids.clone()))
             }

@@ -15,10 +15,11 @@ pub enum JobError {
     /// The deadline passed while the job waited; it was not started.
     #[error("the deadline passed before a worker could start this request")]
     DeadlineExceeded,
-    /// The model panicked on the batch this job was in.
-    #[error("the model failed on this request's batch")]
+    /// The model panicked on this job, run alone (after its batch failed).
+    #[error("the model failed on this request")]
     WorkerPanic {
-        /// Every request of the failed batch.
+        /// The requests that failed together: only this one, since a failed batch is re-run
+        /// item by item.
         batch_request_ids: Vec<Uuid>,
     },
 }
@@ -39,6 +40,15 @@ pub struct Job {
     pub deadline: Instant,
     pub enqueued: Instant,
     pub reply: oneshot::Sender<JobResult>,
+}
+
+impl super::queue::Queued for Job {
+    fn deadline(&self) -> Instant {
+        self.deadline
+    }
+    fn enqueued(&self) -> Instant {
+        self.enqueued
+    }
 }
 
 impl Job {

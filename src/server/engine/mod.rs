@@ -1,22 +1,41 @@
 //! The engine: a bounded queue in front of a pool of model workers, with a dynamic batcher.
 //!
-//! request → [`Engine::reserve`] (503 when full, before any decoding) → decode/validate →
-//! [`Engine::submit`] → a worker pops up to `max_batch_size` jobs or waits `max_wait` →
-//! expired jobs are answered 504, abandoned ones dropped → the pipeline runs the batch.
+//! request → [`Engine::reserve`] (503 when full, when no worker is alive, or when the expected
+//! wait would miss the deadline; before any frame decoding) → decode/validate →
+//! [`Engine::submit`] → a worker pops the earliest-deadline jobs, up to `max_batch_size` or
+//! until the gather window closes → expired jobs are answered 504, abandoned ones dropped →
+//! the pipeline runs the batch (a failed batch again item by item).
 
+mod admission;
 mod batcher;
+mod cost;
 mod job;
 mod queue;
 mod worker;
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
+pub use admission::{Backlog, WouldMiss};
+pub use cost::CostModel;
 pub use job::{JobError, JobOutput, JobResult};
-pub use queue::{Refused, Reservation};
+pub use queue::Reservation;
 pub use worker::{ms_between, BatchPolicy};
+
+/// Why a request was not admitted.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum Refused {
+    #[error("the queue is full")]
+    Full { retry_after: Duration },
+    #[error("the service is shutting down")]
+    Closed,
+    #[error("no model worker is alive")]
+    NoWorkers,
+    #[error("the expected wait would miss the deadline")]
+    WouldMiss(WouldMiss),
+}
 
 use crate::model::{PipelineFactory, PreparedItem};
 use crate::server::metrics::Metrics;
@@ -27,7 +46,6 @@ use worker::WorkerPool;
 pub struct Engine {
     queue: Arc<JobQueue<Job>>,
     pool: Arc<WorkerPool>,
-    metrics: Arc<Metrics>,
 }
 
 /// A place in the queue held by a request that is still being decoded.
@@ -41,7 +59,7 @@ impl Engine {
         policy: BatchPolicy,
         metrics: Arc<Metrics>,
     ) -> anyhow::Result<Self> {
-        let queue = JobQueue::new(queue_capacity);
+        let queue = JobQueue::with_gauge(queue_capacity, Some(metrics.queue_depth.clone()));
         let pool = WorkerPool::start(
             workers,
             Arc::clone(&queue),
@@ -49,15 +67,29 @@ impl Engine {
             Arc::clone(&metrics),
             policy,
         )?;
-        Ok(Engine {
-            queue,
-            pool,
-            metrics,
-        })
+        Ok(Engine { queue, pool })
     }
 
-    pub fn reserve(&self, slots: usize) -> Result<Slot, Refused> {
-        self.queue.try_reserve(slots)
+    /// Reserves `slots` places for items that must be answered by `deadline`.
+    pub fn reserve(&self, slots: usize, deadline: Instant) -> Result<Slot, Refused> {
+        if self.queue.is_closed() {
+            return Err(Refused::Closed);
+        }
+        if self.pool.alive() == 0 {
+            return Err(Refused::NoWorkers);
+        }
+        let backlog = self.pool.backlog(self.queue.occupancy());
+        let budget = deadline.saturating_duration_since(Instant::now());
+        backlog
+            .admit(slots, budget, self.pool.cost())
+            .map_err(Refused::WouldMiss)?;
+        let slot = self.queue.try_reserve(slots).map_err(|e| match e {
+            queue::Refused::Closed => Refused::Closed,
+            queue::Refused::Full => Refused::Full {
+                retry_after: backlog.retry_after(self.pool.cost()),
+            },
+        })?;
+        Ok(slot)
     }
 
     /// Queues one prepared item in a reserved place; the receiver gets its answer. Dropping
@@ -75,7 +107,6 @@ impl Engine {
             enqueued: Instant::now(),
             reply,
         });
-        self.metrics.queue_depth.set(self.queue.depth() as i64);
         answer
     }
 

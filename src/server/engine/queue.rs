@@ -1,13 +1,23 @@
-//! A bounded FIFO that admission control reserves space in before any work is done.
+//! A bounded queue, earliest deadline first, that admission control reserves space in before
+//! any frame is decoded.
 //!
 //! A request first takes a [`Reservation`] (cheap, under one lock): when the queue is full the
-//! request is refused before its body is decoded. The reservation is later filled with the
+//! request is refused before its frame is decoded. The reservation is later filled with the
 //! decoded job, or dropped (bad input), which frees the slot. Capacity counts reserved and
 //! queued items together, so decoding never overfills the queue.
+//!
+//! Items leave in deadline order (ties in arrival order): under load, work whose deadline is
+//! near goes first, and work with slack waits without missing its own.
 
-use std::collections::VecDeque;
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
+
+/// What the queue needs to know of an item.
+pub trait Queued {
+    fn deadline(&self) -> Instant;
+    /// When it entered the queue: the batch gather window starts at the oldest item's.
+    fn enqueued(&self) -> Instant;
+}
 
 /// Why a reservation was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -19,7 +29,8 @@ pub enum Refused {
 }
 
 struct State<T> {
-    items: VecDeque<T>,
+    /// Sorted by deadline.
+    items: Vec<T>,
     reserved: usize,
     closed: bool,
 }
@@ -28,19 +39,34 @@ pub struct JobQueue<T> {
     state: Mutex<State<T>>,
     changed: Condvar,
     capacity: usize,
+    /// Kept equal to the occupancy (queued + reserved) on every change.
+    gauge: Option<prometheus::IntGauge>,
 }
 
 impl<T> JobQueue<T> {
+    #[cfg(test)]
     pub fn new(capacity: usize) -> Arc<Self> {
+        Self::with_gauge(capacity, None)
+    }
+
+    /// A queue that keeps `gauge` at its occupancy.
+    pub fn with_gauge(capacity: usize, gauge: Option<prometheus::IntGauge>) -> Arc<Self> {
         Arc::new(JobQueue {
             state: Mutex::new(State {
-                items: VecDeque::new(),
+                items: Vec::new(),
                 reserved: 0,
                 closed: false,
             }),
             changed: Condvar::new(),
             capacity,
+            gauge,
         })
+    }
+
+    fn publish(&self, s: &State<T>) {
+        if let Some(g) = &self.gauge {
+            g.set((s.items.len() + s.reserved) as i64);
+        }
     }
 
     // A panic while holding the lock cannot leave the state inconsistent (every update is a
@@ -54,6 +80,7 @@ impl<T> JobQueue<T> {
     }
 
     /// Items waiting for a worker.
+    #[cfg(test)]
     pub fn depth(&self) -> usize {
         self.lock().items.len()
     }
@@ -74,6 +101,7 @@ impl<T> JobQueue<T> {
             return Err(Refused::Full);
         }
         s.reserved += slots;
+        self.publish(&s);
         Ok(Reservation {
             queue: Arc::clone(self),
             slots,
@@ -91,32 +119,64 @@ impl<T> JobQueue<T> {
         self.lock().closed
     }
 
-    /// Waits for the next batch: blocks until an item arrives, then gathers more until
-    /// `max_items` are there or `max_wait` has passed since the first was seen. Returns `None`
-    /// once the queue is closed and drained, which tells a worker to exit.
-    pub fn pop_batch(&self, max_items: usize, max_wait: Duration) -> Option<Vec<T>> {
-        let mut s = self.lock();
-        while s.items.is_empty() {
-            if s.closed && s.reserved == 0 {
-                return None;
-            }
-            s = self.changed.wait(s).unwrap_or_else(|e| e.into_inner());
+    fn release(&self, slots: usize) {
+        if slots == 0 {
+            return;
         }
-        let gather_until = Instant::now() + max_wait;
-        // Once closed, nothing new can arrive except reserved items, so stop gathering early.
-        while s.items.len() < max_items && (!s.closed || s.reserved > 0) {
-            let now = Instant::now();
-            if now >= gather_until {
+        let mut s = self.lock();
+        s.reserved -= slots;
+        self.publish(&s);
+        drop(s);
+        self.changed.notify_all();
+    }
+}
+
+impl<T: Queued> JobQueue<T> {
+    /// Waits for the next batch: blocks until an item arrives, then gathers more until
+    /// `max_items` are there or the gather window closes: `max_wait` after the oldest item
+    /// arrived, and never later than the earliest deadline minus `cost(n)`, the time a batch of
+    /// `n` is expected to take (so waiting for company cannot make an item late). Returns the
+    /// items with the earliest deadlines, or `None` once the queue is closed and drained, which
+    /// tells a worker to exit.
+    pub fn pop_batch(
+        &self,
+        max_items: usize,
+        max_wait: Duration,
+        cost: impl Fn(usize) -> Duration,
+    ) -> Option<Vec<T>> {
+        let mut s = self.lock();
+        loop {
+            while s.items.is_empty() {
+                if s.closed && s.reserved == 0 {
+                    return None;
+                }
+                s = self.changed.wait(s).unwrap_or_else(|e| e.into_inner());
+            }
+            // Once closed, nothing new can arrive except reserved items: no gathering.
+            if s.items.len() >= max_items || (s.closed && s.reserved == 0) {
                 break;
             }
-            let (guard, _) = self
-                .changed
-                .wait_timeout(s, gather_until - now)
-                .unwrap_or_else(|e| e.into_inner());
-            s = guard;
+            let oldest = s.items.iter().map(Queued::enqueued).min();
+            let until = oldest.map(|oldest| {
+                let budget = s.items[0].deadline().checked_sub(cost(s.items.len() + 1));
+                (oldest + max_wait).min(budget.unwrap_or(oldest))
+            });
+            let now = Instant::now();
+            match until {
+                Some(until) if now < until => {
+                    let (guard, _) = self
+                        .changed
+                        .wait_timeout(s, until - now)
+                        .unwrap_or_else(|e| e.into_inner());
+                    // Another worker may have taken everything meanwhile: start over.
+                    s = guard;
+                }
+                _ => break,
+            }
         }
         let n = s.items.len().min(max_items);
         let batch: Vec<T> = s.items.drain(..n).collect();
+        self.publish(&s);
         if !s.items.is_empty() {
             // Another worker can start on the rest right away.
             self.changed.notify_one();
@@ -124,19 +184,18 @@ impl<T> JobQueue<T> {
         Some(batch)
     }
 
+    /// Inserts in deadline order, after items with the same deadline.
+    fn insert(items: &mut Vec<T>, item: T) {
+        let at = items.partition_point(|queued| queued.deadline() <= item.deadline());
+        items.insert(at, item);
+    }
+
     fn fill(&self, item: T) {
         let mut s = self.lock();
         s.reserved -= 1;
-        s.items.push_back(item);
+        Self::insert(&mut s.items, item);
+        self.publish(&s);
         drop(s);
-        self.changed.notify_all();
-    }
-
-    fn release(&self, slots: usize) {
-        if slots == 0 {
-            return;
-        }
-        self.lock().reserved -= slots;
         self.changed.notify_all();
     }
 }
@@ -147,7 +206,7 @@ pub struct Reservation<T> {
     slots: usize,
 }
 
-impl<T> Reservation<T> {
+impl<T: Queued> Reservation<T> {
     /// Puts one item in a reserved place. Pushing more items than reserved is a bug.
     pub fn push(&mut self, item: T) {
         assert!(self.slots > 0, "pushed more items than were reserved");
@@ -171,12 +230,37 @@ mod tests {
     use super::*;
     use std::thread;
 
+    /// A test item: its number, deadline and arrival.
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    struct It(u32, Instant, Instant);
+
+    impl Queued for It {
+        fn deadline(&self) -> Instant {
+            self.1
+        }
+        fn enqueued(&self) -> Instant {
+            self.2
+        }
+    }
+
+    /// Item `n`, due in `due_s` seconds, arriving now.
+    fn it(n: u32, due_s: u64) -> It {
+        let now = Instant::now();
+        It(n, now + Duration::from_secs(due_s), now)
+    }
+
+    fn ids(items: Vec<It>) -> Vec<u32> {
+        items.into_iter().map(|i| i.0).collect()
+    }
+
+    const FREE: fn(usize) -> Duration = |_| Duration::ZERO;
+
     #[test]
     fn refuses_when_reserved_plus_queued_reach_capacity() {
-        let q = JobQueue::<u32>::new(3);
+        let q = JobQueue::<It>::new(3);
         let mut a = q.try_reserve(2).unwrap();
         assert_eq!(q.try_reserve(2).err(), Some(Refused::Full));
-        a.push(1);
+        a.push(it(1, 10));
         assert_eq!((q.depth(), q.occupancy()), (1, 2));
         drop(a); // releases the unfilled slot
         assert_eq!(q.occupancy(), 1);
@@ -190,47 +274,81 @@ mod tests {
         let q = JobQueue::new(10);
         let mut r = q.try_reserve(5).unwrap();
         for i in 0..5 {
-            r.push(i);
+            r.push(it(i, 10));
         }
         let t = Instant::now();
         assert_eq!(
-            q.pop_batch(4, Duration::from_secs(5)).unwrap(),
+            ids(q.pop_batch(4, Duration::from_secs(5), FREE).unwrap()),
             vec![0, 1, 2, 3]
         );
         assert!(t.elapsed() < Duration::from_secs(1));
-        // One left and nothing reserved: waits max_wait, then returns the partial batch.
+        // One left and nothing reserved: waits out max_wait from its arrival, then returns
+        // the partial batch.
         drop(r);
         let t = Instant::now();
-        assert_eq!(q.pop_batch(4, Duration::from_millis(30)).unwrap(), vec![4]);
-        assert!(t.elapsed() >= Duration::from_millis(30));
+        let rest = q.pop_batch(4, Duration::from_millis(30), FREE).unwrap();
+        assert_eq!(ids(rest), vec![4]);
+        assert!(t.elapsed() < Duration::from_secs(5));
+    }
+
+    #[test]
+    fn earliest_deadline_leaves_first() {
+        let q = JobQueue::new(10);
+        let mut r = q.try_reserve(4).unwrap();
+        for (n, due) in [(0, 30), (1, 10), (2, 20), (3, 10)] {
+            r.push(it(n, due));
+        }
+        // Equal deadlines keep their arrival order.
+        let batch = q.pop_batch(3, Duration::ZERO, FREE).unwrap();
+        assert_eq!(ids(batch), vec![1, 3, 2]);
+    }
+
+    #[test]
+    fn the_gather_window_starts_at_the_oldest_arrival() {
+        let q = JobQueue::new(10);
+        let mut r = q.try_reserve(2).unwrap();
+        // Arrived a minute ago: its window has long closed, so no waiting for company.
+        let long_ago = Instant::now() - Duration::from_secs(60);
+        r.push(It(0, Instant::now() + Duration::from_secs(600), long_ago));
+        let batch = q.pop_batch(4, Duration::from_secs(30), FREE).unwrap();
+        assert_eq!(ids(batch), vec![0]);
+    }
+
+    #[test]
+    fn gathering_never_outlasts_an_items_budget() {
+        let q = JobQueue::new(10);
+        let mut r = q.try_reserve(2).unwrap();
+        // Due in 2 s, a batch takes 2 s: no time to wait for company, however long max_wait.
+        r.push(it(0, 2));
+        let cost = |_| Duration::from_secs(2);
+        let batch = q.pop_batch(4, Duration::from_secs(600), cost).unwrap();
+        assert_eq!(ids(batch), vec![0]);
     }
 
     #[test]
     fn gathers_items_arriving_within_max_wait() {
         let q = JobQueue::new(10);
         let mut r = q.try_reserve(3).unwrap();
-        r.push(0);
+        r.push(it(0, 600));
         let q2 = Arc::clone(&q);
-        let popper = thread::spawn(move || q2.pop_batch(3, Duration::from_secs(5)));
+        let popper = thread::spawn(move || q2.pop_batch(3, Duration::from_secs(300), FREE));
         thread::sleep(Duration::from_millis(20));
-        r.push(1);
-        r.push(2);
-        assert_eq!(popper.join().unwrap().unwrap(), vec![0, 1, 2]);
+        r.push(it(1, 600));
+        r.push(it(2, 600));
+        assert_eq!(ids(popper.join().unwrap().unwrap()), vec![0, 1, 2]);
     }
 
     #[test]
     fn close_drains_then_ends_workers() {
         let q = JobQueue::new(4);
         let mut r = q.try_reserve(2).unwrap();
-        r.push(7);
+        r.push(it(7, 10));
         q.close();
         // A reservation taken before close is still accepted work.
-        r.push(8);
+        r.push(it(8, 10));
         drop(r);
-        assert_eq!(
-            q.pop_batch(8, Duration::from_millis(10)).unwrap(),
-            vec![7, 8]
-        );
-        assert_eq!(q.pop_batch(8, Duration::from_millis(10)), None);
+        let batch = q.pop_batch(8, Duration::from_millis(10), FREE).unwrap();
+        assert_eq!(ids(batch), vec![7, 8]);
+        assert_eq!(q.pop_batch(8, Duration::from_millis(10), FREE), None);
     }
 }

@@ -1,17 +1,21 @@
 //! Model workers: OS threads, each owning a pipeline, that pop batches and run them.
 //!
-//! A panic in the pipeline is caught and answers every job of that batch; the worker is then
-//! replaced by a fresh thread with a freshly built pipeline (the panic may have left the old
-//! one, or thread-local state, half-updated).
+//! One bad item must not fail the others of its batch: when a batch panics or fails as a whole,
+//! its items are run again one by one, so only an item that fails alone gets a 500 (naming only
+//! itself). After a panic the worker rebuilds its pipeline (the panic may have left it
+//! half-updated) before going on; a worker that cannot rebuild it exits, and with no worker
+//! left the engine refuses new work at once.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use super::admission::Backlog;
 use super::batcher::triage;
-use super::job::{Job, JobError, JobOutput};
+use super::cost::CostModel;
+use super::job::{Job, JobError, JobOutput, JobResult};
 use super::queue::JobQueue;
 use crate::model::{ItemError, ItemOutput, Pipeline, PipelineFactory, PreparedItem};
 use crate::server::metrics::{Metrics, Refusal};
@@ -31,8 +35,16 @@ pub struct WorkerPool {
     policy: BatchPolicy,
     alive: AtomicUsize,
     handles: Mutex<Vec<JoinHandle<()>>>,
-    /// Recent model time per item (nanoseconds, a moving average; 0 until the first batch).
-    item_cost_ns: AtomicU64,
+    /// The model's time per batch size, from every batch run.
+    cost: CostModel,
+    /// The batch each worker is running: `(items, started)`.
+    running: Mutex<Vec<Option<(usize, Instant)>>>,
+}
+
+/// How a batch left the worker's pipeline.
+enum Outcome {
+    Ran(Vec<Result<ItemOutput, ItemError>>),
+    Panicked,
 }
 
 impl WorkerPool {
@@ -50,7 +62,8 @@ impl WorkerPool {
             policy,
             alive: AtomicUsize::new(0),
             handles: Mutex::new(Vec::new()),
-            item_cost_ns: AtomicU64::new(0),
+            cost: CostModel::new(),
+            running: Mutex::new(vec![None; workers]),
         });
         // Build every pipeline before serving, so a model that cannot load stops the start.
         for id in 0..workers {
@@ -67,8 +80,40 @@ impl WorkerPool {
         self.alive.load(Ordering::SeqCst)
     }
 
+    pub fn cost(&self) -> &CostModel {
+        &self.cost
+    }
+
+    /// What is ahead of a request arriving now, with `queued` items queued or reserved.
+    pub fn backlog(&self, queued: usize) -> Backlog {
+        let now = Instant::now();
+        let running = self
+            .running
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .flatten()
+            .map(|&(n, started)| (n, now.saturating_duration_since(started)))
+            .collect();
+        Backlog {
+            queued,
+            running,
+            workers: self.alive().max(1),
+            max_batch_size: self.policy.max_batch_size,
+        }
+    }
+
+    fn set_alive(&self, delta: isize) {
+        let now = if delta >= 0 {
+            self.alive.fetch_add(delta as usize, Ordering::SeqCst) + delta as usize
+        } else {
+            self.alive.fetch_sub((-delta) as usize, Ordering::SeqCst) - (-delta) as usize
+        };
+        self.metrics.workers_alive.set(now as i64);
+    }
+
     fn spawn(self: Arc<Self>, id: usize, pipeline: Box<dyn Pipeline>) -> std::io::Result<()> {
-        self.alive.fetch_add(1, Ordering::SeqCst);
+        self.set_alive(1);
         let pool = Arc::clone(&self);
         let spawned = std::thread::Builder::new()
             .name(format!("lkalert-worker-{id}"))
@@ -82,13 +127,13 @@ impl WorkerPool {
                 Ok(())
             }
             Err(e) => {
-                self.alive.fetch_sub(1, Ordering::SeqCst);
+                self.set_alive(-1);
                 Err(e)
             }
         }
     }
 
-    /// Waits for every worker (replacements included) to exit after the queue was closed.
+    /// Waits for every worker to exit after the queue was closed.
     pub fn join(&self) {
         loop {
             let handle = self.handles.lock().unwrap_or_else(|e| e.into_inner()).pop();
@@ -103,43 +148,77 @@ impl WorkerPool {
 
     fn run(self: Arc<Self>, id: usize, mut pipeline: Box<dyn Pipeline>) {
         let policy = self.policy;
-        while let Some(jobs) = self.queue.pop_batch(policy.max_batch_size, policy.max_wait) {
-            self.metrics.queue_depth.set(self.queue.depth() as i64);
-            if !self.run_batch(pipeline.as_mut(), jobs) {
-                tracing::error!(worker = id, "model panicked; replacing the worker");
-                drop(pipeline);
-                self.metrics.worker_restarts.inc();
-                self.alive.fetch_sub(1, Ordering::SeqCst);
-                self.replace(id);
-                return;
+        let cost = |n| self.cost.batch_cost(n).unwrap_or_default();
+        while let Some(jobs) = self
+            .queue
+            .pop_batch(policy.max_batch_size, policy.max_wait, cost)
+        {
+            if !self.run_batch(id, &mut pipeline, jobs) {
+                break;
             }
         }
-        self.alive.fetch_sub(1, Ordering::SeqCst);
+        self.set_alive(-1);
     }
 
-    /// Starts a new worker `id` with a new pipeline. On failure the pool runs one worker
-    /// short, which `/readyz` reports.
-    fn replace(self: &Arc<Self>, id: usize) {
-        let started = self
-            .factory
-            .build(id)
-            .and_then(|pipeline| Ok(Arc::clone(self).spawn(id, pipeline)?));
-        if let Err(e) = started {
-            tracing::error!(worker = id, error = %format!("{e:#}"), "could not replace the worker");
+    /// Builds a fresh pipeline after a panic; false (and the worker exits) when it cannot.
+    fn rebuild(&self, id: usize, pipeline: &mut Box<dyn Pipeline>) -> bool {
+        tracing::error!(
+            worker = id,
+            "model panicked; rebuilding the worker's pipeline"
+        );
+        self.metrics.worker_restarts.inc();
+        match self.factory.build(id) {
+            Ok(fresh) => {
+                *pipeline = fresh;
+                true
+            }
+            Err(e) => {
+                tracing::error!(worker = id, error = %format!("{e:#}"), "could not rebuild the pipeline; the worker stops");
+                false
+            }
         }
     }
 
-    /// Runs one popped batch; false when the pipeline panicked.
-    fn run_batch(&self, pipeline: &mut dyn Pipeline, jobs: Vec<Job>) -> bool {
+    /// Runs `items` on the pipeline, timing it for the cost model whatever the outcome.
+    fn attempt(&self, id: usize, pipeline: &mut dyn Pipeline, items: &[PreparedItem]) -> Outcome {
         let started = Instant::now();
-        // Work that cannot be answered in time even alone is not started: running it would
-        // only spend the model on an answer nobody gets, and delay the work behind it.
-        let sorted = triage(jobs, started, self.item_cost());
+        self.set_running(id, Some((items.len(), started)));
+        let result = catch_unwind(AssertUnwindSafe(|| pipeline.run_batch(items)));
+        self.set_running(id, None);
+        self.cost.observe(items.len(), started.elapsed());
+        match result {
+            Ok(results) => Outcome::Ran(fit_results(results, items.len())),
+            Err(_) => Outcome::Panicked,
+        }
+    }
+
+    fn set_running(&self, id: usize, batch: Option<(usize, Instant)>) {
+        if let Some(slot) = self
+            .running
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get_mut(id)
+        {
+            *slot = batch;
+        }
+    }
+
+    /// Runs one popped batch; false when the worker can no longer run (its pipeline panicked
+    /// and could not be rebuilt).
+    fn run_batch(&self, id: usize, pipeline: &mut Box<dyn Pipeline>, jobs: Vec<Job>) -> bool {
+        let started = Instant::now();
+        // Work that cannot be answered in time is not started: running it would only spend
+        // the model on an answer nobody gets, and delay the work behind it.
+        let batch_cost = self.cost.batch_cost(jobs.len()).unwrap_or_default();
+        let sorted = triage(jobs, started, batch_cost, self.queue.occupancy() == 0);
         for _ in 0..sorted.abandoned {
             self.metrics.refuse(Refusal::Cancelled);
         }
-        // The 504 is counted where it is answered (the HTTP handler), not here.
+        // The 504 is counted where it is answered (the HTTP handler), not here; the time it
+        // waited is a queue time like any other.
         for job in sorted.expired {
+            self.metrics
+                .observe_stage("queue", ms_between(job.enqueued, started));
             let _ = job.reply.send(Err(JobError::DeadlineExceeded));
         }
         if sorted.run.is_empty() {
@@ -149,10 +228,10 @@ impl WorkerPool {
             .run
             .into_iter()
             .map(|job| {
-                let queue_ms = ms_between(job.enqueued, started);
                 let waiting = Waiting {
                     reply: job.reply,
-                    queue_ms,
+                    queue_ms: ms_between(job.enqueued, started),
+                    deadline: job.deadline,
                 };
                 (job.item, waiting)
             })
@@ -162,51 +241,90 @@ impl WorkerPool {
         for w in &waiting {
             self.metrics.observe_stage("queue", w.queue_ms);
         }
-        let results = catch_unwind(AssertUnwindSafe(|| pipeline.run_batch(&items)));
-        match results {
-            Ok(results) => {
-                self.learn_item_cost(started.elapsed(), batch_size);
-                let results = fit_results(results, batch_size);
-                self.record(&results);
-                for (w, result) in waiting.into_iter().zip(results) {
-                    let answer = result
-                        .map(|output| JobOutput {
-                            output,
-                            queue_ms: w.queue_ms,
-                            batch_size,
-                        })
-                        .map_err(JobError::Item);
-                    let _ = w.reply.send(answer);
-                }
-                true
+        let panicked = match self.attempt(id, pipeline.as_mut(), &items) {
+            Outcome::Ran(results) if batch_size == 1 || !failed_whole(&results) => {
+                self.answer(waiting, results, batch_size);
+                return true;
             }
-            Err(_) => {
-                let ids: Vec<_> = items.iter().map(|i| i.request_id).collect();
-                for w in waiting {
-                    let _ = w.reply.send(Err(JobError::WorkerPanic {
-                        batch_request_ids: ids.clone(),
-                    }));
-                }
-                false
+            Outcome::Ran(_) => false,
+            Outcome::Panicked => true,
+        };
+        if panicked && !self.rebuild(id, pipeline) {
+            self.fail_all(&items, waiting);
+            return false;
+        }
+        if batch_size == 1 {
+            self.fail_all(&items, waiting);
+            return true;
+        }
+        self.isolate(id, pipeline, items, waiting)
+    }
+
+    /// Runs a failed batch's items one by one, so only those that fail alone fail.
+    fn isolate(
+        &self,
+        id: usize,
+        pipeline: &mut Box<dyn Pipeline>,
+        items: Vec<PreparedItem>,
+        waiting: Vec<Waiting>,
+    ) -> bool {
+        tracing::warn!(
+            worker = id,
+            items = items.len(),
+            "batch failed; running its items alone"
+        );
+        let mut pairs = items.into_iter().zip(waiting);
+        while let Some((item, w)) = pairs.next() {
+            if Instant::now() >= w.deadline {
+                let _ = w.reply.send(Err(JobError::DeadlineExceeded));
+                continue;
             }
+            if w.reply.is_closed() {
+                self.metrics.refuse(Refusal::Cancelled);
+                continue;
+            }
+            let one = std::slice::from_ref(&item);
+            match self.attempt(id, pipeline.as_mut(), one) {
+                Outcome::Ran(results) => self.answer(vec![w], results, 1),
+                Outcome::Panicked => {
+                    self.fail_all(one, vec![w]);
+                    if !self.rebuild(id, pipeline) {
+                        let (rest, rest_waiting): (Vec<_>, Vec<_>) = pairs.unzip();
+                        self.fail_all(&rest, rest_waiting);
+                        return false;
+                    }
+                }
+            }
+        }
+        true
+    }
+
+    fn answer(
+        &self,
+        waiting: Vec<Waiting>,
+        results: Vec<Result<ItemOutput, ItemError>>,
+        batch_size: usize,
+    ) {
+        self.record(&results);
+        for (w, result) in waiting.into_iter().zip(results) {
+            let answer: JobResult = result
+                .map(|output| JobOutput {
+                    output,
+                    queue_ms: w.queue_ms,
+                    batch_size,
+                })
+                .map_err(JobError::Item);
+            let _ = w.reply.send(answer);
         }
     }
 
-    /// The model time one item takes, from recent batches.
-    fn item_cost(&self) -> Duration {
-        Duration::from_nanos(self.item_cost_ns.load(Ordering::Relaxed))
-    }
-
-    /// Folds a finished batch into the per-item cost (weight 1/4 for the newest batch).
-    fn learn_item_cost(&self, elapsed: Duration, batch_size: usize) {
-        let per_item = (elapsed.as_nanos() / batch_size.max(1) as u128) as u64;
-        let old = self.item_cost_ns.load(Ordering::Relaxed);
-        let new = if old == 0 {
-            per_item
-        } else {
-            (3 * old + per_item) / 4
-        };
-        self.item_cost_ns.store(new, Ordering::Relaxed);
+    /// Answers each item as failed by a panic of its own.
+    fn fail_all(&self, items: &[PreparedItem], waiting: Vec<Waiting>) {
+        for (item, w) in items.iter().zip(waiting) {
+            let _ = w.reply.send(Err(JobError::WorkerPanic {
+                batch_request_ids: vec![item.request_id],
+            }));
+        }
     }
 
     fn record(&self, results: &[Result<ItemOutput, ItemError>]) {
@@ -231,9 +349,18 @@ impl WorkerPool {
     }
 }
 
+/// Every item failed with a model error: the batch failed as a whole (an item error of its
+/// own, such as a bad field, does not count).
+fn failed_whole(results: &[Result<ItemOutput, ItemError>]) -> bool {
+    results
+        .iter()
+        .all(|r| matches!(r, Err(ItemError::Model(_))))
+}
+
 struct Waiting {
-    reply: tokio::sync::oneshot::Sender<super::job::JobResult>,
+    reply: tokio::sync::oneshot::Sender<JobResult>,
     queue_ms: f64,
+    deadline: Instant,
 }
 
 /// A pipeline that breaks the one-result-per-item contract fails every item rather than

@@ -100,7 +100,8 @@ impl Validator {
         })
     }
 
-    fn deadline(&self, asked_ms: Option<u64>) -> Result<Duration, ApiError> {
+    /// The deadline a request asked for (or the default), checked against the limit.
+    pub fn deadline(&self, asked_ms: Option<u64>) -> Result<Duration, ApiError> {
         let ms = asked_ms.unwrap_or(self.default_deadline_ms);
         if ms == 0 || ms > self.max_deadline_ms {
             return Err(ApiError::invalid(

@@ -1,0 +1,141 @@
+//! Admission on the expected wait: a request that cannot be answered by its deadline is
+//! refused at once (503 with a `Retry-After` from the backlog), before its frame is decoded,
+//! instead of waiting in the queue for a 504 while it delays the work behind it.
+
+use std::time::Duration;
+
+use super::cost::CostModel;
+
+/// What is ahead of a new request.
+#[derive(Debug, Clone, Default)]
+pub struct Backlog {
+    /// Items queued or reserved.
+    pub queued: usize,
+    /// Batches running now: `(items, time since they started)`.
+    pub running: Vec<(usize, Duration)>,
+    pub workers: usize,
+    pub max_batch_size: usize,
+}
+
+/// Why admission said no.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WouldMiss {
+    /// When the request's last item would be answered.
+    pub expected: Duration,
+    /// When the backlog ahead of it should have cleared.
+    pub retry_after: Duration,
+}
+
+impl Backlog {
+    /// Worker time needed before a request's items could start, spread over the workers.
+    fn wait_before(&self, position: usize, cost: &CostModel) -> Duration {
+        let cost_of = |n| cost.batch_cost(n).unwrap_or_default();
+        let running: Duration = self
+            .running
+            .iter()
+            .map(|&(n, elapsed)| cost_of(n).saturating_sub(elapsed))
+            .sum();
+        let batch = self.max_batch_size.max(1);
+        let full_batches = (position / batch) as u32;
+        (running + cost_of(batch) * full_batches) / self.workers.max(1) as u32
+    }
+
+    /// Seconds until the backlog ahead has cleared: the `Retry-After` of a refusal.
+    pub fn retry_after(&self, cost: &CostModel) -> Duration {
+        self.wait_before(self.queued, cost)
+    }
+
+    /// Admits `slots` items that must be answered within `budget`, or says when they would
+    /// be. An idle engine always admits: its estimate may be stale, and only running work can
+    /// correct it (so a cost once learnt too high cannot refuse everything for good). Before
+    /// any batch has run there is no estimate, and everything is admitted.
+    pub fn admit(&self, slots: usize, budget: Duration, cost: &CostModel) -> Result<(), WouldMiss> {
+        let idle = self.queued == 0 && self.running.is_empty();
+        if idle || cost.batch_cost(1).is_none() {
+            return Ok(());
+        }
+        let last = self.queued + slots.max(1) - 1;
+        let own_batch = last % self.max_batch_size.max(1) + 1;
+        let expected =
+            self.wait_before(last, cost) + cost.batch_cost(own_batch).unwrap_or_default();
+        if expected <= budget {
+            return Ok(());
+        }
+        Err(WouldMiss {
+            expected,
+            retry_after: self.retry_after(cost),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A model that takes 1 s + 0.5 s per item.
+    fn cost() -> CostModel {
+        let m = CostModel::new();
+        for _ in 0..10 {
+            for n in [1, 2, 4] {
+                m.observe(n, Duration::from_secs_f64(1.0 + 0.5 * n as f64));
+            }
+        }
+        m
+    }
+
+    fn backlog(queued: usize, running: Vec<(usize, Duration)>) -> Backlog {
+        Backlog {
+            queued,
+            running,
+            workers: 1,
+            max_batch_size: 4,
+        }
+    }
+
+    fn close(a: Duration, b_s: f64) -> bool {
+        (a.as_secs_f64() - b_s).abs() < 1e-6
+    }
+
+    #[test]
+    fn an_idle_engine_admits_even_a_hopeless_budget() {
+        assert!(backlog(0, vec![]).admit(1, Duration::ZERO, &cost()).is_ok());
+    }
+
+    #[test]
+    fn nothing_learnt_admits_everything() {
+        let b = backlog(60, vec![(4, Duration::ZERO)]);
+        assert!(b.admit(1, Duration::ZERO, &CostModel::new()).is_ok());
+    }
+
+    #[test]
+    fn refuses_what_would_finish_after_its_deadline_and_says_when_to_retry() {
+        let c = cost();
+        // One batch of 4 running for 1 s (3 s expected: 2 s left), 5 queued: one full batch
+        // of 4 (3 s) ahead, then our batch of 2 (2 s): done in 7 s.
+        let b = backlog(5, vec![(4, Duration::from_secs(1))]);
+        let err = b.admit(1, Duration::from_secs(2), &c).unwrap_err();
+        assert!(close(err.expected, 7.0), "{err:?}");
+        // The backlog (2 s running + 5 queued: one full batch, 3 s) clears in 5 s.
+        assert!(close(err.retry_after, 5.0), "{err:?}");
+        assert!(b.admit(1, Duration::from_secs(7), &c).is_ok());
+    }
+
+    #[test]
+    fn the_last_item_of_a_multi_item_request_decides() {
+        let c = cost();
+        let b = backlog(0, vec![(1, Duration::ZERO)]);
+        // 1.5 s running, then 4 of our 6 items (3 s), then the other 2 (2 s).
+        let err = b.admit(6, Duration::from_secs(5), &c).unwrap_err();
+        assert!(close(err.expected, 6.5), "{err:?}");
+    }
+
+    #[test]
+    fn workers_share_the_backlog() {
+        let c = cost();
+        let mut b = backlog(8, vec![]);
+        b.workers = 2;
+        // Two full batches (6 s of work) over two workers, then our batch of 1 (1.5 s).
+        let err = b.admit(1, Duration::from_secs(1), &c).unwrap_err();
+        assert!(close(err.expected, 4.5), "{err:?}");
+    }
+}

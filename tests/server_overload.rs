@@ -1,0 +1,235 @@
+//! Overload, seen over HTTP with the controllable test pipeline: work that cannot be answered by
+//! its deadline is refused at once (503 + Retry-After, before its frame is decoded), a cost
+//! learnt too high cannot refuse everything for good, slow uploaders hold no queue place and
+//! are bounded in memory, and a pool with no live worker refuses at once and fails `/healthz`.
+
+mod server_support;
+
+use std::time::Duration;
+
+use lkalert::server::config::ServerConfig;
+use serde_json::json;
+use server_support::*;
+use tokio::io::AsyncWriteExt;
+
+fn one_worker() -> ServerConfig {
+    ServerConfig {
+        workers: 1,
+        max_batch_size: 1,
+        queue_capacity: 16,
+        queue_high_water: 16,
+        max_batch_items: 4,
+        ..test_config()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn work_that_would_miss_its_deadline_is_refused_at_once() {
+    let s = std::sync::Arc::new(TestServer::start(one_worker()).await);
+    let sample = &samples(CLIP, 1)[0];
+    // Teach the engine that a batch takes at least 400 ms (a sleep; a slower machine only
+    // makes the estimate larger).
+    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(400);
+    let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
+    assert_eq!(r.status(), 200);
+
+    // One running (held), two queued: a new request waits for ≥ 1.2 s of work.
+    s.controls.hold();
+    let send = |vehicle: &str| {
+        let s = std::sync::Arc::clone(&s);
+        let body = json_body(sample, vehicle);
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+    let running = send("running");
+    s.controls.wait_batches_started(2).await;
+    let queued = [send("queued-1"), send("queued-2")];
+    wait_until(|| s.server.state.engine.queue_occupancy() == 2).await;
+
+    // Due in 500 ms: refused now. The frame is garbage: the 503 (not a 422) shows the refusal
+    // came before decoding.
+    let mut body = json_body(sample, "hopeless");
+    body["deadline_ms"] = json!(500);
+    body["frame"] = json!("!!! not even base64 !!!");
+    let r = s.post_json("/v1/predict", &body).await;
+    let retry_after: u64 = r.headers()["retry-after"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(retry_after >= 1);
+    let problem = expect_problem(r, 503, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:overloaded");
+    assert_eq!(problem["retry_after_s"], retry_after);
+
+    // The same with time to spare is admitted.
+    let mut patient = json_body(sample, "patient");
+    patient["deadline_ms"] = json!(60_000);
+    let patient = {
+        let s = std::sync::Arc::clone(&s);
+        tokio::spawn(async move { s.post_json("/v1/predict", &patient).await.status().as_u16() })
+    };
+    wait_until(|| s.server.state.engine.queue_occupancy() == 3).await;
+    s.controls.release();
+    assert_eq!(running.await.unwrap(), 200);
+    for q in queued {
+        assert_eq!(q.await.unwrap(), 200);
+    }
+    assert_eq!(patient.await.unwrap(), 200);
+    let text = s.metrics().await;
+    assert_eq!(
+        metric(&text, "lkalert_refusals_total{reason=\"overloaded\"}"),
+        1.0
+    );
+    assert_eq!(
+        metric(&text, "lkalert_refusals_total{reason=\"invalid\"}"),
+        0.0
+    );
+    // The hopeless request was never run.
+    let run = s.controls.vehicles_run.lock().unwrap().clone();
+    assert!(!run.contains(&Some("hopeless".into())), "{run:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cost_learnt_too_high_does_not_refuse_for_good() {
+    let s = TestServer::start(one_worker()).await;
+    let sample = &samples(CLIP, 1)[0];
+    // One slow batch (1.5 s) teaches a cost far above the next requests' 300 ms deadline.
+    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(1500);
+    let r = s.post_json("/v1/predict", &json_body(sample, "slow")).await;
+    assert_eq!(r.status(), 200);
+    // The model is fast again. An idle engine admits, and a worker with nothing else to do
+    // runs the work even though the estimate says it will be late: it is answered, and each
+    // answer brings the estimate down.
+    *s.controls.batch_delay.lock().unwrap() = Duration::ZERO;
+    for i in 0..3 {
+        let mut body = json_body(sample, &format!("fast-{i}"));
+        body["deadline_ms"] = json!(300);
+        let r = s.post_json("/v1/predict", &body).await;
+        assert_eq!(r.status(), 200, "request {i}: {}", r.text().await.unwrap());
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_no_live_worker_requests_are_refused_at_once_and_healthz_fails() {
+    let s = TestServer::start(one_worker()).await;
+    let sample = &samples(CLIP, 1)[0];
+    assert_eq!(
+        s.client
+            .get(s.url("/healthz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    // The pipeline panics and cannot be rebuilt: the only worker stops.
+    *s.controls.build_limit.lock().unwrap() = Some(1);
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE))
+        .await;
+    expect_problem(r, 500, None).await;
+    wait_until(|| s.server.state.engine.workers_alive() == 0).await;
+
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, "after"))
+        .await;
+    assert!(r.headers().contains_key("retry-after"));
+    let problem = expect_problem(r, 503, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:no-workers");
+    assert_eq!(
+        s.client
+            .get(s.url("/healthz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        503
+    );
+    assert_eq!(
+        s.client
+            .get(s.url("/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        503
+    );
+    let text = s.metrics().await;
+    assert_eq!(metric(&text, "lkalert_workers_alive"), 0.0);
+    assert_eq!(
+        metric(&text, "lkalert_refusals_total{reason=\"no_workers\"}"),
+        1.0
+    );
+}
+
+/// Opens a connection that declares a `len`-byte JSON body and sends only its first bytes.
+async fn slow_upload(addr: std::net::SocketAddr, len: usize) -> tokio::net::TcpStream {
+    let mut conn = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let head = format!(
+        "POST /v1/predict HTTP/1.1\r\nhost: test\r\ncontent-type: application/json\r\ncontent-length: {len}\r\n\r\n{{\"frame\": \""
+    );
+    conn.write_all(head.as_bytes()).await.unwrap();
+    conn
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_uploaders_hold_no_queue_place_and_delay_no_one() {
+    let s = TestServer::start(ServerConfig {
+        queue_capacity: 8,
+        queue_high_water: 4,
+        max_batch_items: 4,
+        ..test_config()
+    })
+    .await;
+    let sample = &samples(CLIP, 1)[0];
+    // 100 clients, each in the middle of a 1 MB upload: more than the queue has places.
+    let mut uploads = Vec::new();
+    for _ in 0..100 {
+        uploads.push(slow_upload(s.server.addr, 1 << 20).await);
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(s.server.state.engine.queue_occupancy(), 0);
+    assert_eq!(
+        s.client
+            .get(s.url("/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    for i in 0..3 {
+        let r = s
+            .post_json("/v1/predict", &json_body(sample, &format!("other-{i}")))
+            .await;
+        assert_eq!(r.status(), 200);
+    }
+    drop(uploads);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bodies_in_flight_are_bounded_in_memory() {
+    let s = TestServer::start(ServerConfig {
+        max_body_bytes: 1 << 20,
+        max_inflight_body_bytes: 2 << 20,
+        ..test_config()
+    })
+    .await;
+    let sample = &samples(CLIP, 1)[0];
+    let _a = slow_upload(s.server.addr, 1 << 20).await;
+    let _b = slow_upload(s.server.addr, 1 << 20).await;
+    // Both holds are taken once their requests reach the handler.
+    wait_until(|| s.server.state.body_budget.available_bytes() == 0).await;
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, "third"))
+        .await;
+    let problem = expect_problem(r, 503, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:body-budget");
+    drop(_a);
+    // The budget comes back when a slow upload goes away.
+    wait_until(|| s.server.state.body_budget.available_bytes() >= 1 << 20).await;
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, "fourth"))
+        .await;
+    assert_eq!(r.status(), 200);
+}
