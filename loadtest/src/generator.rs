@@ -28,7 +28,7 @@ pub enum Arrival {
 #[serde(rename_all = "snake_case")]
 pub enum StatusClass {
     Ok,
-    /// 503: queue full or shutting down.
+    /// 503: refused (queue full, expected to miss its deadline, no worker, shutting down).
     Unavailable,
     /// 504: deadline exceeded.
     Timeout,
@@ -123,6 +123,8 @@ pub struct RunResult {
     pub latency_ok_us: Histogram<u64>,
     /// Latency of every answered call, µs.
     pub latency_all_us: Histogram<u64>,
+    /// Latency of calls refused with 503, µs: a refusal should be fast.
+    pub latency_refused_us: Histogram<u64>,
     /// First intended send to the last answer, s.
     pub elapsed_s: f64,
     /// First to last intended send, s.
@@ -285,6 +287,7 @@ fn tally(
         unfinished,
         latency_ok_us: histogram(),
         latency_all_us: histogram(),
+        latency_refused_us: histogram(),
         elapsed_s,
         schedule_s: times.last().copied().unwrap_or(0.0),
     };
@@ -301,6 +304,9 @@ fn tally(
         *r.calls_by_class.entry(class).or_insert(0) += 1;
         if class == StatusClass::Ok {
             r.latency_ok_us.saturating_record(us);
+        }
+        if class == StatusClass::Unavailable {
+            r.latency_refused_us.saturating_record(us);
         }
         for item in o.items {
             *r.samples_by.entry(item).or_insert(0) += 1;

@@ -121,6 +121,15 @@ pub fn print_run(r: &RunResult, row: &Row, route: &str) {
                 .unwrap_or_default()
         );
     }
+    if !r.latency_refused_us.is_empty() {
+        let q = |q: f64| r.latency_refused_us.value_at_quantile(q) as f64 / 1000.0;
+        println!(
+            "  503 refusals: p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+            q(0.5),
+            q(0.99),
+            r.latency_refused_us.max() as f64 / 1000.0
+        );
+    }
     if row.metrics_checked {
         println!("  /metrics check (server delta vs client counts):");
         for c in &row.checks {

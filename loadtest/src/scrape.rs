@@ -156,10 +156,21 @@ pub fn compare(before: &Scrape, after: &Scrape, run: &RunResult, route: &str) ->
         ok + run.samples_by_class(StatusClass::Timeout) as f64,
         delta(SAMPLES, &[]),
     ));
+    // Every reason the server answers 503 for.
+    let refused_503: f64 = [
+        "queue_full",
+        "overloaded",
+        "no_workers",
+        "body_budget",
+        "shutting_down",
+    ]
+    .iter()
+    .map(|&reason| delta(REFUSALS, &[("reason", reason)]))
+    .sum();
     checks.push(Check::exact(
-        "refusals queue_full".into(),
+        "refusals answered 503".into(),
         run.samples_by_class(StatusClass::Unavailable) as f64,
-        delta(REFUSALS, &[("reason", "queue_full")]),
+        refused_503,
     ));
     checks.push(Check::exact(
         "refusals deadline".into(),
@@ -209,6 +220,7 @@ mod tests {
             unfinished: 0,
             latency_ok_us: h(),
             latency_all_us: h(),
+            latency_refused_us: h(),
             elapsed_s: 1.0,
             schedule_s: 1.0,
         }
@@ -242,7 +254,7 @@ mod tests {
             [
                 "requests /v1/predict status 503",
                 "requests /v1/predict all statuses",
-                "refusals queue_full"
+                "refusals answered 503"
             ]
         );
     }

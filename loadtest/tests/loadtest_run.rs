@@ -132,7 +132,7 @@ async fn bounded_runs_add_up_and_agree_with_the_server_metrics() {
         .as_array()
         .unwrap()
         .iter()
-        .find(|c| c["what"] == "refusals queue_full")
+        .find(|c| c["what"] == "refusals answered 503")
         .unwrap();
     assert_eq!(
         refused["server_delta"].as_f64().unwrap() as u64,
