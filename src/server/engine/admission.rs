@@ -6,6 +6,11 @@ use std::time::Duration;
 
 use super::cost::CostModel;
 
+/// Share of a request's remaining budget its expected finish may use. The estimate is a mean:
+/// admitting right up to the deadline would turn every slower-than-average batch into 504s
+/// for the requests admitted last.
+pub const BUDGET_SHARE: f64 = 0.8;
+
 /// What is ahead of a new request.
 #[derive(Debug, Clone, Default)]
 pub struct Backlog {
@@ -28,25 +33,37 @@ pub struct WouldMiss {
 
 impl Backlog {
     /// Worker time needed before a request's items could start, spread over the workers.
-    fn wait_before(&self, position: usize, cost: &CostModel) -> Duration {
+    /// Also returns the size of the batch the item at `position` runs in.
+    fn wait_before(&self, position: usize, cost: &CostModel) -> (Duration, f64) {
         let cost_of = |n| cost.batch_cost(n).unwrap_or_default();
         let running: Duration = self
             .running
             .iter()
             .map(|&(n, elapsed)| cost_of(n).saturating_sub(elapsed))
             .sum();
-        let batch = self.max_batch_size.max(1);
-        let full_batches = (position / batch) as u32;
-        (running + cost_of(batch) * full_batches) / self.workers.max(1) as u32
+        // The queue ahead drains in batches of the size workers have recently been popping
+        // (often less than the largest allowed), each at that size's cost.
+        let batch =
+            (cost.mean_batch_size().unwrap_or(1.0)).clamp(1.0, self.max_batch_size.max(1) as f64);
+        let batches_ahead = (position as f64 / batch).floor();
+        let queue = cost
+            .batch_cost_f(batch)
+            .unwrap_or_default()
+            .mul_f64(batches_ahead);
+        // The item's own batch is not only what is queued before it: later arrivals join it up
+        // to the moment a worker pops it, so it is costed at the recent batch size too (at
+        // least its own request's items).
+        let own_batch = batch.max(position as f64 - batches_ahead * batch + 1.0);
+        ((running + queue) / self.workers.max(1) as u32, own_batch)
     }
 
     /// Seconds until the backlog ahead has cleared: the `Retry-After` of a refusal.
     pub fn retry_after(&self, cost: &CostModel) -> Duration {
-        self.wait_before(self.queued, cost)
+        self.wait_before(self.queued, cost).0
     }
 
-    /// Admits `slots` items that must be answered within `budget`, or says when they would
-    /// be. An idle engine always admits: its estimate may be stale, and only running work can
+    /// Admits `slots` items that must be answered within `budget` (expected to finish within
+    /// [`BUDGET_SHARE`] of it), or says when they would be. An idle engine always admits: its estimate may be stale, and only running work can
     /// correct it (so a cost once learnt too high cannot refuse everything for good). Before
     /// any batch has run there is no estimate, and everything is admitted.
     pub fn admit(&self, slots: usize, budget: Duration, cost: &CostModel) -> Result<(), WouldMiss> {
@@ -55,10 +72,9 @@ impl Backlog {
             return Ok(());
         }
         let last = self.queued + slots.max(1) - 1;
-        let own_batch = last % self.max_batch_size.max(1) + 1;
-        let expected =
-            self.wait_before(last, cost) + cost.batch_cost(own_batch).unwrap_or_default();
-        if expected <= budget {
+        let (wait, own_batch) = self.wait_before(last, cost);
+        let expected = wait + cost.batch_cost_f(own_batch).unwrap_or_default();
+        if expected <= budget.mul_f64(BUDGET_SHARE) {
             return Ok(());
         }
         Err(WouldMiss {
@@ -72,11 +88,12 @@ impl Backlog {
 mod tests {
     use super::*;
 
-    /// A model that takes 1 s + 0.5 s per item.
+    /// A model that takes 1 s + 0.5 s per item, run recently in batches of 4 on average
+    /// (the largest allowed below), so the queue ahead drains in full batches.
     fn cost() -> CostModel {
         let m = CostModel::new();
         for _ in 0..10 {
-            for n in [1, 2, 4] {
+            for n in [2, 4, 6] {
                 m.observe(n, Duration::from_secs_f64(1.0 + 0.5 * n as f64));
             }
         }
@@ -111,22 +128,41 @@ mod tests {
     fn refuses_what_would_finish_after_its_deadline_and_says_when_to_retry() {
         let c = cost();
         // One batch of 4 running for 1 s (3 s expected: 2 s left), 5 queued: one full batch
-        // of 4 (3 s) ahead, then our batch of 2 (2 s): done in 7 s.
+        // of 4 (3 s) ahead, then our batch, which later arrivals fill to the usual 4 (3 s):
+        // done in 8 s.
         let b = backlog(5, vec![(4, Duration::from_secs(1))]);
         let err = b.admit(1, Duration::from_secs(2), &c).unwrap_err();
-        assert!(close(err.expected, 7.0), "{err:?}");
+        assert!(close(err.expected, 8.0), "{err:?}");
         // The backlog (2 s running + 5 queued: one full batch, 3 s) clears in 5 s.
         assert!(close(err.retry_after, 5.0), "{err:?}");
-        assert!(b.admit(1, Duration::from_secs(7), &c).is_ok());
+        // Admitted once the expected finish fits the budget's share.
+        assert!(b
+            .admit(1, Duration::from_secs_f64(8.0 / BUDGET_SHARE), &c)
+            .is_ok());
+        assert!(b.admit(1, Duration::from_secs(8), &c).is_err());
     }
 
     #[test]
     fn the_last_item_of_a_multi_item_request_decides() {
         let c = cost();
         let b = backlog(0, vec![(1, Duration::ZERO)]);
-        // 1.5 s running, then 4 of our 6 items (3 s), then the other 2 (2 s).
+        // 1.5 s running, then 4 of our 6 items (3 s), then the other 2 in a batch that fills
+        // to the usual 4 (3 s).
         let err = b.admit(6, Duration::from_secs(5), &c).unwrap_err();
-        assert!(close(err.expected, 6.5), "{err:?}");
+        assert!(close(err.expected, 7.5), "{err:?}");
+    }
+
+    #[test]
+    fn the_queue_drains_at_the_recent_batch_size() {
+        // Batches of one recently: 5 queued take 5 × 1.5 s, not one full batch of 4 and one.
+        let m = CostModel::new();
+        for _ in 0..10 {
+            m.observe(1, Duration::from_secs_f64(1.5));
+        }
+        let err = backlog(5, vec![])
+            .admit(1, Duration::from_secs(1), &m)
+            .unwrap_err();
+        assert!(close(err.expected, 5.0 * 1.5 + 1.5), "{err:?}");
     }
 
     #[test]
@@ -134,8 +170,8 @@ mod tests {
         let c = cost();
         let mut b = backlog(8, vec![]);
         b.workers = 2;
-        // Two full batches (6 s of work) over two workers, then our batch of 1 (1.5 s).
+        // Two full batches (6 s of work) over two workers, then our batch (3 s).
         let err = b.admit(1, Duration::from_secs(1), &c).unwrap_err();
-        assert!(close(err.expected, 4.5), "{err:?}");
+        assert!(close(err.expected, 6.0), "{err:?}");
     }
 }

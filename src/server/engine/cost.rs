@@ -58,8 +58,19 @@ impl CostModel {
 
     /// The expected time of a batch of `n`; `None` before any batch has run.
     pub fn batch_cost(&self, n: usize) -> Option<Duration> {
+        self.batch_cost_f(n.max(1) as f64)
+    }
+
+    /// [`CostModel::batch_cost`] for a fractional (mean) batch size.
+    pub fn batch_cost_f(&self, n: f64) -> Option<Duration> {
         let s = *self.sums.lock().unwrap_or_else(|e| e.into_inner());
-        estimate(&s, n.max(1) as f64).map(Duration::from_secs_f64)
+        estimate(&s, n.max(1.0)).map(Duration::from_secs_f64)
+    }
+
+    /// The recent mean batch size (weighted like the fit); `None` before any batch has run.
+    pub fn mean_batch_size(&self) -> Option<f64> {
+        let s = *self.sums.lock().unwrap_or_else(|e| e.into_inner());
+        (s.w > 0.0).then(|| s.n / s.w)
     }
 }
 
