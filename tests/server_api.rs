@@ -644,3 +644,26 @@ async fn a_body_that_trickles_in_is_cut_off_and_frees_its_queue_place() {
         .await;
     assert_eq!(r.status(), 200);
 }
+
+/// The document's own example request is a valid request, and it says how `frame` and the
+/// multipart JSON parts are encoded, so a client generated from it sends what is accepted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_openapi_example_is_answered_and_encodings_are_declared() {
+    let s = TestServer::start(test_config()).await;
+    let doc: Value = s
+        .client
+        .get(s.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let schema = &doc["components"]["schemas"]["PredictRequest"];
+    assert_eq!(schema["properties"]["frame"]["contentEncoding"], "base64");
+    let form =
+        &doc["paths"]["/v1/predict"]["post"]["requestBody"]["content"]["multipart/form-data"];
+    assert_eq!(form["encoding"]["can"]["contentType"], "application/json");
+    let r = s.post_json("/v1/predict", &schema["example"]).await;
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+}

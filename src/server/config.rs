@@ -124,7 +124,7 @@ impl ServerConfig {
                 self.queue_capacity
             );
         }
-        if self.api_keys.iter().any(|k| k.len() < 16) {
+        if self.api_keys.iter().any(|k| k.trim().len() < 16) {
             bail!("config `api_keys`: every key must be at least 16 characters");
         }
         Ok(())

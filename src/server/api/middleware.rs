@@ -105,8 +105,10 @@ impl Drop for InFlight<'_> {
     }
 }
 
-/// Bearer API keys, compared in constant time over every configured key (no early exit, so
-/// timing tells neither which key nor how much of one matched).
+/// Bearer API keys. The scheme is matched without regard to case (RFC 9110) and the token
+/// and each configured key without surrounding spaces (a comma-separated list may carry them).
+/// Keys are compared as SHA-256 digests in constant time over every configured key, with no
+/// early exit: timing tells neither which key matched, nor how much of one, nor its length.
 pub async fn auth(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
     let keys = &state.config.api_keys;
     let path = req.uri().path();
@@ -120,19 +122,59 @@ pub async fn auth(State(state): State<Arc<AppState>>, req: Request, next: Next) 
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::as_bytes);
-    let accepted = presented.is_some_and(|p| {
-        keys.iter()
-            .fold(subtle::Choice::from(0), |any, k| {
-                any | k.as_bytes().ct_eq(p)
-            })
-            .into()
-    });
+        .and_then(bearer_token);
+    let accepted = presented.is_some_and(|token| key_matches(keys, token));
     if accepted {
         return next.run(req).await;
     }
     state.metrics.refuse(Refusal::Unauthorized);
     let id = req.extensions().get::<RequestId>().map(|r| r.0);
     ApiError::Unauthorized.to_problem(id).into_response()
+}
+
+/// The token of an `Authorization: Bearer <token>` value, whatever the scheme's case.
+fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, token) = value.trim().split_once(char::is_whitespace)?;
+    let token = token.trim();
+    (scheme.eq_ignore_ascii_case("bearer") && !token.is_empty()).then_some(token)
+}
+
+fn key_matches(keys: &[String], token: &str) -> bool {
+    use sha2::{Digest, Sha256};
+    let presented = Sha256::digest(token.as_bytes());
+    keys.iter()
+        .filter(|k| !k.trim().is_empty())
+        .fold(subtle::Choice::from(0), |any, k| {
+            any | Sha256::digest(k.trim().as_bytes())
+                .as_slice()
+                .ct_eq(presented.as_slice())
+        })
+        .into()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_bearer_scheme_is_case_insensitive_and_tokens_are_trimmed() {
+        for value in ["Bearer abc", "bearer abc", "BEARER   abc ", " Bearer\tabc"] {
+            assert_eq!(bearer_token(value), Some("abc"), "{value:?}");
+        }
+        for value in ["Basic abc", "Bearer", "Bearer   ", "Bearerabc"] {
+            assert_eq!(bearer_token(value), None, "{value:?}");
+        }
+    }
+
+    #[test]
+    fn keys_match_without_their_surrounding_spaces() {
+        let keys = vec![
+            " first-key-0123456789".to_string(),
+            "second-key-0123456789 ".into(),
+        ];
+        assert!(key_matches(&keys, "first-key-0123456789"));
+        assert!(key_matches(&keys, "second-key-0123456789"));
+        assert!(!key_matches(&keys, "second-key-012345678"));
+        assert!(!key_matches(&keys, ""));
+    }
 }

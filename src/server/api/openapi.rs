@@ -71,10 +71,35 @@ impl Modify for BearerKeys {
 impl ApiDoc {
     /// The document as pretty JSON with a trailing newline, exactly as committed.
     pub fn json() -> String {
-        let mut text = ApiDoc::openapi()
-            .to_pretty_json()
-            .expect("the OpenAPI document serialises");
+        let mut doc =
+            serde_json::to_value(ApiDoc::openapi()).expect("the OpenAPI document serialises");
+        exact_encodings(&mut doc);
+        let mut text = serde_json::to_string_pretty(&doc).expect("a JSON value serialises");
         text.push('\n');
         text
+    }
+}
+
+/// What the derive cannot say, so that a client generated from the document sends what the
+/// service accepts: the JSON `frame` is base64 of a JPEG or PNG (`contentEncoding`), and the
+/// single-frame form's `can` and `options` parts are JSON text (multipart `encoding`).
+fn exact_encodings(doc: &mut serde_json::Value) {
+    use serde_json::json;
+    if let Some(frame) = doc.pointer_mut("/components/schemas/PredictRequest/properties/frame") {
+        frame["contentEncoding"] = json!("base64");
+        frame["contentMediaType"] = json!("image/jpeg");
+    }
+    for route in ["/v1/predict", "/predict"] {
+        let pointer = format!(
+            "/paths/{}/post/requestBody/content/multipart~1form-data",
+            route.replace('/', "~1")
+        );
+        if let Some(form) = doc.pointer_mut(&pointer) {
+            form["encoding"] = json!({
+                "frame": {"contentType": "image/jpeg, image/png"},
+                "can": {"contentType": "application/json"},
+                "options": {"contentType": "application/json"},
+            });
+        }
     }
 }

@@ -176,6 +176,28 @@ fn field_path(path: &str, message: &str) -> String {
 }
 
 /// The JSON body of one item, its frame base64-decoded (size checked before decoding).
+/// Standard or URL-safe base64, padded or not, line-wrapped or not (MIME and PEM encoders wrap
+/// at 76 or 64 characters): what clients' encoders produce.
+fn decode_base64(encoded: &str) -> Result<Vec<u8>, base64::DecodeError> {
+    use base64::alphabet::{STANDARD, URL_SAFE};
+    use base64::engine::{DecodePaddingMode, GeneralPurpose, GeneralPurposeConfig};
+    let config =
+        GeneralPurposeConfig::new().with_decode_padding_mode(DecodePaddingMode::Indifferent);
+    let compact: String;
+    let text = if encoded.bytes().any(|b| b.is_ascii_whitespace()) {
+        compact = encoded
+            .chars()
+            .filter(|c| !c.is_ascii_whitespace())
+            .collect();
+        compact.as_str()
+    } else {
+        encoded
+    };
+    let url_safe = text.bytes().any(|b| b == b'-' || b == b'_');
+    let alphabet = if url_safe { &URL_SAFE } else { &STANDARD };
+    GeneralPurpose::new(alphabet, config).decode(text)
+}
+
 pub fn raw_from_json(req: PredictRequest, max_image_bytes: usize) -> Result<RawItem, ApiError> {
     let encoded = strip_data_url(&req.frame);
     if encoded.is_empty() {
@@ -189,8 +211,7 @@ pub fn raw_from_json(req: PredictRequest, max_image_bytes: usize) -> Result<RawI
             format!("the frame is about {decoded_len} bytes; the limit is {max_image_bytes}"),
         ));
     }
-    let frame = base64::engine::general_purpose::STANDARD
-        .decode(encoded)
+    let frame = decode_base64(encoded)
         .map_err(|e| ApiError::invalid("frame", format!("not valid base64: {e}")))?;
     Ok(RawItem {
         frame,
@@ -213,6 +234,31 @@ fn strip_data_url(frame: &str) -> &str {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn base64_in_every_common_form_decodes() {
+        let bytes: Vec<u8> = (0u8..=255).collect();
+        use base64::engine::general_purpose::{
+            STANDARD, STANDARD_NO_PAD, URL_SAFE, URL_SAFE_NO_PAD,
+        };
+        let standard = STANDARD.encode(&bytes);
+        let wrapped: String = standard
+            .as_bytes()
+            .chunks(76)
+            .map(|c| std::str::from_utf8(c).unwrap())
+            .collect::<Vec<_>>()
+            .join("\r\n");
+        for text in [
+            standard.clone(),
+            STANDARD_NO_PAD.encode(&bytes),
+            URL_SAFE.encode(&bytes),
+            URL_SAFE_NO_PAD.encode(&bytes),
+            wrapped,
+        ] {
+            assert_eq!(decode_base64(&text).unwrap(), bytes, "{text:.20}");
+        }
+        assert!(decode_base64("not base64 at all!").is_err());
+    }
 
     #[test]
     fn json_errors_name_the_nested_field() {
