@@ -45,3 +45,46 @@ fn an_unknown_dtype_is_a_clear_error() {
         .unwrap();
     assert!(format!("{err:#}").contains("vlm.dtype"), "{err:#}");
 }
+
+/// A prompt that overflows the model's context (4096 tokens for the embedded default) is the
+/// request's fault: a per-item invalid field (422 over HTTP), not a model failure, and the item
+/// beside it in the batch is answered.
+#[test]
+fn a_prompt_longer_than_the_context_is_invalid_input() {
+    use lkalert::model::{ItemError, ItemOptions, PreparedItem};
+    use std::sync::Arc;
+    let pack = default_pack().unwrap();
+    let factory = ModelFactory::load(&pack, &candle_core::Device::Cpu, 1).unwrap();
+    let mut pipeline = factory.build(0).unwrap();
+    let item = |prompt: String| PreparedItem {
+        request_id: uuid::Uuid::new_v4(),
+        frame: Arc::new(image::RgbImage::from_pixel(
+            64,
+            40,
+            image::Rgb([90, 100, 110]),
+        )),
+        can: lkalert::can::CanSnapshot::example(),
+        prompt,
+        options: ItemOptions {
+            guided: false,
+            return_guidance: false,
+            max_new_tokens: 2,
+        },
+        vehicle_id: None,
+    };
+    // The embedded pack's images are a few dozen tokens: the text overflows, so the CAN
+    // snapshot (what the text is rendered from) is named.
+    let long = "speed 17.076 ".repeat(3000);
+    let results = pipeline.run_batch(&[item(long), item("Will LKA fail?".into())]);
+    match &results[0] {
+        Err(ItemError::Invalid { field, reason }) => {
+            assert_eq!(field, "can");
+            assert!(
+                reason.contains("longer than the model's context"),
+                "{reason}"
+            );
+        }
+        other => panic!("expected an invalid frame, got {other:?}"),
+    }
+    assert!(results[1].is_ok(), "{:?}", results[1]);
+}

@@ -26,7 +26,7 @@ use crate::model::{
 use crate::pack::{LaneNetWeights, ModelPack, PackSource};
 use crate::vlm::config::Family;
 use crate::vlm::dtype;
-use crate::vlm::pipeline::{Request, Vlm};
+use crate::vlm::pipeline::{PromptTooLong, Request, Vlm};
 
 /// Weights shared by every worker (candle tensors are reference-counted and read-only).
 struct Shared {
@@ -161,7 +161,19 @@ fn run_batch(shared: &Shared, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, 
         .into_iter()
         .zip(guidance)
         .map(|(generation, g)| {
-            let generation = generation.map_err(|e| ItemError::Model(format!("{e:#}")))?;
+            let generation = generation.map_err(|e| match e.downcast_ref::<PromptTooLong>() {
+                // The request's fault: blame the part that makes most of the prompt, the frame
+                // (its image tokens) or the CAN snapshot (the rendered text).
+                Some(too_long) => ItemError::Invalid {
+                    field: if 2 * too_long.image_tokens > too_long.tokens {
+                        "frame".into()
+                    } else {
+                        "can".into()
+                    },
+                    reason: too_long.to_string(),
+                },
+                None => ItemError::Model(format!("{e:#}")),
+            })?;
             let probability = generation.yes_probability as f32;
             let parsed = parse_answer(&generation.text);
             Ok(ItemOutput {

@@ -13,7 +13,7 @@ use super::kernels::{axpy, dot, with_cpu_f32};
 
 /// Whether [`decode`] handles this query tensor (CPU, f32).
 pub fn runs_on(q: &Tensor) -> bool {
-    matches!(q.device(), Device::Cpu) && q.dtype() == DType::F32
+    matches!(q.device(), Device::Cpu) && q.dtype() == DType::F32 && super::kernels::fast()
 }
 
 /// `q (B, heads, 1, hd)` against the first `total` slots of `keys`/`values`

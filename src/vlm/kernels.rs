@@ -50,6 +50,20 @@ pub fn gemv_rows(w: &[f32], n: usize, k: usize, x: &[f32], m: usize, y: &mut [f3
 /// Lanes of the partial sums: four 16-wide accumulators keep an AVX-512 FMA pipeline full.
 const LANES: usize = 64;
 
+/// Whether the matrix-vector kernels run at full speed here: with fused multiply-add in
+/// hardware (on x86, AVX2+FMA; elsewhere assumed, as on aarch64). Without it `mul_add` is a
+/// library call per element, and candle's GEMM is the better path.
+pub fn fast() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        true
+    }
+}
+
 /// A dot product with a fixed summation order (on every CPU the same result): 64 strided
 /// partial sums, combined pairwise, then the tail.
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {

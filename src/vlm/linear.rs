@@ -9,13 +9,13 @@
 //! all activation rows instead.
 //!
 //! Row `i` of the output depends only on row `i` of the input (the same dot products in the same
-//! order whatever the batch), so a prompt decoded in a batch gets bit-for-bit the tokens it gets
-//! alone.
+//! order whatever the batch), so a prompt decoded in a batch of up to [`GEMV_MAX_ROWS`] gets
+//! bit-for-bit the tokens it gets alone (larger decoding batches start on the GEMM path).
 
 use anyhow::Result;
 use candle_core::{DType, Device, Module, Tensor};
 
-use super::kernels::{gemv_rows, with_cpu_f32};
+use super::kernels::{self, gemv_rows, with_cpu_f32};
 
 /// Up to this many activation rows, the CPU uses the matrix-vector path: past it the weights are
 /// re-used enough that a blocked GEMM wins.
@@ -42,7 +42,9 @@ impl Linear {
         matches!(x.device(), Device::Cpu)
             && x.dtype() == DType::F32
             && self.inner.weight().dtype() == DType::F32
-            && rows <= GEMV_MAX_ROWS
+            && self.inner.weight().is_contiguous()
+            && (1..=GEMV_MAX_ROWS).contains(&rows)
+            && kernels::fast()
     }
 
     fn forward_gemv(&self, x: &Tensor) -> Result<Tensor> {

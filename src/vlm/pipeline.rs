@@ -39,6 +39,16 @@ pub struct Generation {
     pub timings: StageTimings,
 }
 
+/// A request's prompt (its images' tokens and its text) does not fit the model's context: the
+/// request's fault, not the model's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the prompt has {tokens} tokens ({image_tokens} of them for images), longer than the model's context of {context}")]
+pub struct PromptTooLong {
+    pub tokens: usize,
+    pub image_tokens: usize,
+    pub context: usize,
+}
+
 pub struct Vlm {
     model: Qwen2Vl,
     dtype: DtypePlan,
@@ -205,10 +215,17 @@ impl Vlm {
     fn check_fits(&self, prompt: PromptInput) -> Result<PromptInput> {
         let context = self.model.max_context();
         if prompt.input_ids.len() > context {
-            bail!(
-                "the prompt has {} tokens, longer than the model's context of {context}",
-                prompt.input_ids.len()
-            );
+            let image_token = self.model.config.image_token_id;
+            return Err(PromptTooLong {
+                tokens: prompt.input_ids.len(),
+                image_tokens: prompt
+                    .input_ids
+                    .iter()
+                    .filter(|&&t| t == image_token)
+                    .count(),
+                context,
+            }
+            .into());
         }
         Ok(prompt)
     }

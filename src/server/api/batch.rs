@@ -57,7 +57,7 @@ async fn predict_many(
     req: Request,
 ) -> Result<BatchResponse, ApiError> {
     let received = Instant::now();
-    let _body = state.body_budget.admit(req.headers())?;
+    let body = state.body_budget.admit(req.headers())?;
     let max = state.config.max_batch_items;
     let max_image = state.config.max_image_bytes;
     let check_count = |n: usize| {
@@ -74,7 +74,12 @@ async fn predict_many(
     let latest = |asked: &mut dyn Iterator<Item = Option<u64>>| -> Result<Instant, ApiError> {
         let mut latest = received;
         for ms in asked {
-            latest = latest.max(received + state.validator.deadline(ms).unwrap_or_default());
+            // An invalid deadline is that item's 422 later; here it counts as the default.
+            let budget = state
+                .validator
+                .deadline(ms)
+                .or_else(|_| state.validator.deadline(None));
+            latest = latest.max(received + budget.unwrap_or_default());
         }
         Ok(latest)
     };
@@ -123,6 +128,8 @@ async fn predict_many(
         .map(|r| r.map(|raw| to_prepare.push((raw, uuid::Uuid::new_v4()))))
         .collect();
     let mut prepared = prepare_blocking(state, to_prepare).await?.into_iter();
+    // The body's bytes are gone once decoded; what waits now is bounded by the queue.
+    drop(body);
     let decode_ms = ms_between(decode_started, Instant::now()) / n as f64;
 
     let mut pending = Vec::with_capacity(n);

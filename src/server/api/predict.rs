@@ -125,13 +125,15 @@ async fn predict_one(
     req: Request,
 ) -> Result<PredictResponse, ApiError> {
     let received = Instant::now();
-    let _body = state.body_budget.admit(req.headers())?;
+    let body = state.body_budget.admit(req.headers())?;
     let incoming = within_body_timeout(state, received, read_single(state, req)).await?;
     let deadline = received + state.validator.deadline(incoming.deadline_ms())?;
     let mut slot = reserve(state, 1, deadline)?;
     let raw = incoming.into_raw(state.config.max_image_bytes)?;
     let decode_started = Instant::now();
     let mut prepared = prepare_blocking(state, vec![(raw, id.0)]).await?;
+    // The body's bytes are gone once decoded; what waits now is bounded by the queue.
+    drop(body);
     let prepared = prepared.remove(0)?;
     let decode_ms = ms_between(decode_started, Instant::now());
     let (echo, answer) = submit(state, &mut slot, prepared, received);

@@ -104,12 +104,13 @@ impl WorkerPool {
     }
 
     fn set_alive(&self, delta: isize) {
-        let now = if delta >= 0 {
-            self.alive.fetch_add(delta as usize, Ordering::SeqCst) + delta as usize
+        if delta >= 0 {
+            self.alive.fetch_add(delta as usize, Ordering::SeqCst);
         } else {
-            self.alive.fetch_sub((-delta) as usize, Ordering::SeqCst) - (-delta) as usize
-        };
-        self.metrics.workers_alive.set(now as i64);
+            self.alive.fetch_sub((-delta) as usize, Ordering::SeqCst);
+        }
+        // From a fresh read, so two workers changing it at once cannot leave it stale.
+        self.metrics.workers_alive.set(self.alive() as i64);
     }
 
     fn spawn(self: Arc<Self>, id: usize, pipeline: Box<dyn Pipeline>) -> std::io::Result<()> {
@@ -147,6 +148,9 @@ impl WorkerPool {
     }
 
     fn run(self: Arc<Self>, id: usize, mut pipeline: Box<dyn Pipeline>) {
+        // Counted out however the thread ends, a panic outside the pipeline included, so
+        // `/healthz` never reports a worker that is gone.
+        let _alive = Alive(&self);
         let policy = self.policy;
         let cost = |n| self.cost.batch_cost(n).unwrap_or_default();
         while let Some(jobs) = self
@@ -157,7 +161,6 @@ impl WorkerPool {
                 break;
             }
         }
-        self.set_alive(-1);
     }
 
     /// Builds a fresh pipeline after a panic; false (and the worker exits) when it cannot.
@@ -185,7 +188,13 @@ impl WorkerPool {
         self.set_running(id, Some((items.len(), started)));
         let result = catch_unwind(AssertUnwindSafe(|| pipeline.run_batch(items)));
         self.set_running(id, None);
-        self.cost.observe(items.len(), started.elapsed());
+        // Only work that ran teaches the cost: a fast failure would make the model look faster
+        // than it is and admit too much.
+        if let Ok(results) = &result {
+            if results.len() == items.len() && !failed_whole(results) {
+                self.cost.observe(items.len(), started.elapsed());
+            }
+        }
         match result {
             Ok(results) => Outcome::Ran(fit_results(results, items.len())),
             Err(_) => Outcome::Panicked,
@@ -355,6 +364,14 @@ fn failed_whole(results: &[Result<ItemOutput, ItemError>]) -> bool {
     results
         .iter()
         .all(|r| matches!(r, Err(ItemError::Model(_))))
+}
+
+struct Alive<'a>(&'a WorkerPool);
+
+impl Drop for Alive<'_> {
+    fn drop(&mut self) {
+        self.0.set_alive(-1);
+    }
 }
 
 struct Waiting {

@@ -204,7 +204,8 @@ pub fn raw_from_json(req: PredictRequest, max_image_bytes: usize) -> Result<RawI
         return Err(ApiError::invalid("frame", "the frame is empty"));
     }
     // base64 grows 3 bytes to 4: refuse an oversized frame before decoding it.
-    let decoded_len = encoded.len() / 4 * 3;
+    let symbols = encoded.bytes().filter(|b| !b.is_ascii_whitespace()).count();
+    let decoded_len = symbols / 4 * 3;
     if decoded_len > max_image_bytes + 3 {
         return Err(ApiError::too_large(
             "frame",
