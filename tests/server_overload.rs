@@ -122,12 +122,25 @@ async fn with_no_live_worker_requests_are_refused_at_once_and_healthz_fails() {
             .status(),
         200
     );
-    // The pipeline panics and cannot be rebuilt: the only worker stops.
+    // The pipeline panics and cannot be rebuilt: the only worker stops. A request queued behind
+    // the failing one (its deadline a minute away) is answered at once, not left to time out.
     *s.controls.build_limit.lock().unwrap() = Some(1);
-    let r = s
-        .post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE))
-        .await;
-    expect_problem(r, 500, None).await;
+    s.controls.hold();
+    let s = std::sync::Arc::new(s);
+    let failing = {
+        let (s, body) = (std::sync::Arc::clone(&s), json_body(sample, PANIC_VEHICLE));
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await })
+    };
+    s.controls.wait_batches_started(1).await;
+    let behind = {
+        let (s, body) = (std::sync::Arc::clone(&s), json_body(sample, "behind"));
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await })
+    };
+    wait_until(|| s.server.state.engine.queue_occupancy() == 1).await;
+    s.controls.release();
+    expect_problem(failing.await.unwrap(), 500, None).await;
+    let problem = expect_problem(behind.await.unwrap(), 503, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:no-workers");
     wait_until(|| s.server.state.engine.workers_alive() == 0).await;
 
     let r = s
@@ -158,7 +171,7 @@ async fn with_no_live_worker_requests_are_refused_at_once_and_healthz_fails() {
     assert_eq!(metric(&text, "lkalert_workers_alive"), 0.0);
     assert_eq!(
         metric(&text, "lkalert_refusals_total{reason=\"no_workers\"}"),
-        1.0
+        2.0
     );
 }
 

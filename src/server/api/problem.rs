@@ -82,6 +82,9 @@ pub enum ApiError {
     WorkerPanic { batch_request_ids: Vec<Uuid> },
     #[error("{detail}")]
     Model { detail: String },
+    /// A bug in the service itself (a handler panicked), not in the model or the request.
+    #[error("{detail}")]
+    Internal { detail: String },
 }
 
 impl ApiError {
@@ -131,7 +134,7 @@ impl ApiError {
             | ApiError::NoWorkers { .. }
             | ApiError::BodyBudget { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
-            ApiError::WorkerPanic { .. } | ApiError::Model { .. } => {
+            ApiError::WorkerPanic { .. } | ApiError::Model { .. } | ApiError::Internal { .. } => {
                 StatusCode::INTERNAL_SERVER_ERROR
             }
         }
@@ -177,6 +180,7 @@ impl ApiError {
             ApiError::DeadlineExceeded => ("deadline-exceeded", "Deadline exceeded"),
             ApiError::WorkerPanic { .. } => ("model-panic", "The model failed"),
             ApiError::Model { .. } => ("model-error", "The model failed"),
+            ApiError::Internal { .. } => ("internal-error", "Internal error"),
         }
     }
 
@@ -223,6 +227,7 @@ impl From<JobError> for ApiError {
     fn from(e: JobError) -> Self {
         match e {
             JobError::DeadlineExceeded => ApiError::DeadlineExceeded,
+            JobError::NoWorkers => ApiError::NoWorkers { retry_after_s: 1 },
             JobError::WorkerPanic { batch_request_ids } => {
                 ApiError::WorkerPanic { batch_request_ids }
             }

@@ -45,8 +45,24 @@ pub fn router(state: Arc<AppState>) -> Router {
 /// A bug in a handler answers 500 as a problem document instead of dropping the connection.
 fn handler_panicked(_: Box<dyn std::any::Any + Send + 'static>) -> Response {
     tracing::error!("a request handler panicked");
-    ApiError::Model {
+    ApiError::Internal {
         detail: "internal error while handling the request".into(),
     }
     .into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_handler_panic_is_an_internal_error_not_a_model_error() {
+        let response = handler_panicked(Box::new("boom"));
+        assert_eq!(response.status(), 500);
+        let body = axum::body::to_bytes(response.into_body(), 1 << 16)
+            .await
+            .unwrap();
+        let problem: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(problem["type"], "urn:lkalert:problem:internal-error");
+    }
 }

@@ -15,6 +15,9 @@ pub enum JobError {
     /// The deadline passed while the job waited; it was not started.
     #[error("the deadline passed before a worker could start this request")]
     DeadlineExceeded,
+    /// The last model worker stopped while this job waited: nothing will run it.
+    #[error("no model worker is alive")]
+    NoWorkers,
     /// The model panicked on this job, run alone (after its batch failed).
     #[error("the model failed on this request")]
     WorkerPanic {

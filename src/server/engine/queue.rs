@@ -108,6 +108,14 @@ impl<T> JobQueue<T> {
         })
     }
 
+    /// Takes every queued item out (reserved places stay reserved).
+    pub fn drain(&self) -> Vec<T> {
+        let mut s = self.lock();
+        let items = std::mem::take(&mut s.items);
+        self.publish(&s);
+        items
+    }
+
     /// Stops new reservations. Reservations already held can still be filled, and workers keep
     /// popping until the queue is empty and nothing is reserved.
     pub fn close(&self) {

@@ -370,7 +370,16 @@ struct Alive<'a>(&'a WorkerPool);
 
 impl Drop for Alive<'_> {
     fn drop(&mut self) {
-        self.0.set_alive(-1);
+        let pool = self.0;
+        pool.set_alive(-1);
+        // The last worker gone: what waits would only time out. Answer it now (new work is
+        // refused at admission while no worker is alive). A drained queue at shutdown is
+        // empty, so this answers nothing then.
+        if pool.alive() == 0 {
+            for job in pool.queue.drain() {
+                let _ = job.reply.send(Err(JobError::NoWorkers));
+            }
+        }
     }
 }
 
