@@ -1,6 +1,11 @@
 //! Admission on the expected wait: a request that cannot be answered by its deadline is
 //! refused at once (503 with a `Retry-After` from the backlog), before its frame is decoded,
 //! instead of waiting in the queue for a 504 while it delays the work behind it.
+//!
+//! The estimate places a request behind everything queued now. The queue is earliest deadline
+//! first, so later arrivals with nearer deadlines can still pass a request that had slack; if
+//! that makes it late, the batcher answers it 504 without running it. The estimate is a mean,
+//! too: the benchmark in BENCHMARKS.md ("Overload") counts the 504s that remain.
 
 use std::time::Duration;
 
