@@ -44,12 +44,12 @@ fn parse_args() -> Result<Args> {
         let mut value = || it.next().with_context(|| format!("{flag} needs a value"));
         match flag.as_str() {
             "--model" => args.model = PathBuf::from(value()?),
-            "--dtype" => args.dtypes.push(match value()?.as_str() {
-                "f32" => DType::F32,
-                "bf16" => DType::BF16,
-                "f16" => DType::F16,
-                other => bail!("unknown dtype {other}"),
-            }),
+            "--dtype" => {
+                let name = value()?;
+                let dtype = lkalert::vlm::dtype::parse(&name)
+                    .with_context(|| format!("unknown dtype {name}"))?;
+                args.dtypes.push(dtype);
+            }
             "--batch" => args.batches.push(value()?.parse()?),
             "--steps" => args.steps = value()?.parse()?,
             "--repeats" => args.repeats = value()?.parse()?,

@@ -307,6 +307,68 @@ impl ContextEmbedding {
     }
 }
 
+/// The semantic branch's layout, shared by both implementations of the network: the stem, the
+/// gather-expansion layers of stages 3–5 (`_build_semantic_branch_hyper_params`: a stride-2
+/// block, then stride-1 repeats) and the context embedding, with their weight prefixes.
+pub(crate) struct SemanticPlan {
+    pub stem_channels: usize,
+    pub expand: usize,
+    pub layers: Vec<GeLayer>,
+    /// Channels into the context embedding (the last layer's output).
+    pub out_channels: usize,
+}
+
+/// One gather-expansion layer of the semantic branch.
+pub(crate) struct GeLayer {
+    pub prefix: String,
+    pub c_in: usize,
+    pub c_out: usize,
+    pub stride: usize,
+}
+
+impl SemanticPlan {
+    pub const STEM: &'static str = "stage_1/se_block_1_repeat_1/stem_block";
+    pub const CONTEXT: &'static str = "stage_5/ce_block_3_repeat_1/context_embedding_block";
+
+    pub fn new(cfg: &NetworkConfig) -> Self {
+        let c1 = (64.0 * cfg.semantic_channel_lambda) as usize;
+        let c3 = (128.0 * cfg.semantic_channel_lambda) as usize;
+        let mut layers = Vec::new();
+        let mut c_in = c1;
+        // (stage, output channels, stride-1 repeats).
+        for (stage, c_out, repeats) in [
+            ("stage_3", c3, 1),
+            ("stage_4", 2 * c3, 1),
+            ("stage_5", 4 * c3, 3),
+        ] {
+            let prefix = |block: usize, repeat: usize| {
+                format!("{stage}/ge_block_{block}_repeat_{repeat}/gather_expansion_block")
+            };
+            layers.push(GeLayer {
+                prefix: prefix(1, 1),
+                c_in,
+                c_out,
+                stride: 2,
+            });
+            for r in 0..repeats {
+                layers.push(GeLayer {
+                    prefix: prefix(2, r + 1),
+                    c_in: c_out,
+                    c_out,
+                    stride: 1,
+                });
+            }
+            c_in = c_out;
+        }
+        Self {
+            stem_channels: c1,
+            expand: cfg.ge_expand_ratio,
+            layers,
+            out_channels: c_in,
+        }
+    }
+}
+
 /// Semantic branch: stem, GE stages 3–5, context embedding; 1/32 resolution, 128 channels.
 struct SemanticBranch {
     stem: Stem,
@@ -316,33 +378,16 @@ struct SemanticBranch {
 
 impl SemanticBranch {
     fn new(vb: &Weights, cfg: &NetworkConfig) -> Result<Self> {
-        let c1 = (64.0 * cfg.semantic_channel_lambda) as usize;
-        let c3 = (128.0 * cfg.semantic_channel_lambda) as usize;
-        let stem = Stem::new(&vb.pp("stage_1/se_block_1_repeat_1/stem_block"), c1)?;
-        let e = cfg.ge_expand_ratio;
-        let mut layers = vec![];
-        let mut c_in = c1;
-        // (stage, output channels, stride-1 repeats) from `_build_semantic_branch_hyper_params`.
-        for (stage, c_out, repeats) in [
-            ("stage_3", c3, 1),
-            ("stage_4", 2 * c3, 1),
-            ("stage_5", 4 * c3, 3),
-        ] {
-            let ge = |block: usize, repeat: usize| {
-                vb.pp(stage)
-                    .pp(&format!("ge_block_{block}_repeat_{repeat}"))
-                    .pp("gather_expansion_block")
-            };
-            layers.push(GatherExpansion::new(&ge(1, 1), c_in, c_out, e, 2)?);
-            for r in 0..repeats {
-                layers.push(GatherExpansion::new(&ge(2, r + 1), c_out, c_out, e, 1)?);
-            }
-            c_in = c_out;
-        }
-        let context = ContextEmbedding::new(
-            &vb.pp("stage_5/ce_block_3_repeat_1/context_embedding_block"),
-            c_in,
-        )?;
+        let plan = SemanticPlan::new(cfg);
+        let stem = Stem::new(&vb.pp(SemanticPlan::STEM), plan.stem_channels)?;
+        let layers = plan
+            .layers
+            .iter()
+            .map(|l| {
+                GatherExpansion::new(&vb.pp(&l.prefix), l.c_in, l.c_out, plan.expand, l.stride)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let context = ContextEmbedding::new(&vb.pp(SemanticPlan::CONTEXT), plan.out_channels)?;
         Ok(Self {
             stem,
             layers,

@@ -11,9 +11,9 @@ use rayon::prelude::*;
 
 use super::kernels::{axpy, dot, with_cpu_f32};
 
-/// Whether [`decode`] handles this query tensor (CPU, f32).
-pub fn runs_on(q: &Tensor) -> bool {
-    matches!(q.device(), Device::Cpu) && q.dtype() == DType::F32 && super::kernels::fast()
+/// Whether [`decode`] handles queries on this device in this dtype (CPU, f32, hardware FMA).
+pub fn handles(device: &Device, dtype: DType) -> bool {
+    matches!(device, Device::Cpu) && dtype == DType::F32 && super::kernels::fast()
 }
 
 /// `q (B, heads, 1, hd)` against the first `total` slots of `keys`/`values`
@@ -91,11 +91,7 @@ fn attend(q: &[f32], k: &[f32], v: &[f32], valid: &[bool], scale: f32, out: &mut
 mod tests {
     use super::*;
 
-    fn values(n: usize, seed: usize) -> Vec<f32> {
-        (0..n)
-            .map(|i| ((i * 2654435761 + seed * 131) % 1000) as f32 / 500.0 - 1.0)
-            .collect()
-    }
+    use crate::vlm::kernels::test_values as values;
 
     /// The matrix form with K/V repeated per query head, as transformers computes it.
     fn reference(

@@ -157,6 +157,14 @@ fn axpy_portable(a: f32, x: &[f32], y: &mut [f32]) {
     }
 }
 
+/// Deterministic values in [-1, 1) for the kernels' tests, varied by `seed`.
+#[cfg(test)]
+pub fn test_values(n: usize, seed: usize) -> Vec<f32> {
+    (0..n)
+        .map(|i| ((i * 2654435761 + seed * 131) % 1000) as f32 / 500.0 - 1.0)
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

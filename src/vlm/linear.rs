@@ -86,11 +86,7 @@ impl Module for Linear {
 mod tests {
     use super::*;
 
-    fn values(n: usize, seed: usize) -> Vec<f32> {
-        (0..n)
-            .map(|i| ((i * 2654435761 + seed * 97) % 1000) as f32 / 500.0 - 1.0)
-            .collect()
-    }
+    use crate::vlm::kernels::test_values as values;
 
     #[test]
     fn gemv_path_matches_candle_matmul() -> Result<()> {

@@ -130,7 +130,7 @@ impl Attention {
         cache.append(&k, &v, past)?;
         let total = past + l;
         let scale = (self.head_dim as f64).powf(-0.5);
-        let out = if l == 1 && attention::runs_on(&q) {
+        let out = if l == 1 && attention::handles(q.device(), q.dtype()) {
             // Decoding: one query per head against the cache, read in place.
             attention::decode(&q, cache.keys(), cache.values(), total, key_valid, scale)?
         } else {
@@ -383,7 +383,12 @@ impl TextModel {
         for (row, v) in cache.key_valid.iter_mut().zip(valid) {
             row.extend_from_slice(v);
         }
-        let mask = self.attention_mask(&cache.key_valid, past, l)?;
+        // A decoding step on the CPU reads `key_valid` directly (`attention::decode`).
+        let mask = if l == 1 && attention::handles(&self.device, self.dtype) {
+            None
+        } else {
+            self.attention_mask(&cache.key_valid, past, l)?
+        };
         let (cos, sin) = self.rope.cos_sin(positions, self.dtype, &self.device)?;
         let mut xs = embeds.clone();
         for (layer, kv) in self.layers.iter().zip(cache.layers.iter_mut()) {

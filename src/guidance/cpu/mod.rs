@@ -12,7 +12,7 @@ pub mod kernels;
 use anyhow::Result;
 use candle_core::Tensor;
 
-use super::network::{NetworkConfig, BN_EPS};
+use super::network::{NetworkConfig, SemanticPlan, BN_EPS};
 use super::weights::Weights;
 use kernels::{
     add_per_frame, concat_channels, pool_same, resize_affine_relu_project, resize_bilinear_legacy,
@@ -261,32 +261,16 @@ struct SemanticBranch {
 
 impl SemanticBranch {
     fn new(vb: &Weights, cfg: &NetworkConfig) -> Result<Self> {
-        let c1 = (64.0 * cfg.semantic_channel_lambda) as usize;
-        let c3 = (128.0 * cfg.semantic_channel_lambda) as usize;
-        let stem = Stem::new(&vb.pp("stage_1/se_block_1_repeat_1/stem_block"), c1)?;
-        let e = cfg.ge_expand_ratio;
-        let mut layers = vec![];
-        let mut c_in = c1;
-        for (stage, c_out, repeats) in [
-            ("stage_3", c3, 1),
-            ("stage_4", 2 * c3, 1),
-            ("stage_5", 4 * c3, 3),
-        ] {
-            let ge = |block: usize, repeat: usize| {
-                vb.pp(stage)
-                    .pp(&format!("ge_block_{block}_repeat_{repeat}"))
-                    .pp("gather_expansion_block")
-            };
-            layers.push(GatherExpansion::new(&ge(1, 1), c_in, c_out, e, 2)?);
-            for r in 0..repeats {
-                layers.push(GatherExpansion::new(&ge(2, r + 1), c_out, c_out, e, 1)?);
-            }
-            c_in = c_out;
-        }
-        let context = ContextEmbedding::new(
-            &vb.pp("stage_5/ce_block_3_repeat_1/context_embedding_block"),
-            c_in,
-        )?;
+        let plan = SemanticPlan::new(cfg);
+        let stem = Stem::new(&vb.pp(SemanticPlan::STEM), plan.stem_channels)?;
+        let layers = plan
+            .layers
+            .iter()
+            .map(|l| {
+                GatherExpansion::new(&vb.pp(&l.prefix), l.c_in, l.c_out, plan.expand, l.stride)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let context = ContextEmbedding::new(&vb.pp(SemanticPlan::CONTEXT), plan.out_channels)?;
         Ok(Self {
             stem,
             layers,
