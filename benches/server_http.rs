@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use base64::Engine as _;
 use lkalert::can::{Clip, PromptTemplate};
 use lkalert::model::{
-    ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings,
+    ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings, Wanted,
 };
 use lkalert::server::config::ServerConfig;
 use lkalert::server::RunningServer;
@@ -58,7 +58,11 @@ impl PipelineFactory for FixedCost {
 }
 
 impl Pipeline for FixedCost {
-    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+    fn run_batch(
+        &mut self,
+        batch: &[PreparedItem],
+        _wanted: Wanted<'_>,
+    ) -> Vec<Result<ItemOutput, ItemError>> {
         std::thread::sleep(self.cost(batch.len()));
         batch
             .iter()

@@ -46,7 +46,11 @@ impl PipelineFactory for Instant0 {
 }
 
 impl Pipeline for Instant0 {
-    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+    fn run_batch(
+        &mut self,
+        batch: &[PreparedItem],
+        _wanted: lkalert::model::Wanted<'_>,
+    ) -> Vec<Result<ItemOutput, ItemError>> {
         batch
             .iter()
             .map(|_| {

@@ -113,6 +113,34 @@ pub enum ItemError {
     /// The model failed (the service answers 500).
     #[error("model failure: {0}")]
     Model(String),
+    /// Nobody waited for the answer any more (see [`Wanted`]), so the item was dropped from
+    /// its batch before it finished.
+    #[error("dropped from its batch: nobody waits for the answer any more")]
+    Cancelled,
+}
+
+/// Which items of a running batch someone still waits for: the pipeline asks between its
+/// stages and between decoding steps and drops an item nobody wants any more (its deadline
+/// passed, its client left), as vLLM and TGI abort sequences, answering it
+/// [`ItemError::Cancelled`]. The other items are not affected: a row's answer does not depend
+/// on the rows beside it.
+#[derive(Clone, Copy)]
+pub struct Wanted<'a>(Option<&'a (dyn Fn(usize) -> bool + Sync)>);
+
+impl<'a> Wanted<'a> {
+    /// Every item, to the end (evaluation, tools).
+    pub fn all() -> Self {
+        Wanted(None)
+    }
+
+    /// Item `i` of the batch is wanted while `still(i)` is true.
+    pub fn when(still: &'a (dyn Fn(usize) -> bool + Sync)) -> Self {
+        Wanted(Some(still))
+    }
+
+    pub fn contains(&self, item: usize) -> bool {
+        self.0.is_none_or(|still| still(item))
+    }
 }
 
 /// Describes what is loaded (the service shows it at `GET /v1/model` and in every answer).
@@ -150,9 +178,14 @@ pub struct ModelInfo {
 
 /// One worker's model.
 pub trait Pipeline: Send {
-    /// Runs one batch. Returns exactly one result per item, in order. A panic here is caught by
-    /// the engine, answers every item of the batch with 500, and the worker is replaced.
-    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>>;
+    /// Runs one batch. Returns exactly one result per item, in order; an item that `wanted`
+    /// stops containing may be answered [`ItemError::Cancelled`] instead of finishing. A panic
+    /// here is caught by the engine, which re-runs the batch's items one by one.
+    fn run_batch(
+        &mut self,
+        batch: &[PreparedItem],
+        wanted: Wanted<'_>,
+    ) -> Vec<Result<ItemOutput, ItemError>>;
 }
 
 /// The loaded model, making a pipeline for each worker.

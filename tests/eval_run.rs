@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex};
 use lkalert::can::{Clip, PromptTemplate};
 use lkalert::eval::{self, EvalOptions, FrameSelection, OpenLkaOptions, Sample};
 use lkalert::model::{
-    ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings,
+    ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings, Wanted,
 };
 use serde_json::Value;
 
@@ -57,7 +57,11 @@ impl<M: TestModel> PipelineFactory for Factory<M> {
 struct Worker<M>(Arc<M>);
 
 impl<M: TestModel> Pipeline for Worker<M> {
-    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+    fn run_batch(
+        &mut self,
+        batch: &[PreparedItem],
+        _wanted: Wanted<'_>,
+    ) -> Vec<Result<ItemOutput, ItemError>> {
         self.0.answer(batch)
     }
 }

@@ -51,7 +51,7 @@ fn an_unknown_dtype_is_a_clear_error() {
 /// beside it in the batch is answered.
 #[test]
 fn a_prompt_longer_than_the_context_is_invalid_input() {
-    use lkalert::model::{ItemError, ItemOptions, PreparedItem};
+    use lkalert::model::{ItemError, ItemOptions, PreparedItem, Wanted};
     use std::sync::Arc;
     let pack = default_pack().unwrap();
     let factory = ModelFactory::load(&pack, &candle_core::Device::Cpu, 1).unwrap();
@@ -75,7 +75,7 @@ fn a_prompt_longer_than_the_context_is_invalid_input() {
     // The embedded pack's images are a few dozen tokens: the text overflows, so the CAN
     // snapshot (what the text is rendered from) is named.
     let long = "speed 17.076 ".repeat(3000);
-    let results = pipeline.run_batch(&[item(long), item("Will LKA fail?".into())]);
+    let results = pipeline.run_batch(&[item(long), item("Will LKA fail?".into())], Wanted::all());
     match &results[0] {
         Err(ItemError::Invalid { field, reason }) => {
             assert_eq!(field, "can");

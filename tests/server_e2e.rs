@@ -204,7 +204,11 @@ fn expected_in_process(samples: &[Sample]) -> Vec<(f32, String)> {
                 },
                 vehicle_id: None,
             };
-            let out = pipeline.run_batch(&[item]).pop().unwrap().unwrap();
+            let out = pipeline
+                .run_batch(&[item], lkalert::model::Wanted::all())
+                .pop()
+                .unwrap()
+                .unwrap();
             (out.probability, out.raw_text)
         })
         .collect()

@@ -246,3 +246,63 @@ async fn bodies_in_flight_are_bounded_in_memory() {
         .await;
     assert_eq!(r.status(), 200);
 }
+
+/// Work already running is dropped from its batch once nobody waits for it (its deadline passed,
+/// or its client left), and the worker moves on. The test pipeline, like the real one between
+/// decoding steps, asks which items are still wanted while it is held; without the drop, the
+/// held batch would never end and the request behind it never run.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn running_work_nobody_waits_for_is_dropped_and_the_worker_moves_on() {
+    let s = std::sync::Arc::new(TestServer::start(one_worker()).await);
+    let sample = &samples(CLIP, 1)[0];
+    s.controls
+        .drop_unwanted
+        .store(true, std::sync::atomic::Ordering::SeqCst);
+    s.controls.hold();
+
+    // Its deadline passes while it runs: 504, and it is dropped.
+    let mut body = json_body(sample, "late");
+    body["deadline_ms"] = json!(300);
+    let r = s.post_json("/v1/predict", &body).await;
+    let problem = expect_problem(r, 504, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:deadline-exceeded");
+    wait_until(|| {
+        s.controls
+            .items_dropped
+            .load(std::sync::atomic::Ordering::SeqCst)
+            == 1
+    })
+    .await;
+
+    // Its client gives up while it runs (the HTTP request is dropped): dropped too.
+    let mut body = json_body(sample, "gone");
+    body["deadline_ms"] = json!(60_000);
+    let gone = {
+        let s = std::sync::Arc::clone(&s);
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await })
+    };
+    s.controls.wait_batches_started(2).await;
+    gone.abort();
+    wait_until(|| {
+        s.controls
+            .items_dropped
+            .load(std::sync::atomic::Ordering::SeqCst)
+            == 2
+    })
+    .await;
+
+    // The worker is free again: the next request runs once the pipeline is released.
+    let next = {
+        let s = std::sync::Arc::clone(&s);
+        let body = json_body(sample, "next");
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+    s.controls.wait_batches_started(3).await;
+    s.controls.release();
+    assert_eq!(next.await.unwrap(), 200);
+    let text = s.metrics().await;
+    for (reason, n) in [("deadline", 1.0), ("client_gone", 1.0)] {
+        let series = format!("lkalert_dropped_while_running_total{{reason=\"{reason}\"}}");
+        assert_eq!(metric(&text, &series), n, "{series}");
+    }
+}

@@ -15,7 +15,7 @@ use super::metrics::{ClassMetrics, ConfusionMatrix, TextScorer, TextScores};
 use crate::can::PromptTemplate;
 use crate::model::{
     parse_answer, ItemError, ItemOptions, ItemOutput, ModelInfo, Pipeline, PipelineFactory,
-    PreparedItem,
+    PreparedItem, Wanted,
 };
 
 /// How to run an evaluation.
@@ -189,7 +189,9 @@ fn run_batch(
     factory: &dyn PipelineFactory,
     items: &[PreparedItem],
 ) -> Result<Vec<Result<ItemOutput, ItemError>>> {
-    match std::panic::catch_unwind(AssertUnwindSafe(|| pipeline.run_batch(items))) {
+    match std::panic::catch_unwind(AssertUnwindSafe(|| {
+        pipeline.run_batch(items, Wanted::all())
+    })) {
         Ok(outputs) => Ok(outputs),
         Err(panic) => {
             let message = panic

@@ -21,12 +21,12 @@ use image::{DynamicImage, ImageFormat, RgbImage};
 use crate::guidance::{self, Guidance, LaneNet, Style};
 use crate::model::{
     parse_answer, GuidanceOutput, GuidanceSummary, ItemError, ItemOutput, ModelInfo, Pipeline,
-    PipelineFactory, PreparedItem, StageTimings,
+    PipelineFactory, PreparedItem, StageTimings, Wanted,
 };
 use crate::pack::{LaneNetWeights, ModelPack, PackSource};
 use crate::vlm::config::Family;
 use crate::vlm::dtype;
-use crate::vlm::pipeline::{PromptTooLong, Request, Vlm};
+use crate::vlm::pipeline::{Cancelled, PromptTooLong, Request, Vlm};
 
 /// Weights shared by every worker (candle tensors are reference-counted and read-only).
 struct Shared {
@@ -115,9 +115,13 @@ pub struct ModelWorker {
 }
 
 impl Pipeline for ModelWorker {
-    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+    fn run_batch(
+        &mut self,
+        batch: &[PreparedItem],
+        wanted: Wanted<'_>,
+    ) -> Vec<Result<ItemOutput, ItemError>> {
         let shared = &self.shared;
-        self.pool.install(|| run_batch(shared, batch))
+        self.pool.install(|| run_batch(shared, batch, wanted))
     }
 }
 
@@ -128,9 +132,15 @@ struct ItemGuidance {
     output: GuidanceOutput,
 }
 
-fn run_batch(shared: &Shared, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+fn run_batch(
+    shared: &Shared,
+    batch: &[PreparedItem],
+    wanted: Wanted<'_>,
+) -> Vec<Result<ItemOutput, ItemError>> {
     let started = Instant::now();
-    let guidance = match guidance_stage(shared, batch) {
+    // Fixed here, so an item that guidance skipped is never run without its masks.
+    let wanted_at_start: Vec<bool> = (0..batch.len()).map(|i| wanted.contains(i)).collect();
+    let guidance = match guidance_stage(shared, batch, &wanted_at_start) {
         Ok(g) => g,
         Err(e) => {
             let error = ItemError::Model(format!("LaneNet guidance failed: {e:#}"));
@@ -155,12 +165,18 @@ fn run_batch(shared: &Shared, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, 
             }
         })
         .collect();
-    let generations = shared.vlm.generate_batch(&requests);
+    // Asked again here: an item may have stopped being wanted during guidance.
+    let generations = shared
+        .vlm
+        .generate_batch_while(&requests, &|i| wanted_at_start[i] && wanted.contains(i));
 
     generations
         .into_iter()
         .zip(guidance)
         .map(|(generation, g)| {
+            if generation.as_ref().is_err_and(|e| e.is::<Cancelled>()) {
+                return Err(ItemError::Cancelled);
+            }
             let generation = generation.map_err(|e| match e.downcast_ref::<PromptTooLong>() {
                 // The request's fault: blame the part that makes most of the prompt, the frame
                 // (its image tokens) or the CAN snapshot (the rendered text).
@@ -193,11 +209,15 @@ fn run_batch(shared: &Shared, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, 
         .collect()
 }
 
-/// LaneNet on the frames of the guided items (one batched forward), rendered as the
-/// dataset's figures. `None` for unguided items.
-fn guidance_stage(shared: &Shared, batch: &[PreparedItem]) -> Result<Vec<Option<ItemGuidance>>> {
+/// LaneNet on the frames of the guided items still wanted (one batched forward), rendered as
+/// the dataset's figures. `None` for the others.
+fn guidance_stage(
+    shared: &Shared,
+    batch: &[PreparedItem],
+    wanted: &[bool],
+) -> Result<Vec<Option<ItemGuidance>>> {
     let guided: Vec<usize> = (0..batch.len())
-        .filter(|&i| batch[i].options.guided)
+        .filter(|&i| batch[i].options.guided && wanted[i])
         .collect();
     let mut out: Vec<Option<ItemGuidance>> = batch.iter().map(|_| None).collect();
     if guided.is_empty() {

@@ -61,6 +61,8 @@ pub struct Metrics {
     pub refusals: IntCounterVec,
     pub worker_restarts: IntCounter,
     pub workers_alive: IntGauge,
+    /// Items dropped from a batch that was already running, by why.
+    pub dropped_while_running: IntCounterVec,
     recent_samples: Mutex<VecDeque<(Instant, usize)>>,
 }
 
@@ -136,6 +138,15 @@ impl Metrics {
         .expect("valid metric");
         let workers_alive = IntGauge::new("workers_alive", "Model workers able to run batches")
             .expect("valid metric");
+        let dropped_while_running = IntCounterVec::new(
+            Opts::new(
+                "dropped_while_running_total",
+                "Items dropped from a running batch because nobody waited for them any more \
+                 (deadline, client_gone)",
+            ),
+            &["reason"],
+        )
+        .expect("valid metric");
         let metrics = Metrics {
             registry,
             request_duration,
@@ -149,6 +160,7 @@ impl Metrics {
             refusals,
             worker_restarts,
             workers_alive,
+            dropped_while_running,
             recent_samples: Mutex::new(VecDeque::new()),
         };
         metrics.register_all();
@@ -156,7 +168,7 @@ impl Metrics {
     }
 
     fn register_all(&self) {
-        let collectors: [Box<dyn prometheus::core::Collector>; 11] = [
+        let collectors: [Box<dyn prometheus::core::Collector>; 12] = [
             Box::new(self.request_duration.clone()),
             Box::new(self.stage_duration.clone()),
             Box::new(self.batch_size.clone()),
@@ -168,6 +180,7 @@ impl Metrics {
             Box::new(self.refusals.clone()),
             Box::new(self.worker_restarts.clone()),
             Box::new(self.workers_alive.clone()),
+            Box::new(self.dropped_while_running.clone()),
         ];
         for c in collectors {
             self.registry.register(c).expect("metric names are unique");

@@ -41,6 +41,9 @@ pub struct GreedyOutput {
     pub yes_probability: f64,
     /// f32 logits at the last prompt position (the ones the first token is chosen from).
     pub first_logits: Vec<f32>,
+    /// The row was dropped before it finished because it was no longer wanted: `token_ids`
+    /// is only the start of its answer.
+    pub cancelled: bool,
 }
 
 /// The id with the largest logit; the first one on ties, like `torch.argmax` (and candle's
@@ -67,6 +70,19 @@ pub fn greedy_batch(
     prompts: &[PromptInput],
     max_new_tokens: &[usize],
     tokens: &DecodeTokens,
+) -> Result<(Vec<GreedyOutput>, StageTimings)> {
+    greedy_batch_while(model, prompts, max_new_tokens, tokens, &|_| true)
+}
+
+/// [`greedy_batch`], asking `wanted(row)` before every decoding step: a row no longer wanted
+/// leaves the batch (its KV cache rows are dropped, so the steps after it get cheaper) and is
+/// returned `cancelled`. The rows that stay compute exactly what they would have.
+pub fn greedy_batch_while(
+    model: &Qwen2Vl,
+    prompts: &[PromptInput],
+    max_new_tokens: &[usize],
+    tokens: &DecodeTokens,
+    wanted: &dyn Fn(usize) -> bool,
 ) -> Result<(Vec<GreedyOutput>, StageTimings)> {
     if prompts.len() != max_new_tokens.len() {
         bail!(
@@ -103,6 +119,7 @@ pub fn greedy_batch(
             token_ids: Vec::new(),
             yes_probability: yes_probability(&logits, tokens.yes, tokens.no),
             first_logits: logits,
+            cancelled: false,
         })
         .collect();
     let mut cache = prefilled.cache;
@@ -123,6 +140,10 @@ pub fn greedy_batch(
             outputs[row].token_ids.push(token);
             let finished =
                 tokens.stop.contains(&token) || outputs[row].token_ids.len() >= limits[row];
+            if !finished && !wanted(row) {
+                outputs[row].cancelled = true;
+                continue;
+            }
             if !finished {
                 keep.push(slot);
                 step_tokens.push(token);

@@ -9,7 +9,7 @@ use candle_core::{DType, Device};
 use image::DynamicImage;
 
 use super::dtype::{self, DtypePlan};
-use super::generate::{greedy_batch, DecodeTokens, StageTimings};
+use super::generate::{greedy_batch_while, DecodeTokens, StageTimings};
 use super::image_processor::{ImageProcessor, PreprocessorConfig};
 use super::lora::LoraAdapter;
 use super::model::{PromptInput, Qwen2Vl};
@@ -48,6 +48,11 @@ pub struct PromptTooLong {
     pub image_tokens: usize,
     pub context: usize,
 }
+
+/// The request was dropped from its batch before it finished: nobody wanted it any more.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("dropped from the batch before it finished: no longer wanted")]
+pub struct Cancelled;
 
 pub struct Vlm {
     model: Qwen2Vl,
@@ -167,9 +172,23 @@ impl Vlm {
     /// Answers several requests in one batched forward. A request that cannot be prepared
     /// (bad image, prompt too long…) gets its own error and the others still run.
     pub fn generate_batch(&self, requests: &[Request]) -> Vec<Result<Generation>> {
+        self.generate_batch_while(requests, &|_| true)
+    }
+
+    /// [`Vlm::generate_batch`], dropping request `i` (answered [`Cancelled`]) once `wanted(i)`
+    /// is false: it is asked before the batch starts and before every decoding step.
+    pub fn generate_batch_while(
+        &self,
+        requests: &[Request],
+        wanted: &dyn Fn(usize) -> bool,
+    ) -> Vec<Result<Generation>> {
         let mut results: Vec<Option<Result<Generation>>> = Vec::with_capacity(requests.len());
         let mut prepared = Vec::new();
         for (i, request) in requests.iter().enumerate() {
+            if !wanted(i) {
+                results.push(Some(Err(Cancelled.into())));
+                continue;
+            }
             let started = Instant::now();
             match self.prepare(request).and_then(|p| self.check_fits(p)) {
                 Ok(p) => {
@@ -185,9 +204,14 @@ impl Vlm {
                 .iter()
                 .map(|(i, _, _)| requests[*i].max_new_tokens)
                 .collect();
-            match greedy_batch(&self.model, &prompts, &budgets, &self.tokens) {
+            let row_wanted = |row: usize| wanted(prepared[row].0);
+            match greedy_batch_while(&self.model, &prompts, &budgets, &self.tokens, &row_wanted) {
                 Ok((outputs, timings)) => {
                     for ((i, prompt, preprocess), out) in prepared.iter().zip(outputs) {
+                        if out.cancelled {
+                            results[*i] = Some(Err(Cancelled.into()));
+                            continue;
+                        }
                         results[*i] = Some(self.finish(
                             prompt,
                             out.token_ids,

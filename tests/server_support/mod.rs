@@ -13,7 +13,7 @@ use image::{ImageFormat, Luma, RgbImage};
 use lkalert::can::{CanSnapshot, Clip, PromptTemplate};
 use lkalert::model::{
     GuidanceOutput, GuidanceSummary, ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory,
-    PreparedItem, StageTimings,
+    PreparedItem, StageTimings, Wanted,
 };
 use lkalert::server::config::ServerConfig;
 use lkalert::server::RunningServer;
@@ -31,6 +31,11 @@ pub struct Controls {
     /// While true, a batch waits in the pipeline (to fill the queue behind it).
     held: Mutex<bool>,
     released: Condvar,
+    /// While held, drop the items nobody waits for any more (as the real pipeline does between
+    /// decoding steps), ending the batch once none is left.
+    pub drop_unwanted: std::sync::atomic::AtomicBool,
+    /// Items the pipeline dropped that way.
+    pub items_dropped: AtomicUsize,
     /// Extra time each batch takes.
     pub batch_delay: Mutex<Duration>,
     pub batches_started: AtomicUsize,
@@ -119,7 +124,11 @@ impl PipelineFactory for TestFactory {
 }
 
 impl Pipeline for TestPipeline {
-    fn run_batch(&mut self, batch: &[PreparedItem]) -> Vec<Result<ItemOutput, ItemError>> {
+    fn run_batch(
+        &mut self,
+        batch: &[PreparedItem],
+        wanted: Wanted<'_>,
+    ) -> Vec<Result<ItemOutput, ItemError>> {
         let c = &self.controls;
         c.batches_started.fetch_add(1, Ordering::SeqCst);
         c.batch_sizes.lock().unwrap().push(batch.len());
@@ -127,11 +136,43 @@ impl Pipeline for TestPipeline {
             .lock()
             .unwrap()
             .extend(batch.iter().map(|i| i.vehicle_id.clone()));
+        let mut dropped = vec![false; batch.len()];
         let mut held = c.held.lock().unwrap();
         while *held {
-            held = c.released.wait(held).unwrap();
+            if !c.drop_unwanted.load(Ordering::SeqCst) {
+                held = c.released.wait(held).unwrap();
+                continue;
+            }
+            // One "decoding step" every 5 ms, asking which items are still wanted.
+            held = c
+                .released
+                .wait_timeout(held, Duration::from_millis(5))
+                .unwrap()
+                .0;
+            for (i, d) in dropped.iter_mut().enumerate() {
+                if !*d && !wanted.contains(i) {
+                    *d = true;
+                    c.items_dropped.fetch_add(1, Ordering::SeqCst);
+                }
+            }
+            if dropped.iter().all(|&d| d) {
+                break;
+            }
         }
         drop(held);
+        if dropped.iter().any(|&d| d) {
+            return batch
+                .iter()
+                .zip(&dropped)
+                .map(|(item, &d)| {
+                    if d {
+                        Err(ItemError::Cancelled)
+                    } else {
+                        answer(item)
+                    }
+                })
+                .collect();
+        }
         std::thread::sleep(*c.batch_delay.lock().unwrap());
         if batch
             .iter()

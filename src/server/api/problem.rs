@@ -226,7 +226,11 @@ impl ApiError {
 impl From<JobError> for ApiError {
     fn from(e: JobError) -> Self {
         match e {
-            JobError::DeadlineExceeded => ApiError::DeadlineExceeded,
+            // The engine answers a dropped item itself (504 once its deadline passed); a
+            // `Cancelled` that got here anyway means the same.
+            JobError::DeadlineExceeded | JobError::Item(ItemError::Cancelled) => {
+                ApiError::DeadlineExceeded
+            }
             JobError::NoWorkers => ApiError::NoWorkers { retry_after_s: 1 },
             JobError::WorkerPanic { batch_request_ids } => {
                 ApiError::WorkerPanic { batch_request_ids }

@@ -17,7 +17,7 @@ use super::batcher::triage;
 use super::cost::CostModel;
 use super::job::{Job, JobError, JobOutput, JobResult};
 use super::queue::JobQueue;
-use crate::model::{ItemError, ItemOutput, Pipeline, PipelineFactory, PreparedItem};
+use crate::model::{ItemError, ItemOutput, Pipeline, PipelineFactory, PreparedItem, Wanted};
 use crate::server::metrics::{Metrics, Refusal};
 
 /// Batch formation limits.
@@ -182,16 +182,29 @@ impl WorkerPool {
         }
     }
 
-    /// Runs `items` on the pipeline, timing it for the cost model whatever the outcome.
-    fn attempt(&self, id: usize, pipeline: &mut dyn Pipeline, items: &[PreparedItem]) -> Outcome {
+    /// Runs `items` on the pipeline, which drops an item once nobody waits for it (its
+    /// deadline passed or its client left), and times it for the cost model.
+    fn attempt(
+        &self,
+        id: usize,
+        pipeline: &mut dyn Pipeline,
+        items: &[PreparedItem],
+        waiting: &[Waiting],
+    ) -> Outcome {
         let started = Instant::now();
         self.set_running(id, Some((items.len(), started)));
-        let result = catch_unwind(AssertUnwindSafe(|| pipeline.run_batch(items)));
+        let still = |i: usize| waiting.get(i).is_some_and(Waiting::is_wanted);
+        let result = catch_unwind(AssertUnwindSafe(|| {
+            pipeline.run_batch(items, Wanted::when(&still))
+        }));
         self.set_running(id, None);
-        // Only work that ran teaches the cost: a fast failure would make the model look faster
-        // than it is and admit too much.
+        // Only work that ran to its end teaches the cost: a fast failure, or a batch cut short
+        // by dropped items, would make the model look faster than it is and admit too much.
         if let Ok(results) = &result {
-            if results.len() == items.len() && !failed_whole(results) {
+            let cut_short = results
+                .iter()
+                .any(|r| matches!(r, Err(ItemError::Cancelled)));
+            if results.len() == items.len() && !failed_whole(results) && !cut_short {
                 self.cost.observe(items.len(), started.elapsed());
             }
         }
@@ -250,7 +263,7 @@ impl WorkerPool {
         for w in &waiting {
             self.metrics.observe_stage("queue", w.queue_ms);
         }
-        let panicked = match self.attempt(id, pipeline.as_mut(), &items) {
+        let panicked = match self.attempt(id, pipeline.as_mut(), &items, &waiting) {
             Outcome::Ran(results) if batch_size == 1 || !failed_whole(&results) => {
                 self.answer(waiting, results, batch_size);
                 return true;
@@ -293,7 +306,7 @@ impl WorkerPool {
                 continue;
             }
             let one = std::slice::from_ref(&item);
-            match self.attempt(id, pipeline.as_mut(), one) {
+            match self.attempt(id, pipeline.as_mut(), one, std::slice::from_ref(&w)) {
                 Outcome::Ran(results) => self.answer(vec![w], results, 1),
                 Outcome::Panicked => {
                     self.fail_all(one, vec![w]);
@@ -316,6 +329,10 @@ impl WorkerPool {
     ) {
         self.record(&results);
         for (w, result) in waiting.into_iter().zip(results) {
+            if let Err(ItemError::Cancelled) = result {
+                self.dropped(w);
+                continue;
+            }
             let answer: JobResult = result
                 .map(|output| JobOutput {
                     output,
@@ -325,6 +342,22 @@ impl WorkerPool {
                 .map_err(JobError::Item);
             let _ = w.reply.send(answer);
         }
+    }
+
+    /// An item the pipeline dropped because nobody waited for it: a 504 if its deadline passed
+    /// (the handler may already have answered it), nothing if its client left.
+    fn dropped(&self, w: Waiting) {
+        let reason = if Instant::now() >= w.deadline {
+            let _ = w.reply.send(Err(JobError::DeadlineExceeded));
+            "deadline"
+        } else {
+            self.metrics.refuse(Refusal::Cancelled);
+            "client_gone"
+        };
+        self.metrics
+            .dropped_while_running
+            .with_label_values(&[reason])
+            .inc();
     }
 
     /// Answers each item as failed by a panic of its own.
@@ -387,6 +420,13 @@ struct Waiting {
     reply: tokio::sync::oneshot::Sender<JobResult>,
     queue_ms: f64,
     deadline: Instant,
+}
+
+impl Waiting {
+    /// Someone still waits for this answer, and it can still be in time.
+    fn is_wanted(&self) -> bool {
+        !self.reply.is_closed() && Instant::now() < self.deadline
+    }
 }
 
 /// A pipeline that breaks the one-result-per-item contract fails every item rather than
