@@ -40,8 +40,8 @@ WORKDIR /models
 USER 10001:10001
 EXPOSE 8080
 
-# The service drains on SIGTERM: /readyz turns false, queued work finishes within the grace
-# period, then workers join (each of the two waits takes at most LKALERT_GRACE_PERIOD_S).
+# The service drains on SIGTERM and exits within LKALERT_GRACE_PERIOD_S: /readyz turns false
+# first, then the listener closes, accepted work finishes, and what cannot is answered 503.
 STOPSIGNAL SIGTERM
 # The binary probes itself: the slim image has no curl. Model loading takes a while with a
 # real pack, hence the start period.

@@ -23,9 +23,9 @@ services:
       start_period: 120s
       retries: 3
     stop_signal: SIGTERM
-    # Above 2 × LKALERT_GRACE_PERIOD_S (drain, then worker join) so the service, not the
-    # engine's SIGKILL, ends the process.
-    stop_grace_period: 75s
+    # Above LKALERT_GRACE_PERIOD_S (the whole shutdown) so the service, not the engine's
+    # SIGKILL, ends the process.
+    stop_grace_period: 40s
     restart: unless-stopped
 
   prometheus:

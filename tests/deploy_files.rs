@@ -256,10 +256,10 @@ fn compose_runs_the_service_prometheus_and_grafana_consistently() {
         );
     }
 
-    // The stop timeout covers both graceful waits (drain, then worker join).
+    // The stop timeout covers the whole shutdown, which the service bounds by its grace period.
     assert_eq!(text(svc, "stop_signal"), dockerfile_last("STOPSIGNAL"));
     let grace: u64 = env.set["LKALERT_GRACE_PERIOD_S"].parse().unwrap();
-    assert!(seconds(text(svc, "stop_grace_period")) > 2 * grace);
+    assert!(seconds(text(svc, "stop_grace_period")) > grace);
 
     // Prometheus gets its config file where its command line says.
     let prom = at(&compose, "services.prometheus");
@@ -1043,13 +1043,13 @@ fn the_deployment_probes_drains_and_mounts_as_the_service_needs() {
         bind_port.to_string()
     );
 
-    // Termination: preStop pause + drain + worker join fit in the grace period.
+    // Termination: the preStop pause and the service's whole shutdown fit in the pod's grace.
     let grace: u64 = cm.data["LKALERT_GRACE_PERIOD_S"].parse().unwrap();
     let pause: u64 = match c.lifecycle.pre_stop.exec.command.as_slice() {
         [sleep, s] if sleep == "sleep" => s.parse().unwrap(),
         other => panic!("preStop is not a sleep: {other:?}"),
     };
-    assert!(spec.termination_grace_period_seconds > pause + 2 * grace);
+    assert!(spec.termination_grace_period_seconds > pause + grace);
 
     // Settings from the ConfigMap; keys from an optional Secret.
     assert_eq!(c.env_from[0].config_map_ref.name, cm.metadata.name);

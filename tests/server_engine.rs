@@ -331,32 +331,132 @@ impl Drop for ReleaseOnDrop {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn shutdown_gives_up_on_stuck_work_after_the_grace_period() {
+/// A worker stuck in the model does not hold the shutdown past its grace period, nor the
+/// process: the request it holds is answered 503 `shutting-down`, `wait` returns, and dropping
+/// the runtime (what the binary does next) does not wait for the stuck worker.
+#[test]
+fn a_stuck_worker_neither_delays_the_shutdown_nor_keeps_the_runtime() {
+    let runtime = tokio::runtime::Runtime::new().unwrap();
     let config = ServerConfig {
         grace_period_s: 1,
+        unready_before_close_ms: 0,
         ..one_at_a_time(4)
     };
-    let s = TestServer::start(config).await;
+    let s = runtime.block_on(TestServer::start(config));
     let _release = ReleaseOnDrop(std::sync::Arc::clone(&s.controls));
     let sample = &samples(CLIP, 1)[0];
     s.controls.hold();
-    let client = s.client.clone();
-    let url = s.url("/v1/predict");
-    let body = json_body(sample, "stuck");
-    let stuck = tokio::spawn(async move { client.post(url).json(&body).send().await });
-    s.controls.wait_batches_started(1).await;
+    let (client, url, body) = (
+        s.client.clone(),
+        s.url("/v1/predict"),
+        json_body(sample, "stuck"),
+    );
+    let stuck = runtime.spawn(async move {
+        let r = client.post(url).json(&body).send().await.unwrap();
+        (r.status().as_u16(), r.json::<Value>().await.unwrap())
+    });
+    runtime.block_on(s.controls.wait_batches_started(1));
 
     let started = std::time::Instant::now();
     s.server.shutdown();
     // The work is held until the test ends, so returning at all proves the server gave up on
     // it; the bound is only there so a hang fails the test instead of stalling it.
-    tokio::time::timeout(Duration::from_secs(60), s.server.wait())
-        .await
+    runtime
+        .block_on(async { tokio::time::timeout(Duration::from_secs(60), s.server.wait()).await })
         .expect("the server stops waiting after the grace period")
         .unwrap();
     let waited = started.elapsed();
-    assert!(waited >= Duration::from_secs(1), "{waited:?}");
-    // In the binary, `serve` returning ends the process and with it the stuck connection.
-    stuck.abort();
+    assert!(waited >= Duration::from_millis(800), "{waited:?}");
+    let (status, problem) = runtime.block_on(stuck).unwrap();
+    assert_eq!(status, 503, "{problem}");
+    assert_eq!(problem["type"], "urn:lkalert:problem:shutting-down");
+
+    // The pipeline is still held: dropping the runtime must not wait for it.
+    let (dropped, done) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        drop(runtime);
+        let _ = dropped.send(());
+    });
+    done.recv_timeout(Duration::from_secs(60))
+        .expect("dropping the runtime waited for the stuck worker");
+    assert!(
+        s.controls.batches_started.load(Ordering::SeqCst) == 1,
+        "nothing else ran"
+    );
+}
+
+/// The shutdown's phases over HTTP, within one grace period: unready but still accepting, then
+/// closed (new work refused), then, near the end of the grace period, whatever still waits is
+/// answered 503 `shutting-down`, and the workers drop the rows nobody waits for and exit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_is_unready_first_and_answers_everything_within_the_grace_period() {
+    let grace = Duration::from_secs(8);
+    let config = ServerConfig {
+        grace_period_s: grace.as_secs(),
+        unready_before_close_ms: 1500,
+        ..one_at_a_time(4)
+    };
+    let s = std::sync::Arc::new(TestServer::start(config).await);
+    let _release = ReleaseOnDrop(std::sync::Arc::clone(&s.controls));
+    let sample = &samples(CLIP, 1)[0];
+    s.controls.drop_unwanted.store(true, Ordering::SeqCst);
+    s.controls.hold();
+    let send = |vehicle: &str| {
+        let s = std::sync::Arc::clone(&s);
+        let mut body = json_body(sample, vehicle);
+        body["deadline_ms"] = json!(30_000);
+        tokio::spawn(async move {
+            let r = s.post_json("/v1/predict", &body).await;
+            (r.status().as_u16(), r.json::<Value>().await.unwrap())
+        })
+    };
+    let running = send("running");
+    s.controls.wait_batches_started(1).await;
+
+    let started = std::time::Instant::now();
+    s.server.shutdown();
+    wait_until(|| s.server.state.readiness().draining).await;
+    let ready = s.client.get(s.url("/readyz")).send().await.unwrap();
+    assert_eq!(ready.status(), 503);
+    // Unready, but still serving: this one is accepted and queued.
+    let queued = send("queued-while-unready");
+    wait_until(|| s.server.state.engine.queue_occupancy() == 1).await;
+    assert!(
+        started.elapsed() < Duration::from_millis(1500),
+        "the unready phase ended before the request arrived; the machine is too slow for this test"
+    );
+
+    // Closed: new work is refused (or the connection is).
+    wait_until(|| s.server.state.engine.is_closed()).await;
+    let mut late = json_body(sample, "late");
+    late["deadline_ms"] = json!(30_000);
+    match s.client.post(s.url("/v1/predict")).json(&late).send().await {
+        Ok(r) => {
+            let problem = expect_problem(r, 503, None).await;
+            assert_eq!(problem["type"], "urn:lkalert:problem:shutting-down");
+        }
+        Err(e) => assert!(e.is_connect(), "{e}"),
+    }
+
+    // The held work never finishes: near the end of the grace period both are answered 503.
+    for (name, handle) in [("running", running), ("queued", queued)] {
+        let (status, problem) = handle.await.unwrap();
+        assert_eq!(status, 503, "{name}: {problem}");
+        assert_eq!(problem["type"], "urn:lkalert:problem:shutting-down");
+    }
+    let s = std::sync::Arc::into_inner(s).expect("no other handle to the server");
+    tokio::time::timeout(Duration::from_secs(60), s.server.wait())
+        .await
+        .expect("shutdown ends")
+        .unwrap();
+    let took = started.elapsed();
+    // Bounded by the grace period (the timers), with a margin for a busy machine.
+    assert!(took <= grace + Duration::from_secs(2), "{took:?}");
+    assert!(
+        took >= grace - grace / 5 - Duration::from_millis(100),
+        "gave up early: {took:?}"
+    );
+    // The running row was dropped once its answer was given up on; the queued one never ran.
+    assert_eq!(s.controls.items_dropped.load(Ordering::SeqCst), 1);
+    assert_eq!(s.controls.batches_started.load(Ordering::SeqCst), 1);
 }

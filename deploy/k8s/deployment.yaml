@@ -24,9 +24,9 @@ spec:
         prometheus.io/port: "8080"
         prometheus.io/path: /metrics
     spec:
-      # Above the 5 s preStop pause plus 2 × LKALERT_GRACE_PERIOD_S (drain, then worker join),
-      # so the service finishes accepted work before the kubelet's SIGKILL.
-      terminationGracePeriodSeconds: 75
+      # Above the 5 s preStop pause plus LKALERT_GRACE_PERIOD_S (the whole shutdown), so the
+      # service finishes or answers accepted work before the kubelet's SIGKILL.
+      terminationGracePeriodSeconds: 40
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001

@@ -32,7 +32,11 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let device = args.device.device.open()?;
     let factory = build_pipeline(&pack, &config, &device)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-    runtime.block_on(serve(config, factory, pack))
+    let served = runtime.block_on(serve(config, factory, pack));
+    // `serve` returns within the grace period; a task still blocked then (a frame decode) must
+    // not hold the process, as dropping the runtime would.
+    runtime.shutdown_background();
+    served
 }
 
 /// Loads LaneNet and the VLM of `pack` once; the factory gives each worker a pipeline sharing

@@ -41,8 +41,13 @@ pub struct ServerConfig {
     pub api_keys: Vec<String>,
     /// `/healthz`, `/readyz` and `/metrics` need no key even when keys are set.
     pub auth_exempt_probes: bool,
-    /// How long queued and running work may take to finish after SIGTERM, s.
+    /// Everything after SIGTERM fits in this, s: the unready phase, finishing accepted work,
+    /// answering what cannot finish with 503, and the workers' exit.
     pub grace_period_s: u64,
+    /// After SIGTERM, `/readyz` answers 503 for this long while requests are still accepted,
+    /// so load balancers stop routing here before the listener closes, ms (at most a quarter
+    /// of the grace period).
+    pub unready_before_close_ms: u64,
     /// `Retry-After` sent with 503 answers, s.
     pub retry_after_s: u64,
     pub log_json: bool,
@@ -71,6 +76,7 @@ impl Default for ServerConfig {
             api_keys: Vec::new(),
             auth_exempt_probes: true,
             grace_period_s: 30,
+            unready_before_close_ms: 2000,
             retry_after_s: 1,
             log_json: false,
         }
@@ -108,6 +114,16 @@ impl ServerConfig {
                 "config `default_deadline_ms` = {} must be between 1 and `max_deadline_ms` = {}",
                 self.default_deadline_ms,
                 self.max_deadline_ms
+            );
+        }
+        if self.grace_period_s == 0 {
+            bail!("config `grace_period_s` must be at least 1");
+        }
+        if self.unready_before_close_ms * 4 > self.grace_period_s * 1000 {
+            bail!(
+                "config `unready_before_close_ms` = {} is above a quarter of `grace_period_s` = {}: too little of the grace period would be left to finish accepted work",
+                self.unready_before_close_ms,
+                self.grace_period_s
             );
         }
         if self.max_inflight_body_bytes < self.max_body_bytes {
@@ -199,9 +215,12 @@ pub struct ConfigArgs {
     /// Whether /healthz, /readyz and /metrics are open without a key.
     #[arg(long, env = "LKALERT_AUTH_EXEMPT_PROBES")]
     pub auth_exempt_probes: Option<bool>,
-    /// Seconds queued and running work may take to finish after SIGTERM.
+    /// Seconds from SIGTERM to exit: unready phase, accepted work finished, the rest refused.
     #[arg(long, env = "LKALERT_GRACE_PERIOD_S")]
     pub grace_period_s: Option<u64>,
+    /// Milliseconds after SIGTERM during which /readyz is 503 but requests are still served.
+    #[arg(long, env = "LKALERT_UNREADY_BEFORE_CLOSE_MS")]
+    pub unready_before_close_ms: Option<u64>,
     /// Retry-After of 503 answers, s.
     #[arg(long, env = "LKALERT_RETRY_AFTER_S")]
     pub retry_after_s: Option<u64>,
@@ -243,6 +262,7 @@ impl ConfigArgs {
             api_keys,
             auth_exempt_probes,
             grace_period_s,
+            unready_before_close_ms,
             retry_after_s,
             log_json
         );

@@ -12,6 +12,7 @@ pub mod engine;
 pub mod metrics;
 pub mod validation;
 
+use std::future::IntoFuture;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -40,6 +41,9 @@ pub struct AppState {
     /// Memory request bodies may hold while they are read and handled.
     pub body_budget: api::body::BodyBudget,
     draining: AtomicBool,
+    /// Turns true near the end of the grace period: whatever still waits for an answer is
+    /// answered 503 `shutting-down` then, so no accepted request is left without an answer.
+    giving_up: watch::Sender<bool>,
 }
 
 impl AppState {
@@ -77,6 +81,7 @@ impl AppState {
             validator,
             model,
             draining: AtomicBool::new(false),
+            giving_up: watch::channel(false).0,
         })
     }
 
@@ -129,10 +134,11 @@ impl AppState {
         }
     }
 
-    /// Readiness turns false and the queue takes no new work; accepted work still runs.
-    fn begin_drain(&self) {
-        self.draining.store(true, Ordering::SeqCst);
-        self.engine.close();
+    /// Resolves once the shutdown gives up on the work still waiting (see
+    /// [`AppState::giving_up`]); never, while the service runs normally.
+    pub async fn given_up(&self) {
+        let mut giving_up = self.giving_up.subscribe();
+        let _ = giving_up.wait_for(|g| *g).await;
     }
 }
 
@@ -178,39 +184,84 @@ impl RunningServer {
     }
 }
 
-/// Serves until `signal` turns true, then: readiness false, no new connections or queue
-/// entries, queued and running work finished, workers joined. Each of the last two waits at
-/// most the grace period; then this returns anyway, and the process exiting closes whatever
-/// connection is still open.
+/// Serves until `signal` turns true, then shuts down within one grace period G:
+///
+/// 1. unready (`unready_before_close_ms`): `/readyz` answers 503 so load balancers stop routing
+///    here, while requests are still accepted and served;
+/// 2. closing: the listener closes and the queue refuses new work (503 `shutting-down`); queued
+///    and running work goes on;
+/// 3. giving up, in the last fifth of G (at most 3 s): whatever is still unanswered is answered
+///    503 `shutting-down`, and the workers drop the batch rows nobody waits for any more;
+/// 4. at G at the latest this returns, even if a worker is stuck in the model; the process
+///    exits without it (its thread is not joined, and no runtime task waits on it).
 async fn serve(
     listener: TcpListener,
     state: Arc<AppState>,
     signal: watch::Receiver<bool>,
 ) -> Result<()> {
     let grace = Duration::from_secs(state.config.grace_period_s);
+    let unready = Duration::from_millis(state.config.unready_before_close_ms);
+    let last_phase = (grace / 5).min(Duration::from_secs(3));
     let app = api::router(Arc::clone(&state));
-    let mut on_signal = signal.clone();
-    let drain_state = Arc::clone(&state);
-    let graceful = async move {
-        let _ = on_signal.wait_for(|stop| *stop).await;
-        tracing::info!("shutting down: draining");
-        drain_state.begin_drain();
+
+    let stopping = {
+        let mut signal = signal.clone();
+        async move {
+            let _ = signal.wait_for(|stop| *stop).await;
+        }
     };
-    let server = axum::serve(listener, app).with_graceful_shutdown(graceful);
-    let mut on_signal = signal.clone();
-    let grace_over = async move {
-        let _ = on_signal.wait_for(|stop| *stop).await;
-        tokio::time::sleep(grace).await;
+    // What `with_graceful_shutdown` waits for before it closes the listener: the unready phase.
+    let close_state = Arc::clone(&state);
+    let mut close_signal = signal.clone();
+    let close = async move {
+        let _ = close_signal.wait_for(|stop| *stop).await;
+        close_state.draining.store(true, Ordering::SeqCst);
+        tracing::info!(?unready, "shutting down: unready, still serving");
+        tokio::time::sleep(unready).await;
+        tracing::info!("shutting down: listener closed, finishing accepted work");
+        close_state.engine.close();
     };
+    let server = axum::serve(listener, app).with_graceful_shutdown(close);
+    let mut server = std::pin::pin!(server.into_future());
+
+    let signalled = tokio::select! {
+        served = &mut server => {
+            // The server ended without a signal: an accept error.
+            return served.context("serving HTTP");
+        }
+        () = stopping => tokio::time::Instant::now(),
+    };
+    let give_up_at = signalled + grace - last_phase;
+    let end_at = signalled + grace;
     tokio::select! {
-        served = server => served.context("serving HTTP")?,
-        _ = grace_over => tracing::warn!(?grace, "grace period over; dropping the remaining connections"),
+        served = &mut server => served.context("serving HTTP")?,
+        () = tokio::time::sleep_until(give_up_at) => {
+            tracing::warn!(?grace, "grace period nearly over: answering what still waits with 503");
+            state.draining.store(true, Ordering::SeqCst);
+            state.engine.close();
+            state.giving_up.send_replace(true);
+            if tokio::time::timeout_at(end_at, &mut server).await.is_err() {
+                tracing::warn!("connections still open at the end of the grace period; closing them");
+            }
+        }
     }
-    state.begin_drain();
+
+    // Join the workers from a plain thread: a stuck worker must not hold a runtime thread,
+    // which dropping the runtime would wait for.
+    let (joined, workers_gone) = tokio::sync::oneshot::channel();
     let workers = Arc::clone(&state);
-    let joined = tokio::task::spawn_blocking(move || workers.engine.join());
-    if tokio::time::timeout(grace, joined).await.is_err() {
-        tracing::warn!("workers still running after the grace period; exiting anyway");
+    std::thread::Builder::new()
+        .name("lkalert-join".into())
+        .spawn(move || {
+            workers.engine.join();
+            let _ = joined.send(());
+        })
+        .context("starting the worker join thread")?;
+    if tokio::time::timeout_at(end_at, workers_gone).await.is_err() {
+        state.giving_up.send_replace(true);
+        tracing::warn!(
+            "a worker is still running at the end of the grace period; exiting without it"
+        );
     }
     tracing::info!("shut down");
     Ok(())

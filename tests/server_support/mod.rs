@@ -278,6 +278,7 @@ pub fn test_config() -> ServerConfig {
         queue_high_water: 32,
         max_batch_items: 16,
         grace_period_s: 10,
+        unready_before_close_ms: 100,
         // Generous, so a loaded machine does not turn answers into 504s; the deadline tests
         // set their own.
         default_deadline_ms: 60_000,

@@ -167,19 +167,26 @@ pub(super) fn submit(
     };
     let deadline = received + prepared.deadline;
     let answer = state.engine.submit(slot, prepared.item, deadline);
-    (echo, wait_for(answer, deadline))
+    (echo, wait_for(Arc::clone(state), answer, deadline))
 }
 
+/// The answer, or 504 at the deadline, or 503 when a shutdown gives up on waiting.
 pub(super) async fn wait_for(
+    state: Arc<AppState>,
     answer: oneshot::Receiver<JobResult>,
     deadline: Instant,
 ) -> Result<JobOutput, ApiError> {
-    match tokio::time::timeout_at(deadline.into(), answer).await {
-        Ok(Ok(result)) => result.map_err(ApiError::from),
-        Ok(Err(_)) => Err(ApiError::Model {
-            detail: "the worker stopped before answering".into(),
+    tokio::select! {
+        answered = tokio::time::timeout_at(deadline.into(), answer) => match answered {
+            Ok(Ok(result)) => result.map_err(ApiError::from),
+            Ok(Err(_)) => Err(ApiError::Model {
+                detail: "the worker stopped before answering".into(),
+            }),
+            Err(_) => Err(ApiError::DeadlineExceeded),
+        },
+        () = state.given_up() => Err(ApiError::ShuttingDown {
+            retry_after_s: state.config.retry_after_s,
         }),
-        Err(_) => Err(ApiError::DeadlineExceeded),
     }
 }
 
