@@ -52,6 +52,7 @@ impl PipelineFactory for FixedCost {
             guidance: None,
             guided: false,
             alert_threshold: 0.5,
+            smoothing: Default::default(),
             max_new_tokens_limit: 64,
         }
     }

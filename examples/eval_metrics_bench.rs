@@ -36,6 +36,7 @@ impl PipelineFactory for Instant0 {
             guidance: Some("random:0".into()),
             guided: true,
             alert_threshold: 0.5,
+            smoothing: Default::default(),
             max_new_tokens_limit: 64,
         }
     }

@@ -172,8 +172,22 @@ pub struct ModelInfo {
     pub guided: bool,
     /// Probability at or above which an answer is an alert.
     pub alert_threshold: f32,
+    /// How the pack wants a vehicle's stream of answers smoothed; what it leaves out, the
+    /// server's settings fill in.
+    pub smoothing: AlertSmoothing,
     /// The largest `max_new_tokens` a request may ask for.
     pub max_new_tokens_limit: usize,
+}
+
+/// A pack's settings for smoothing a vehicle's alerts (each optional).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, ToSchema)]
+pub struct AlertSmoothing {
+    /// Seconds of a vehicle's frames averaged into its smoothed probability.
+    pub window_s: Option<f32>,
+    /// The vehicle's alert turns on when the smoothed probability reaches this.
+    pub on: Option<f32>,
+    /// …and off when it falls below this.
+    pub off: Option<f32>,
 }
 
 /// One worker's model.

@@ -28,6 +28,7 @@ fn info() -> ModelInfo {
         guidance: Some("random:0".into()),
         guided: true,
         alert_threshold: 0.5,
+        smoothing: Default::default(),
         max_new_tokens_limit: 64,
     }
 }

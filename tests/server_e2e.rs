@@ -89,8 +89,12 @@ impl Drop for Server {
 }
 
 /// The shared request body, with a deadline far above any machine's time for the real pipeline.
+/// A request for `s` from a vehicle of its own (frames of one vehicle would supersede each
+/// other: `server_streams.rs` tests that).
 fn json_body(s: &Sample) -> Value {
-    let mut body = server_support::json_body(s, "e2e");
+    static VEHICLES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let n = VEHICLES.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    let mut body = server_support::json_body(s, &format!("e2e-{n}"));
     body["deadline_ms"] = json!(REAL_MODEL_DEADLINE_MS);
     body
 }
@@ -341,11 +345,10 @@ async fn sigterm_under_load_answers_every_accepted_request() {
     ]);
     let client = reqwest::Client::new();
     let sample = &samples(CLIP, 1)[0];
-    let body = json_body(sample);
     let sent = 5;
     let mut handles = Vec::new();
     for _ in 0..sent {
-        let (client, url, body) = (client.clone(), server.url("/v1/predict"), body.clone());
+        let (client, url, body) = (client.clone(), server.url("/v1/predict"), json_body(sample));
         handles.push(tokio::spawn(async move {
             let r = client.post(url).json(&body).send().await?;
             Ok::<u16, reqwest::Error>(r.status().as_u16())
@@ -386,4 +389,60 @@ async fn sigterm_under_load_answers_every_accepted_request() {
     .unwrap();
     let exit = status.0.expect("the server exits after draining");
     assert!(exit.success(), "exit status {exit}");
+}
+
+/// A vehicle stream through the binary and the embedded default pack: each answer carries the
+/// vehicle's smoothed probability, and a frame older than an answered one is refused 409.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_vehicle_stream_through_the_binary() {
+    let server = Server::start(&["--workers", "1"]);
+    let client = reqwest::Client::new();
+    let samples = samples(CLIP, 2);
+    let send = |sample: &Sample, timestamp: f64| {
+        let mut body = server_support::json_body(sample, "stream-veh");
+        body["deadline_ms"] = json!(REAL_MODEL_DEADLINE_MS);
+        body["timestamp"] = json!(timestamp);
+        client.post(server.url("/v1/predict")).json(&body).send()
+    };
+    let r = send(&samples[0], 10.0).await.unwrap();
+    assert_eq!(r.status(), 200);
+    let first: Value = r.json().await.unwrap();
+    check_schema(&first, "PredictResponse");
+    let p0 = first["probability"].as_f64().unwrap();
+    assert_eq!(first["stream"]["frames_in_window"], 1);
+    assert!((first["stream"]["smoothed_probability"].as_f64().unwrap() - p0).abs() < 1e-6);
+
+    let r = send(&samples[1], 10.5).await.unwrap();
+    assert_eq!(r.status(), 200);
+    let second: Value = r.json().await.unwrap();
+    let p1 = second["probability"].as_f64().unwrap();
+    assert_eq!(second["stream"]["frames_in_window"], 2);
+    let mean = second["stream"]["smoothed_probability"].as_f64().unwrap();
+    assert!(
+        (mean - (p0 + p1) / 2.0).abs() < 1e-6,
+        "{mean} vs {p0}, {p1}"
+    );
+
+    let r = send(&samples[0], 10.2).await.unwrap();
+    assert_eq!(r.status(), 409);
+    let problem: Value = r.json().await.unwrap();
+    assert_eq!(problem["type"], "urn:lkalert:problem:stale-frame");
+    assert_eq!(problem["newer_timestamp"], 10.5);
+    check_schema(&problem, "Problem");
+
+    let metrics = client
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for (series, want) in [
+        ("lkalert_stream_frames_total{outcome=\"entered\"}", 2.0),
+        ("lkalert_stream_frames_total{outcome=\"stale\"}", 1.0),
+        ("lkalert_streams_active", 1.0),
+    ] {
+        assert_eq!(server_support::metric(&metrics, series), want, "{series}");
+    }
 }

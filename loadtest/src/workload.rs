@@ -56,10 +56,11 @@ fn request_body(clip: &Clip, k: usize, deadline_ms: Option<u64>) -> Result<Value
     let path = clip.frame_path(k);
     let jpeg = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
     let can = clip.csv.snapshot_for_frame(k)?;
+    // No vehicle_id: these are independent requests (one vehicle's frames would supersede
+    // each other; `--vehicles` sends streams).
     let mut body = json!({
         "frame": base64::engine::general_purpose::STANDARD.encode(jpeg),
         "can": can,
-        "vehicle_id": "loadtest",
     });
     if let Some(ms) = deadline_ms {
         body["deadline_ms"] = json!(ms);

@@ -23,6 +23,9 @@
 //!
 //! [alert]
 //! threshold = 0.5              # P("Yes") at or above which an answer is an alert
+//! smoothing_window_s = 1.5     # optional: a vehicle's frames averaged over this many seconds
+//! alert_on = 0.5               # optional: the vehicle's alert turns on at this smoothed P…
+//! alert_off = 0.4              # optional: …and off below this
 //!
 //! [generation]
 //! max_new_tokens = 64          # the most a request may ask for
@@ -114,6 +117,16 @@ pub struct PromptSection {
 #[serde(deny_unknown_fields)]
 pub struct AlertSection {
     pub threshold: f32,
+    /// Seconds of a vehicle's frames its smoothed probability averages.
+    #[serde(default)]
+    pub smoothing_window_s: Option<f32>,
+    /// Smoothed probability at which a vehicle's alert turns on (default: `threshold`).
+    #[serde(default)]
+    pub alert_on: Option<f32>,
+    /// Smoothed probability below which it turns off again (default: the server's margin
+    /// below `alert_on`).
+    #[serde(default)]
+    pub alert_off: Option<f32>,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -227,6 +240,11 @@ impl ModelPack {
             guidance: m.guidance.lanenet.clone(),
             guided: m.guidance.guided,
             alert_threshold: m.alert.threshold,
+            smoothing: crate::model::AlertSmoothing {
+                window_s: m.alert.smoothing_window_s,
+                on: m.alert.alert_on,
+                off: m.alert.alert_off,
+            },
             max_new_tokens_limit: m.generation.max_new_tokens,
         }
     }
@@ -250,6 +268,25 @@ impl PackManifest {
             bail!(
                 "manifest `alert.threshold` = {} is not a probability in 0 to 1",
                 self.alert.threshold
+            );
+        }
+        let a = &self.alert;
+        for (name, value) in [("alert_on", a.alert_on), ("alert_off", a.alert_off)] {
+            if value.is_some_and(|v| !(0.0..=1.0).contains(&v)) {
+                bail!("manifest `alert.{name}` = {value:?} is not a probability in 0 to 1");
+            }
+        }
+        if let (Some(on), Some(off)) = (a.alert_on, a.alert_off) {
+            if off > on {
+                bail!("manifest `alert.alert_off` = {off} is above `alert.alert_on` = {on}");
+            }
+        }
+        if a.smoothing_window_s
+            .is_some_and(|w| !(w > 0.0 && w <= 60.0))
+        {
+            bail!(
+                "manifest `alert.smoothing_window_s` = {:?} must be above 0 and at most 60",
+                a.smoothing_window_s
             );
         }
         if self.generation.max_new_tokens == 0 {

@@ -50,6 +50,14 @@ pub struct ServerConfig {
     pub unready_before_close_ms: u64,
     /// `Retry-After` sent with 503 answers, s.
     pub retry_after_s: u64,
+    /// A vehicle's answers are averaged over this many ms of its frames (unless the pack says).
+    pub smoothing_window_ms: u64,
+    /// A vehicle's alert turns off this far below where it turns on (unless the pack says).
+    pub alert_off_margin: f32,
+    /// Vehicles whose stream state is kept; at the cap the least recently seen are forgotten.
+    pub max_vehicles: usize,
+    /// A vehicle not heard from for this long is forgotten, s.
+    pub vehicle_idle_s: u64,
     pub log_json: bool,
 }
 
@@ -78,12 +86,29 @@ impl Default for ServerConfig {
             grace_period_s: 30,
             unready_before_close_ms: 2000,
             retry_after_s: 1,
+            smoothing_window_ms: 1500,
+            alert_off_margin: 0.1,
+            max_vehicles: 100_000,
+            vehicle_idle_s: 300,
             log_json: false,
         }
     }
 }
 
 impl ServerConfig {
+    /// The smoothing of vehicle streams: the pack's values, the rest from these settings.
+    pub fn smoothing(&self, model: &crate::model::ModelInfo) -> crate::server::streams::Smoothing {
+        let pack = model.smoothing;
+        let on = pack.on.unwrap_or(model.alert_threshold);
+        crate::server::streams::Smoothing {
+            window_s: pack
+                .window_s
+                .map_or(self.smoothing_window_ms as f64 / 1000.0, f64::from),
+            on,
+            off: pack.off.unwrap_or((on - self.alert_off_margin).max(0.0)),
+        }
+    }
+
     pub fn from_toml_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("reading config file {}", path.display()))?;
@@ -103,6 +128,7 @@ impl ServerConfig {
             ("max_body_bytes", self.max_body_bytes),
             ("max_inflight_body_bytes", self.max_inflight_body_bytes),
             ("max_image_bytes", self.max_image_bytes),
+            ("max_vehicles", self.max_vehicles),
         ];
         for (name, value) in positive {
             if value == 0 {
@@ -114,6 +140,18 @@ impl ServerConfig {
                 "config `default_deadline_ms` = {} must be between 1 and `max_deadline_ms` = {}",
                 self.default_deadline_ms,
                 self.max_deadline_ms
+            );
+        }
+        if self.smoothing_window_ms == 0 || self.smoothing_window_ms > 60_000 {
+            bail!(
+                "config `smoothing_window_ms` = {} must be between 1 and 60000",
+                self.smoothing_window_ms
+            );
+        }
+        if !(0.0..=1.0).contains(&self.alert_off_margin) {
+            bail!(
+                "config `alert_off_margin` = {} must be between 0 and 1",
+                self.alert_off_margin
             );
         }
         if self.grace_period_s == 0 {
@@ -224,6 +262,18 @@ pub struct ConfigArgs {
     /// Retry-After of 503 answers, s.
     #[arg(long, env = "LKALERT_RETRY_AFTER_S")]
     pub retry_after_s: Option<u64>,
+    /// Milliseconds of a vehicle's frames its smoothed probability averages (unless the pack says).
+    #[arg(long, env = "LKALERT_SMOOTHING_WINDOW_MS")]
+    pub smoothing_window_ms: Option<u64>,
+    /// How far below the on threshold a vehicle's alert turns off (unless the pack says).
+    #[arg(long, env = "LKALERT_ALERT_OFF_MARGIN")]
+    pub alert_off_margin: Option<f32>,
+    /// Vehicles whose stream state is kept.
+    #[arg(long, env = "LKALERT_MAX_VEHICLES")]
+    pub max_vehicles: Option<usize>,
+    /// Seconds after which a silent vehicle's stream state is forgotten.
+    #[arg(long, env = "LKALERT_VEHICLE_IDLE_S")]
+    pub vehicle_idle_s: Option<u64>,
     /// Log as JSON lines.
     #[arg(long, env = "LKALERT_LOG_JSON")]
     pub log_json: Option<bool>,
@@ -264,6 +314,10 @@ impl ConfigArgs {
             grace_period_s,
             unready_before_close_ms,
             retry_after_s,
+            smoothing_window_ms,
+            alert_off_margin,
+            max_vehicles,
+            vehicle_idle_s,
             log_json
         );
         cfg.validate()?;

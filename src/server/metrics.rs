@@ -63,6 +63,16 @@ pub struct Metrics {
     pub workers_alive: IntGauge,
     /// Items dropped from a batch that was already running, by why.
     pub dropped_while_running: IntCounterVec,
+    /// Frames of vehicle streams, by what became of them on entering the queue.
+    pub stream_frames: IntCounterVec,
+    /// Vehicles with stream state.
+    pub streams_active: IntGauge,
+    /// Vehicles forgotten, by why (idle, capacity).
+    pub streams_expired: IntCounterVec,
+    /// Answers by the path that produced them (model, can_rule).
+    pub answers: IntCounterVec,
+    /// Degraded answers, by why the model's answer was not used.
+    pub degraded: IntCounterVec,
     recent_samples: Mutex<VecDeque<(Instant, usize)>>,
 }
 
@@ -147,6 +157,41 @@ impl Metrics {
             &["reason"],
         )
         .expect("valid metric");
+        let stream_frames = IntCounterVec::new(
+            Opts::new(
+                "stream_frames_total",
+                "Frames naming a vehicle_id: entered the queue, superseded by a newer frame of \
+                 the vehicle, or refused as older than its newest answered frame (stale)",
+            ),
+            &["outcome"],
+        )
+        .expect("valid metric");
+        let streams_active =
+            IntGauge::new("streams_active", "Vehicles with stream state").expect("valid metric");
+        let streams_expired = IntCounterVec::new(
+            Opts::new(
+                "streams_expired_total",
+                "Vehicle stream states dropped: idle, or to stay under the vehicle cap",
+            ),
+            &["reason"],
+        )
+        .expect("valid metric");
+        let answers = IntCounterVec::new(
+            Opts::new(
+                "answers_total",
+                "Answers by the path that produced them: model (the VLM), can_rule (degraded)",
+            ),
+            &["path"],
+        )
+        .expect("valid metric");
+        let degraded = IntCounterVec::new(
+            Opts::new(
+                "degraded_total",
+                "Degraded answers by why: overloaded, late, model_failure, no_workers, asked",
+            ),
+            &["reason"],
+        )
+        .expect("valid metric");
         let metrics = Metrics {
             registry,
             request_duration,
@@ -161,6 +206,11 @@ impl Metrics {
             worker_restarts,
             workers_alive,
             dropped_while_running,
+            stream_frames,
+            streams_active,
+            streams_expired,
+            answers,
+            degraded,
             recent_samples: Mutex::new(VecDeque::new()),
         };
         metrics.register_all();
@@ -168,7 +218,7 @@ impl Metrics {
     }
 
     fn register_all(&self) {
-        let collectors: [Box<dyn prometheus::core::Collector>; 12] = [
+        let collectors: [Box<dyn prometheus::core::Collector>; 17] = [
             Box::new(self.request_duration.clone()),
             Box::new(self.stage_duration.clone()),
             Box::new(self.batch_size.clone()),
@@ -181,6 +231,11 @@ impl Metrics {
             Box::new(self.worker_restarts.clone()),
             Box::new(self.workers_alive.clone()),
             Box::new(self.dropped_while_running.clone()),
+            Box::new(self.stream_frames.clone()),
+            Box::new(self.streams_active.clone()),
+            Box::new(self.streams_expired.clone()),
+            Box::new(self.answers.clone()),
+            Box::new(self.degraded.clone()),
         ];
         for c in collectors {
             self.registry.register(c).expect("metric names are unique");

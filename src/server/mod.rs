@@ -10,6 +10,7 @@ pub mod api;
 pub mod config;
 pub mod engine;
 pub mod metrics;
+pub mod streams;
 pub mod validation;
 
 use std::future::IntoFuture;
@@ -40,6 +41,8 @@ pub struct AppState {
     pub model: ModelInfo,
     /// Memory request bodies may hold while they are read and handled.
     pub body_budget: api::body::BodyBudget,
+    /// Per-vehicle streams: newest frame wins, smoothed alerts.
+    pub streams: Arc<streams::Streams>,
     draining: AtomicBool,
     /// Turns true near the end of the grace period: whatever still waits for an answer is
     /// answered 503 `shutting-down` then, so no accepted request is left without an answer.
@@ -73,8 +76,15 @@ impl AppState {
             config.max_body_bytes,
             config.retry_after_s,
         );
+        let streams = Arc::new(streams::Streams::new(
+            config.smoothing(&model),
+            config.max_vehicles,
+            Duration::from_secs(config.vehicle_idle_s),
+            Arc::clone(&metrics),
+        ));
         Ok(AppState {
             body_budget,
+            streams,
             config,
             engine,
             metrics,
@@ -131,6 +141,17 @@ impl AppState {
             max_image_pixels: c.max_image_pixels,
             max_batch_items: c.max_batch_items,
             default_max_new_tokens: self.validator.default_max_new_tokens,
+        }
+    }
+
+    pub fn stream_settings(&self) -> api::types::StreamSettings {
+        let s = self.streams.smoothing();
+        api::types::StreamSettings {
+            smoothing_window_s: s.window_s,
+            alert_on: s.on,
+            alert_off: s.off,
+            max_vehicles: self.config.max_vehicles,
+            vehicle_idle_s: self.config.vehicle_idle_s,
         }
     }
 

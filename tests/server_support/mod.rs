@@ -118,6 +118,7 @@ impl PipelineFactory for TestFactory {
             guidance: Some("bright-pixel mask".into()),
             guided: true,
             alert_threshold: THRESHOLD,
+            smoothing: Default::default(),
             max_new_tokens_limit: 64,
         }
     }

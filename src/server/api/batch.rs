@@ -141,10 +141,7 @@ async fn predict_many(
             Err(e) => Err(e),
         };
         pending.push(match item {
-            Ok(p) => {
-                let (echo, answer) = submit(state, &mut slot, p, received);
-                Ok((echo, answer))
-            }
+            Ok(p) => submit(state, &mut slot, p, received).map_err(|e| e.in_item(i)),
             Err(e) => Err(e.in_item(i)),
         });
     }

@@ -106,6 +106,7 @@ pub async fn model(State(state): AppStateRef) -> Json<ModelReport> {
     Json(ModelReport {
         model: state.model.clone(),
         limits: state.limits(),
+        streams: state.stream_settings(),
     })
 }
 

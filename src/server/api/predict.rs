@@ -19,6 +19,7 @@ use super::middleware::RequestId;
 use super::problem::{ApiError, Problem};
 use super::types::*;
 use crate::server::engine::{ms_between, JobOutput, JobResult, Refused, Slot};
+use crate::server::streams::StreamFrame;
 use crate::server::validation::{parse_json, raw_from_json, raw_from_multipart, Prepared, RawItem};
 use crate::server::AppState;
 
@@ -74,6 +75,8 @@ pub(super) fn reserve(state: &AppState, slots: usize, deadline: Instant) -> Resu
             example = json!({"type": "urn:lkalert:problem:malformed-body", "title": "The body cannot be parsed", "status": 400, "detail": "malformed JSON: EOF while parsing an object at line 1 column 10", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
         (status = 401, description = "Missing or unknown API key", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:unauthorized", "title": "Unauthorized", "status": 401, "detail": "missing or unknown API key", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
+        (status = 409, description = "A frame of a vehicle stream (`vehicle_id` given) that is worth nothing any more: a newer frame of the same vehicle replaced it before it was computed (`superseded`, with `superseded_by` and `newer_timestamp`), or one newer than it was already answered (`stale-frame`). Nothing to retry: send the vehicle's newest frame", body = Problem, content_type = "application/problem+json",
+            example = json!({"type": "urn:lkalert:problem:superseded", "title": "A newer frame of the vehicle replaced this one", "status": 409, "detail": "a newer frame of this vehicle (timestamp 1714956176.92) replaced this one before it was computed", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11", "superseded_by": "0b3c3c7e-5f0e-4b8e-9a7e-2f7c9d8e1a22", "newer_timestamp": 1714956176.92})),
         (status = 413, description = "Body, frame bytes or frame dimensions over the limits", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:too-large", "title": "Too large", "status": 413, "detail": "the frame is 100000x100000 pixels; the limits are 4096x4096 and 8847360 pixels", "field": "frame", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
         (status = 415, description = "Neither JSON nor multipart", body = Problem, content_type = "application/problem+json",
@@ -136,7 +139,7 @@ async fn predict_one(
     drop(body);
     let prepared = prepared.remove(0)?;
     let decode_ms = ms_between(decode_started, Instant::now());
-    let (echo, answer) = submit(state, &mut slot, prepared, received);
+    let (echo, answer) = submit(state, &mut slot, prepared, received)?;
     drop(slot);
     let output = answer.await?;
     Ok(respond(state, echo, output, decode_ms, received))
@@ -149,25 +152,70 @@ pub(super) struct Echo {
     timestamp: Option<f64>,
 }
 
-/// Queues a prepared item; the returned future resolves to its answer or to 504 at its
-/// deadline (dropping the receiver, which cancels the item if no worker has started it).
+/// A model answer, with the vehicle's stream state after it.
+pub(super) struct Answered {
+    job: JobOutput,
+    stream: Option<StreamReport>,
+}
+
+/// Queues a prepared item (through its vehicle's stream when it names one: 409 when a newer
+/// frame of the vehicle makes it worthless); the returned future resolves to its answer or to
+/// 504 at its deadline (dropping the receiver, which cancels the item if no worker has
+/// started it, and drops it from its batch if one has).
 pub(super) fn submit(
     state: &Arc<AppState>,
     slot: &mut Slot,
     prepared: Prepared,
     received: Instant,
-) -> (
-    Echo,
-    impl std::future::Future<Output = Result<JobOutput, ApiError>>,
-) {
+) -> Result<
+    (
+        Echo,
+        impl std::future::Future<Output = Result<Answered, ApiError>>,
+    ),
+    ApiError,
+> {
     let echo = Echo {
         request_id: prepared.item.request_id,
         vehicle_id: prepared.item.vehicle_id.clone(),
         timestamp: prepared.timestamp,
     };
     let deadline = received + prepared.deadline;
-    let answer = state.engine.submit(slot, prepared.item, deadline);
-    (echo, wait_for(Arc::clone(state), answer, deadline))
+    let (answer, ticket) = match &prepared.item.vehicle_id {
+        None => (state.engine.submit(slot, prepared.item, deadline), None),
+        Some(vehicle) => {
+            let frame = StreamFrame {
+                vehicle: vehicle.clone(),
+                timestamp: prepared.timestamp.unwrap_or_else(unix_now),
+                request_id: prepared.item.request_id,
+            };
+            let item = prepared.item;
+            let (answer, ticket) = state.streams.enter(frame, &state.engine, || {
+                state.engine.submit(slot, item, deadline)
+            })?;
+            (answer, Some(ticket))
+        }
+    };
+    let state = Arc::clone(state);
+    let answered = async move {
+        let job = wait_for(Arc::clone(&state), answer, deadline).await?;
+        let stream = ticket.map(|t| {
+            let s = t.answered(job.output.probability);
+            StreamReport {
+                smoothed_probability: s.probability,
+                alert: s.alert,
+                frames_in_window: s.frames,
+            }
+        });
+        Ok(Answered { job, stream })
+    };
+    Ok((echo, answered))
+}
+
+/// Now, as unix seconds: the timestamp of a frame that gives none.
+fn unix_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// The answer, or 504 at the deadline, or 503 when a shutdown gives up on waiting.
@@ -193,11 +241,12 @@ pub(super) async fn wait_for(
 pub(super) fn respond(
     state: &AppState,
     echo: Echo,
-    job: JobOutput,
+    answered: Answered,
     decode_ms: f64,
     received: Instant,
 ) -> PredictResponse {
     state.metrics.observe_stage("decode", decode_ms);
+    let Answered { job, stream } = answered;
     let out = job.output;
     let b64 =
         |png: Option<Vec<u8>>| png.map(|p| base64::engine::general_purpose::STANDARD.encode(p));
@@ -226,6 +275,7 @@ pub(super) fn respond(
             generate: out.timings.generate,
             total: ms_between(received, Instant::now()),
         },
+        stream,
     }
 }
 

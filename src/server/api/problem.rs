@@ -41,6 +41,13 @@ pub struct Problem {
     /// Requests of the batch that failed together (a model failure).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub batch_request_ids: Option<Vec<Uuid>>,
+    /// The request of the vehicle's newer frame that replaced this one (`superseded`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub superseded_by: Option<Uuid>,
+    /// The timestamp of the vehicle's newer frame: the one waiting (`superseded`) or the newest
+    /// answered (`stale-frame`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub newer_timestamp: Option<f64>,
 }
 
 /// Everything a request can fail with.
@@ -78,6 +85,13 @@ pub enum ApiError {
     BodyBudget { retry_after_s: u64 },
     #[error("the deadline passed before the answer was ready (work not started by then is never started)")]
     DeadlineExceeded,
+    /// `by` is the request of the vehicle's newer frame.
+    #[error("a newer frame of this vehicle (timestamp {timestamp}) replaced this one before it was computed")]
+    Superseded { by: Uuid, timestamp: f64 },
+    #[error(
+        "this vehicle's frame at {newest_answered} has already been answered; this one is older"
+    )]
+    StaleFrame { newest_answered: f64 },
     #[error("the model failed on this request")]
     WorkerPanic { batch_request_ids: Vec<Uuid> },
     #[error("{detail}")]
@@ -134,6 +148,7 @@ impl ApiError {
             | ApiError::NoWorkers { .. }
             | ApiError::BodyBudget { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
+            ApiError::Superseded { .. } | ApiError::StaleFrame { .. } => StatusCode::CONFLICT,
             ApiError::WorkerPanic { .. } | ApiError::Model { .. } | ApiError::Internal { .. } => {
                 StatusCode::INTERNAL_SERVER_ERROR
             }
@@ -155,7 +170,8 @@ impl ApiError {
             ApiError::NoWorkers { .. } => Some(Refusal::NoWorkers),
             ApiError::BodyBudget { .. } => Some(Refusal::BodyBudget),
             ApiError::DeadlineExceeded => Some(Refusal::Deadline),
-            // Client disconnects are counted by the worker that drops the abandoned job.
+            // Client disconnects are counted by the worker that drops the abandoned job;
+            // superseded and stale frames by `stream_frames_total`.
             _ => None,
         }
     }
@@ -178,6 +194,14 @@ impl ApiError {
             ApiError::NoWorkers { .. } => ("no-workers", "No model worker is alive"),
             ApiError::BodyBudget { .. } => ("body-budget", "Too many bodies in flight"),
             ApiError::DeadlineExceeded => ("deadline-exceeded", "Deadline exceeded"),
+            ApiError::Superseded { .. } => (
+                "superseded",
+                "A newer frame of the vehicle replaced this one",
+            ),
+            ApiError::StaleFrame { .. } => (
+                "stale-frame",
+                "A newer frame of the vehicle was already answered",
+            ),
             ApiError::WorkerPanic { .. } => ("model-panic", "The model failed"),
             ApiError::Model { .. } => ("model-error", "The model failed"),
             ApiError::Internal { .. } => ("internal-error", "Internal error"),
@@ -205,6 +229,11 @@ impl ApiError {
             ApiError::TooLarge { detail, .. } | ApiError::Invalid { detail, .. } => detail.clone(),
             other => other.to_string(),
         };
+        let (superseded_by, newer_timestamp) = match self {
+            ApiError::Superseded { by, timestamp } => (Some(*by), Some(*timestamp)),
+            ApiError::StaleFrame { newest_answered } => (None, Some(*newest_answered)),
+            _ => (None, None),
+        };
         Problem {
             type_uri: format!("urn:lkalert:problem:{slug}"),
             title: title.to_string(),
@@ -214,12 +243,24 @@ impl ApiError {
             request_id,
             retry_after_s,
             batch_request_ids,
+            superseded_by,
+            newer_timestamp,
         }
     }
 
     /// The response, carrying the request id in the body.
     pub fn into_response_for(self, request_id: Uuid) -> Response {
         self.to_problem(Some(request_id)).into_response()
+    }
+}
+
+impl From<crate::server::streams::StreamRefusal> for ApiError {
+    fn from(r: crate::server::streams::StreamRefusal) -> Self {
+        use crate::server::streams::StreamRefusal;
+        match r {
+            StreamRefusal::Superseded { by, timestamp } => ApiError::Superseded { by, timestamp },
+            StreamRefusal::Stale { newest_answered } => ApiError::StaleFrame { newest_answered },
+        }
     }
 }
 
@@ -232,6 +273,7 @@ impl From<JobError> for ApiError {
                 ApiError::DeadlineExceeded
             }
             JobError::NoWorkers => ApiError::NoWorkers { retry_after_s: 1 },
+            JobError::Superseded { by, timestamp } => ApiError::Superseded { by, timestamp },
             JobError::WorkerPanic { batch_request_ids } => {
                 ApiError::WorkerPanic { batch_request_ids }
             }

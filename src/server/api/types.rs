@@ -36,10 +36,15 @@ pub struct PredictRequest {
     /// The dash-cam frame, base64 JPEG or PNG (a `data:image/...;base64,` prefix is allowed).
     pub frame: String,
     pub can: CanSnapshot,
-    /// Echoed back; for the caller's bookkeeping.
+    /// The vehicle the frame comes from: its frames form a stream, where the newest frame wins
+    /// (an older one still waiting is answered 409 `superseded`, one older than an answered
+    /// frame 409 `stale-frame`) and answers carry the vehicle's smoothed alert (`stream`).
+    /// Without it, frames are independent. Echoed back.
     #[schema(max_length = 128)]
     pub vehicle_id: Option<String>,
-    /// Capture time of the frame, unix seconds; echoed back.
+    /// Capture time of the frame, seconds (unix time, or any clock the vehicle keeps for all
+    /// its frames); orders a vehicle's frames (arrival time when absent: give it for every
+    /// frame of a vehicle or for none). Echoed back.
     pub timestamp: Option<f64>,
     /// Answer within this many ms of arrival or get 504 (default: the server's).
     #[schema(minimum = 1)]
@@ -134,6 +139,19 @@ pub struct TimingsMs {
     pub total: f64,
 }
 
+/// The vehicle's stream after this frame (requests with a `vehicle_id`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+pub struct StreamReport {
+    /// Mean probability of the vehicle's answered frames within the smoothing window ending at
+    /// its newest frame, 0 to 1.
+    pub smoothed_probability: f32,
+    /// The vehicle's alert state: on once the smoothed probability reaches the on threshold,
+    /// off only when it falls below the off threshold (`/v1/model` shows both).
+    pub alert: bool,
+    /// Frames averaged.
+    pub frames_in_window: usize,
+}
+
 /// The answer for one frame.
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 #[schema(example = json!({
@@ -147,7 +165,8 @@ pub struct TimingsMs {
     "guidance": {"lane_pixel_fraction": 0.031, "lane_count": 2, "coverage_left": 0.028, "coverage_right": 0.034, "nearest_left_offset": 0.21, "nearest_right_offset": 0.19, "mask_width": 512, "mask_height": 256, "binary_png": null, "instance_png": null},
     "model": {"name": "lkalert-qwen2.5-vl-3b-lora", "revision": "2026-01-20", "untrained": false},
     "batch_size": 4,
-    "timings_ms": {"queue": 3.1, "decode": 1.2, "guidance": 41.0, "vision": 180.5, "prefill": 95.2, "generate": 310.7, "total": 633.0}
+    "timings_ms": {"queue": 3.1, "decode": 1.2, "guidance": 41.0, "vision": 180.5, "prefill": 95.2, "generate": 310.7, "total": 633.0},
+    "stream": {"smoothed_probability": 0.74, "alert": true, "frames_in_window": 3}
 }))]
 pub struct PredictResponse {
     pub request_id: Uuid,
@@ -167,6 +186,8 @@ pub struct PredictResponse {
     /// Items in the batch this frame ran in.
     pub batch_size: usize,
     pub timings_ms: TimingsMs,
+    /// The vehicle's smoothed state after this frame; `null` without a `vehicle_id`.
+    pub stream: Option<StreamReport>,
 }
 
 /// One item of a batch answer: a prediction or a problem, never both.
@@ -232,13 +253,32 @@ pub struct Limits {
               "backbone": "Qwen2.5-VL-3B-Instruct", "dtype": "bf16", "requested_dtype": "bf16",
               "dtype_note": null, "device": "cuda:0",
               "adapter": "lora", "guidance": "lanenet.safetensors", "guided": true,
-              "alert_threshold": 0.5, "max_new_tokens_limit": 64},
+              "alert_threshold": 0.5, "max_new_tokens_limit": 64,
+              "smoothing": {"window_s": null, "on": null, "off": null}},
     "limits": {"workers": 1, "max_batch_size": 8, "max_wait_ms": 5, "queue_capacity": 64,
                "default_deadline_ms": 2000, "max_deadline_ms": 30000, "max_body_bytes": 16777216,
                "max_image_bytes": 8388608, "max_image_width": 4096, "max_image_height": 4096,
-               "max_image_pixels": 8847360, "max_batch_items": 32, "default_max_new_tokens": 48}
+               "max_image_pixels": 8847360, "max_batch_items": 32, "default_max_new_tokens": 48},
+    "streams": {"smoothing_window_s": 1.5, "alert_on": 0.5, "alert_off": 0.4,
+                "max_vehicles": 100000, "vehicle_idle_s": 300}
 }))]
 pub struct ModelReport {
     pub model: ModelInfo,
     pub limits: Limits,
+    pub streams: StreamSettings,
+}
+
+/// How vehicle streams are smoothed and bounded (the pack's values over the server's).
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct StreamSettings {
+    /// Seconds of a vehicle's frames averaged into its smoothed probability.
+    pub smoothing_window_s: f64,
+    /// The vehicle's alert turns on when the smoothed probability reaches this…
+    pub alert_on: f32,
+    /// …and off when it falls below this.
+    pub alert_off: f32,
+    /// Vehicles whose state is kept (the least recently seen are forgotten beyond it).
+    pub max_vehicles: usize,
+    /// Seconds after which a silent vehicle is forgotten.
+    pub vehicle_idle_s: u64,
 }

@@ -15,6 +15,9 @@ pub enum JobError {
     /// The deadline passed while the job waited; it was not started.
     #[error("the deadline passed before a worker could start this request")]
     DeadlineExceeded,
+    /// A newer frame of the same vehicle replaced this one before a worker started it.
+    #[error("a newer frame of the same vehicle replaced this one before it was started")]
+    Superseded { by: Uuid, timestamp: f64 },
     /// The last model worker stopped while this job waited: nothing will run it.
     #[error("no model worker is alive")]
     NoWorkers,

@@ -110,6 +110,21 @@ impl Engine {
         answer
     }
 
+    /// Answers the queued item of request `request_id` with `why` instead of running it; false
+    /// when it is no longer queued (a worker has started it, or it was answered).
+    pub fn withdraw(&self, request_id: uuid::Uuid, why: JobError) -> bool {
+        match self
+            .queue
+            .remove_where(|job| job.item.request_id == request_id)
+        {
+            Some(job) => {
+                let _ = job.reply.send(Err(why));
+                true
+            }
+            None => false,
+        }
+    }
+
     pub fn queue_occupancy(&self) -> usize {
         self.queue.occupancy()
     }

@@ -108,6 +108,16 @@ impl<T> JobQueue<T> {
         })
     }
 
+    /// Takes out the first queued item `matches`, if one is still queued (not yet popped by a
+    /// worker): the caller then owns it and answers it.
+    pub fn remove_where(&self, matches: impl Fn(&T) -> bool) -> Option<T> {
+        let mut s = self.lock();
+        let at = s.items.iter().position(matches)?;
+        let item = s.items.remove(at);
+        self.publish(&s);
+        Some(item)
+    }
+
     /// Takes every queued item out (reserved places stay reserved).
     pub fn drain(&self) -> Vec<T> {
         let mut s = self.lock();

@@ -1,0 +1,165 @@
+use std::sync::Mutex;
+
+use super::*;
+
+const SMOOTH: Smoothing = Smoothing {
+    window_s: 1.5,
+    on: 0.6,
+    off: 0.4,
+};
+
+/// A queue where every frame stays queued until withdrawn.
+#[derive(Default)]
+struct FakeQueue {
+    queued: Mutex<Vec<Uuid>>,
+    withdrawn: Mutex<Vec<(Uuid, JobError)>>,
+}
+
+impl FakeQueue {
+    fn start(&self, id: Uuid) {
+        self.queued.lock().unwrap().retain(|q| *q != id);
+    }
+}
+
+impl Withdraw for FakeQueue {
+    fn withdraw(&self, request_id: Uuid, why: JobError) -> bool {
+        let mut q = self.queued.lock().unwrap();
+        let Some(at) = q.iter().position(|id| *id == request_id) else {
+            return false;
+        };
+        q.remove(at);
+        self.withdrawn.lock().unwrap().push((request_id, why));
+        true
+    }
+}
+
+fn streams(max_vehicles: usize, idle: Duration) -> Arc<Streams> {
+    Arc::new(Streams::new(
+        SMOOTH,
+        max_vehicles,
+        idle,
+        Arc::new(Metrics::new(8)),
+    ))
+}
+
+fn frame(vehicle: &str, timestamp: f64) -> StreamFrame {
+    StreamFrame {
+        vehicle: vehicle.into(),
+        timestamp,
+        request_id: Uuid::new_v4(),
+    }
+}
+
+fn enter(s: &Arc<Streams>, q: &FakeQueue, f: &StreamFrame) -> Result<Ticket, StreamRefusal> {
+    s.enter(f.clone(), q, || q.queued.lock().unwrap().push(f.request_id))
+        .map(|((), t)| t)
+}
+
+#[test]
+fn a_newer_frame_supersedes_the_queued_one() {
+    let (s, q) = (streams(10, Duration::from_secs(60)), FakeQueue::default());
+    let old = frame("v", 1.0);
+    let _old_ticket = enter(&s, &q, &old).unwrap();
+    let new = frame("v", 1.5);
+    let _new_ticket = enter(&s, &q, &new).unwrap();
+    let withdrawn = q.withdrawn.lock().unwrap().clone();
+    assert_eq!(
+        withdrawn,
+        [(
+            old.request_id,
+            JobError::Superseded {
+                by: new.request_id,
+                timestamp: 1.5
+            }
+        )]
+    );
+    // Another vehicle's frames are not touched.
+    let _other = enter(&s, &q, &frame("w", 0.5)).unwrap();
+    assert_eq!(q.withdrawn.lock().unwrap().len(), 1);
+}
+
+#[test]
+fn a_started_frame_runs_on_and_the_newer_one_waits_behind_it() {
+    let (s, q) = (streams(10, Duration::from_secs(60)), FakeQueue::default());
+    let old = frame("v", 1.0);
+    let old_ticket = enter(&s, &q, &old).unwrap();
+    q.start(old.request_id);
+    let new = frame("v", 1.5);
+    let new_ticket = enter(&s, &q, &new).unwrap();
+    assert!(q.withdrawn.lock().unwrap().is_empty());
+    // The old one's answer arrives first; the newer one still waits and is then answered.
+    old_ticket.answered(0.2);
+    let later = new_ticket.answered(0.4);
+    assert_eq!(later.frames, 2);
+}
+
+#[test]
+fn older_frames_are_refused_and_equal_timestamps_resend() {
+    let (s, q) = (streams(10, Duration::from_secs(60)), FakeQueue::default());
+    let waiting = frame("v", 2.0);
+    let waiting_ticket = enter(&s, &q, &waiting).unwrap();
+    // Older than the waiting one: superseded at once, by it.
+    let err = enter(&s, &q, &frame("v", 1.0)).err().unwrap();
+    assert_eq!(
+        err,
+        StreamRefusal::Superseded {
+            by: waiting.request_id,
+            timestamp: 2.0
+        }
+    );
+    q.start(waiting.request_id);
+    waiting_ticket.answered(0.9);
+    // Older than the newest answered: stale.
+    let err = enter(&s, &q, &frame("v", 1.9)).err().unwrap();
+    assert_eq!(
+        err,
+        StreamRefusal::Stale {
+            newest_answered: 2.0
+        }
+    );
+    // The same timestamp again (a resend) is taken, and counts once in the smoothing.
+    let resend = enter(&s, &q, &frame("v", 2.0)).unwrap();
+    assert_eq!(resend.answered(0.5).frames, 1);
+}
+
+#[test]
+fn a_frame_that_ends_without_an_answer_stops_waiting() {
+    let (s, q) = (streams(10, Duration::from_secs(60)), FakeQueue::default());
+    let first = frame("v", 3.0);
+    let ticket = enter(&s, &q, &first).unwrap();
+    q.start(first.request_id);
+    drop(ticket); // 504, error, or the client left
+                  // An older frame is now neither superseded by it nor stale (nothing was answered).
+    let older = enter(&s, &q, &frame("v", 2.0));
+    assert!(older.is_ok());
+}
+
+#[test]
+fn state_is_bounded_by_the_cap_and_idle_expiry() {
+    let s = streams(1000, Duration::from_secs(3600));
+    let q = FakeQueue::default();
+    for i in 0..5000 {
+        let t = enter(&s, &q, &frame(&format!("veh-{i}"), 1.0)).unwrap();
+        q.start(t.frame().request_id);
+        t.answered(0.3);
+        assert!(s.len() <= 1000);
+    }
+    let m = &s.metrics;
+    assert!(m.streams_expired.with_label_values(&["capacity"]).get() >= 4000);
+    assert_eq!(m.streams_active.get() as usize, s.len());
+    // The most recent vehicle survives eviction; one of the first does not.
+    assert!(s.lock().vehicles.contains_key("veh-4999"));
+    assert!(!s.lock().vehicles.contains_key("veh-0"));
+
+    // Idle vehicles are forgotten (expiry 0: every vehicle is idle at once).
+    let s = streams(1000, Duration::ZERO);
+    let t = enter(&s, &q, &frame("a", 1.0)).unwrap();
+    q.start(t.frame().request_id);
+    t.answered(0.3);
+    let _b = enter(&s, &q, &frame("b", 1.0)).unwrap();
+    assert!(!s.lock().vehicles.contains_key("a"));
+    assert_eq!(
+        s.metrics.streams_expired.with_label_values(&["idle"]).get(),
+        1
+    );
+}

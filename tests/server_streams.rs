@@ -1,0 +1,153 @@
+//! Vehicle streams over HTTP with the controllable test pipeline: the newest frame of a
+//! vehicle wins (an older one still queued is answered 409 `superseded` and never computed; one
+//! older than an answered frame 409 `stale-frame`), and answers carry the vehicle's smoothed
+//! probability and alert state with hysteresis.
+
+mod server_support;
+
+use std::sync::Arc;
+
+use lkalert::server::config::ServerConfig;
+use serde_json::{json, Value};
+use server_support::*;
+
+fn one_at_a_time() -> ServerConfig {
+    ServerConfig {
+        workers: 1,
+        max_batch_size: 1,
+        queue_capacity: 8,
+        queue_high_water: 8,
+        max_batch_items: 4,
+        ..test_config()
+    }
+}
+
+fn frame(sample: &Sample, vehicle: &str, timestamp: f64) -> Value {
+    let mut body = json_body(sample, vehicle);
+    body["timestamp"] = json!(timestamp);
+    body["deadline_ms"] = json!(60_000);
+    body
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_newest_frame_of_a_vehicle_wins() {
+    let s = Arc::new(TestServer::start(one_at_a_time()).await);
+    let sample = &samples(CLIP, 1)[0];
+    let send = |body: Value| {
+        let s = Arc::clone(&s);
+        tokio::spawn(async move {
+            let r = s.post_json("/v1/predict", &body).await;
+            (r.status().as_u16(), r.json::<Value>().await.unwrap())
+        })
+    };
+    // Another vehicle's frame holds the worker; "v" queues behind it.
+    s.controls.hold();
+    let blocker = send(frame(sample, "other", 1.0));
+    s.controls.wait_batches_started(1).await;
+    let old = send(frame(sample, "v", 1.0));
+    wait_until(|| s.server.state.engine.queue_occupancy() == 1).await;
+    // A newer frame of "v": the queued one is answered at once, never computed.
+    let new = send(frame(sample, "v", 1.5));
+    let (status, problem) = old.await.unwrap();
+    assert_eq!(status, 409, "{problem}");
+    assert_eq!(problem["type"], "urn:lkalert:problem:superseded");
+    assert_eq!(problem["newer_timestamp"], 1.5);
+    let superseded_by = problem["superseded_by"].as_str().unwrap().to_string();
+    // An older frame than the one waiting: refused the same way, before it is queued.
+    let r = s.post_json("/v1/predict", &frame(sample, "v", 1.2)).await;
+    let problem = expect_problem(r, 409, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:superseded");
+    assert_eq!(problem["superseded_by"], superseded_by.as_str());
+
+    s.controls.release();
+    assert_eq!(blocker.await.unwrap().0, 200);
+    let (status, answer) = new.await.unwrap();
+    assert_eq!(status, 200, "{answer}");
+    assert_eq!(answer["request_id"], superseded_by.as_str());
+    assert_eq!(answer["stream"]["frames_in_window"], 1);
+    // Two batches ran: the blocker and the newest frame of "v".
+    assert_eq!(
+        s.controls
+            .batches_started
+            .load(std::sync::atomic::Ordering::SeqCst),
+        2
+    );
+
+    // Older than the newest answered frame: stale.
+    let r = s.post_json("/v1/predict", &frame(sample, "v", 1.4)).await;
+    let problem = expect_problem(r, 409, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:stale-frame");
+    assert_eq!(problem["newer_timestamp"], 1.5);
+    // A request without a vehicle_id is independent as before.
+    let mut anonymous = frame(sample, "unused", 0.0);
+    anonymous.as_object_mut().unwrap().remove("vehicle_id");
+    let r = s.post_json("/v1/predict", &anonymous).await;
+    assert_eq!(r.status(), 200);
+    let body: Value = r.json().await.unwrap();
+    assert!(body["stream"].is_null(), "{body}");
+
+    let text = s.metrics().await;
+    for (outcome, n) in [("entered", 3.0), ("superseded", 2.0), ("stale", 1.0)] {
+        let series = format!("lkalert_stream_frames_total{{outcome=\"{outcome}\"}}");
+        assert_eq!(metric(&text, &series), n, "{series}");
+    }
+    assert_eq!(metric(&text, "lkalert_streams_active"), 2.0);
+}
+
+/// The test pipeline answers P = 1 - min(left, right lane-line probability), so the CAN
+/// snapshot sets each frame's probability.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn answers_carry_the_smoothed_alert_with_hysteresis() {
+    let s = TestServer::start(one_at_a_time()).await;
+    let sample = &samples(CLIP, 1)[0];
+    // Embedded thresholds: on at the pack's 0.5, off below 0.4; window 1.5 s.
+    let report: Value = s
+        .client
+        .get(s.url("/v1/model"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(report["streams"]["alert_on"], 0.5);
+    assert!((report["streams"]["alert_off"].as_f64().unwrap() - 0.4).abs() < 1e-6);
+    assert_eq!(report["streams"]["smoothing_window_s"], 1.5);
+
+    // At 2 Hz the 1.5 s window holds the newest four frames. Quiet, one spike (no alert),
+    // quiet, sustained high (on), one low frame (still on), a mean between the thresholds
+    // (still on: hysteresis), then quiet (off).
+    let probs = [
+        0.2, 0.2, 0.2, 0.2, 0.9, 0.2, 0.2, 0.2, 0.2, 0.9, 0.9, 0.9, 0.2, 0.9, 0.2, 0.5, 0.2, 0.2,
+    ];
+    let mut states = Vec::new();
+    for (i, &p) in probs.iter().enumerate() {
+        let mut body = frame(sample, "h", i as f64 * 0.5);
+        body["can"]["op_lane_left_prob"] = json!(1.0 - p);
+        body["can"]["op_lane_right_prob"] = json!(1.0);
+        let r = s.post_json("/v1/predict", &body).await;
+        assert_eq!(r.status(), 200);
+        let answer: Value = r.json().await.unwrap();
+        assert!((answer["probability"].as_f64().unwrap() - p).abs() < 1e-6);
+        let stream = &answer["stream"];
+        let window = &probs[i.saturating_sub(3)..=i];
+        let mean = window.iter().sum::<f64>() / window.len() as f64;
+        assert!(
+            (stream["smoothed_probability"].as_f64().unwrap() - mean).abs() < 1e-5,
+            "frame {i}: {stream}"
+        );
+        assert_eq!(stream["frames_in_window"], window.len());
+        states.push((
+            answer["alert"].as_bool().unwrap(),
+            stream["alert"].as_bool().unwrap(),
+        ));
+    }
+    let own: Vec<bool> = states.iter().map(|s| s.0).collect();
+    let vehicle: Vec<bool> = states.iter().map(|s| s.1).collect();
+    assert_eq!(own, probs.iter().map(|&p| p >= 0.5).collect::<Vec<_>>());
+    let (f, t) = (false, true);
+    assert_eq!(
+        vehicle,
+        [f, f, f, f, f, f, f, f, f, f, t, t, t, t, t, t, t, f]
+    );
+}
