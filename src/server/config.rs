@@ -50,6 +50,8 @@ pub struct ServerConfig {
     pub unready_before_close_ms: u64,
     /// `Retry-After` sent with 503 answers, s.
     pub retry_after_s: u64,
+    /// When a request that does not say may be answered by the CAN rule instead of the model.
+    pub degraded: crate::server::degraded::DegradedMode,
     /// A vehicle's answers are averaged over this many ms of its frames (unless the pack says).
     pub smoothing_window_ms: u64,
     /// A vehicle's alert turns off this far below where it turns on (unless the pack says).
@@ -86,6 +88,7 @@ impl Default for ServerConfig {
             grace_period_s: 30,
             unready_before_close_ms: 2000,
             retry_after_s: 1,
+            degraded: Default::default(),
             smoothing_window_ms: 1500,
             alert_off_margin: 0.1,
             max_vehicles: 100_000,
@@ -262,6 +265,9 @@ pub struct ConfigArgs {
     /// Retry-After of 503 answers, s.
     #[arg(long, env = "LKALERT_RETRY_AFTER_S")]
     pub retry_after_s: Option<u64>,
+    /// When requests that do not say may get a degraded answer from the CAN rule.
+    #[arg(long, env = "LKALERT_DEGRADED", value_enum)]
+    pub degraded: Option<crate::server::degraded::DegradedMode>,
     /// Milliseconds of a vehicle's frames its smoothed probability averages (unless the pack says).
     #[arg(long, env = "LKALERT_SMOOTHING_WINDOW_MS")]
     pub smoothing_window_ms: Option<u64>,
@@ -314,6 +320,7 @@ impl ConfigArgs {
             grace_period_s,
             unready_before_close_ms,
             retry_after_s,
+            degraded,
             smoothing_window_ms,
             alert_off_margin,
             max_vehicles,

@@ -284,6 +284,9 @@ pub fn test_config() -> ServerConfig {
         // set their own.
         default_deadline_ms: 60_000,
         max_deadline_ms: 60_000,
+        // Refusals, timeouts and failures as such; `server_degraded.rs` tests the degraded
+        // answers that stand in for them by default.
+        degraded: lkalert::server::degraded::DegradedMode::Never,
         ..ServerConfig::default()
     }
 }

@@ -123,6 +123,14 @@ async fn predict_many(
     let decode_started = Instant::now();
     // Decode the well-formed items together; an item's parse error stays at its index.
     let mut to_prepare = Vec::with_capacity(n);
+    let modes: Vec<_> = raws
+        .iter()
+        .map(|r| {
+            r.as_ref()
+                .ok()
+                .and_then(|raw| raw.options.as_ref()?.degraded)
+        })
+        .collect();
     let raws: Vec<Result<(), ApiError>> = raws
         .into_iter()
         .map(|r| r.map(|raw| to_prepare.push((raw, uuid::Uuid::new_v4()))))
@@ -141,7 +149,10 @@ async fn predict_many(
             Err(e) => Err(e),
         };
         pending.push(match item {
-            Ok(p) => submit(state, &mut slot, p, received).map_err(|e| e.in_item(i)),
+            Ok(p) => {
+                let mode = modes[i].unwrap_or(state.config.degraded);
+                submit(state, &mut slot, p, received, mode).map_err(|e| e.in_item(i))
+            }
             Err(e) => Err(e.in_item(i)),
         });
     }

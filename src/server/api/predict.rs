@@ -18,6 +18,9 @@ use tokio::sync::oneshot;
 use super::middleware::RequestId;
 use super::problem::{ApiError, Problem};
 use super::types::*;
+use crate::can::risk::Assessment;
+use crate::can::CanSnapshot;
+use crate::server::degraded::{DegradedMode, DegradedReason};
 use crate::server::engine::{ms_between, JobOutput, JobResult, Refused, Slot};
 use crate::server::streams::StreamFrame;
 use crate::server::validation::{parse_json, raw_from_json, raw_from_multipart, Prepared, RawItem};
@@ -70,7 +73,7 @@ pub(super) fn reserve(state: &AppState, slots: usize, deadline: Instant) -> Resu
         )
     ),
     responses(
-        (status = 200, description = "The model's answer", body = PredictResponse),
+        (status = 200, description = "The answer: the model's, or, when the model's cannot be had by the deadline (or the request asks for it), the CAN rule's, marked `degraded` (see `options.degraded`)", body = PredictResponse),
         (status = 400, description = "The body cannot be parsed", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:malformed-body", "title": "The body cannot be parsed", "status": 400, "detail": "malformed JSON: EOF while parsing an object at line 1 column 10", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
         (status = 401, description = "Missing or unknown API key", body = Problem, content_type = "application/problem+json",
@@ -83,12 +86,12 @@ pub(super) fn reserve(state: &AppState, slots: usize, deadline: Instant) -> Resu
             example = json!({"type": "urn:lkalert:problem:unsupported-media-type", "title": "Unsupported content type", "status": 415, "detail": "unsupported content type \"text/plain\"", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
         (status = 422, description = "A field is missing or invalid: frame, CAN value, options, deadline", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:invalid-field", "title": "A field is invalid", "status": 422, "detail": "CAN field `op_lane_left_prob`: 1.5 is outside the valid range 0 to 1", "field": "can.op_lane_left_prob", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
-        (status = 500, description = "The model failed on this request's batch", body = Problem, content_type = "application/problem+json",
+        (status = 500, description = "The model failed on this request, run alone (with `degraded: never`; otherwise the CAN rule answers)", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:model-panic", "title": "The model failed", "status": 500, "detail": "the model failed on this request's batch", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11", "batch_request_ids": ["7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11", "0b3c3c7e-5f0e-4b8e-9a7e-2f7c9d8e1a22"]})),
-        (status = 503, description = "The queue is full, or the service is shutting down", body = Problem, content_type = "application/problem+json",
+        (status = 503, description = "Refused: the service is shutting down, too many bodies are in flight, or (with `degraded: never`) the queue is full, the expected wait would miss the deadline, or no worker is alive", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait before retrying")),
             example = json!({"type": "urn:lkalert:problem:queue-full", "title": "The queue is full", "status": 503, "detail": "the queue is full", "retry_after_s": 1, "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
-        (status = 504, description = "The deadline passed before the answer was ready; work not started by then is never started", body = Problem, content_type = "application/problem+json",
+        (status = 504, description = "The deadline passed before the answer was ready (with `degraded: never`; otherwise the CAN rule answers just before it); work not started by then is never started", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:deadline-exceeded", "title": "Deadline exceeded", "status": 504, "detail": "the deadline passed before the answer was ready (work not started by then is never started)", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
     ),
     security((), ("bearer" = []))
@@ -131,18 +134,55 @@ async fn predict_one(
     let body = state.body_budget.admit(req.headers())?;
     let incoming = within_body_timeout(state, received, read_single(state, req)).await?;
     let deadline = received + state.validator.deadline(incoming.deadline_ms())?;
-    let mut slot = reserve(state, 1, deadline)?;
+    let mode = incoming.degraded_mode().unwrap_or(state.config.degraded);
+    // A request the model cannot answer in time (or that asks not to wait for it) is answered
+    // by the CAN rule now, without decoding its frame (its header is still checked).
+    let admitted = match mode {
+        DegradedMode::Always => Err(DegradedReason::Asked),
+        _ => match reserve(state, 1, deadline) {
+            Ok(slot) => Ok(slot),
+            Err(e) => match (mode, degraded_reason(&e)) {
+                (DegradedMode::WhenNeeded, Some(reason)) => Err(reason),
+                _ => return Err(e),
+            },
+        },
+    };
     let raw = incoming.into_raw(state.config.max_image_bytes)?;
+    let mut slot = match admitted {
+        Ok(slot) => slot,
+        Err(reason) => {
+            state.validator.check(&raw)?;
+            drop(body);
+            let echo = Echo {
+                request_id: id.0,
+                vehicle_id: raw.vehicle_id.clone(),
+                timestamp: raw.timestamp,
+            };
+            let answered = degrade_now(state, &echo, &raw.can, reason, 0.0)?;
+            return Ok(respond(state, echo, answered, 0.0, received));
+        }
+    };
     let decode_started = Instant::now();
     let mut prepared = prepare_blocking(state, vec![(raw, id.0)]).await?;
     // The body's bytes are gone once decoded; what waits now is bounded by the queue.
     drop(body);
     let prepared = prepared.remove(0)?;
     let decode_ms = ms_between(decode_started, Instant::now());
-    let (echo, answer) = submit(state, &mut slot, prepared, received)?;
+    let (echo, answer) = submit(state, &mut slot, prepared, received, mode)?;
     drop(slot);
     let output = answer.await?;
     Ok(respond(state, echo, output, decode_ms, received))
+}
+
+/// The degraded answer a refusal turns into (under `when_needed`); `None` for refusals that
+/// are not about the model's time (shutting down, too many bodies in flight).
+fn degraded_reason(e: &ApiError) -> Option<DegradedReason> {
+    match e {
+        ApiError::Overloaded { .. } => Some(DegradedReason::Overloaded),
+        ApiError::QueueFull { .. } => Some(DegradedReason::QueueFull),
+        ApiError::NoWorkers { .. } => Some(DegradedReason::NoWorkers),
+        _ => None,
+    }
 }
 
 /// What the response repeats from the request.
@@ -152,21 +192,90 @@ pub(super) struct Echo {
     timestamp: Option<f64>,
 }
 
-/// A model answer, with the vehicle's stream state after it.
+impl Echo {
+    fn stream_frame(&self) -> Option<StreamFrame> {
+        self.vehicle_id.as_ref().map(|vehicle| StreamFrame {
+            vehicle: vehicle.clone(),
+            timestamp: self.timestamp.unwrap_or_else(unix_now),
+            request_id: self.request_id,
+        })
+    }
+}
+
+/// Who answered.
+pub(super) enum Answer {
+    Model(JobOutput),
+    /// The CAN rule, after `waited_ms` waiting for the model.
+    Degraded {
+        reason: DegradedReason,
+        assessment: Assessment,
+        waited_ms: f64,
+    },
+}
+
+impl Answer {
+    fn degraded(reason: DegradedReason, can: &CanSnapshot, waited_ms: f64) -> Self {
+        Answer::Degraded {
+            reason,
+            assessment: crate::can::risk::assess(can),
+            waited_ms,
+        }
+    }
+
+    fn probability(&self) -> f32 {
+        match self {
+            Answer::Model(job) => job.output.probability,
+            Answer::Degraded { assessment, .. } => assessment.probability,
+        }
+    }
+}
+
+/// An answer, with the vehicle's stream state after it.
 pub(super) struct Answered {
-    job: JobOutput,
+    answer: Answer,
     stream: Option<StreamReport>,
+}
+
+fn stream_report(s: crate::server::streams::Smoothed) -> StreamReport {
+    StreamReport {
+        smoothed_probability: s.probability,
+        alert: s.alert,
+        frames_in_window: s.frames,
+    }
+}
+
+/// A degraded answer now, without the model; the frame still counts in its vehicle's stream
+/// (it is answered), so an older frame still queued is superseded and a stale one refused.
+fn degrade_now(
+    state: &Arc<AppState>,
+    echo: &Echo,
+    can: &CanSnapshot,
+    reason: DegradedReason,
+    waited_ms: f64,
+) -> Result<Answered, ApiError> {
+    let answer = Answer::degraded(reason, can, waited_ms);
+    let stream = match echo.stream_frame() {
+        None => None,
+        Some(frame) => {
+            let ((), ticket) = state.streams.enter(frame, &state.engine, || ())?;
+            Some(stream_report(ticket.answered(answer.probability())))
+        }
+    };
+    Ok(Answered { answer, stream })
 }
 
 /// Queues a prepared item (through its vehicle's stream when it names one: 409 when a newer
 /// frame of the vehicle makes it worthless); the returned future resolves to its answer or to
 /// 504 at its deadline (dropping the receiver, which cancels the item if no worker has
-/// started it, and drops it from its batch if one has).
+/// started it, and drops it from its batch if one has). Under `when_needed`, the answer is
+/// the CAN rule's instead when the deadline is about to pass, the model fails on the item, or
+/// no worker is left; under `always` the item is not queued at all.
 pub(super) fn submit(
     state: &Arc<AppState>,
     slot: &mut Slot,
     prepared: Prepared,
     received: Instant,
+    mode: DegradedMode,
 ) -> Result<
     (
         Echo,
@@ -180,35 +289,67 @@ pub(super) fn submit(
         timestamp: prepared.timestamp,
     };
     let deadline = received + prepared.deadline;
-    let (answer, ticket) = match &prepared.item.vehicle_id {
-        None => (state.engine.submit(slot, prepared.item, deadline), None),
-        Some(vehicle) => {
-            let frame = StreamFrame {
-                vehicle: vehicle.clone(),
-                timestamp: prepared.timestamp.unwrap_or_else(unix_now),
-                request_id: prepared.item.request_id,
-            };
+    let now = if mode == DegradedMode::Always {
+        Some(degrade_now(
+            state,
+            &echo,
+            &prepared.item.can,
+            DegradedReason::Asked,
+            0.0,
+        )?)
+    } else {
+        None
+    };
+    let can = prepared.item.can.clone();
+    let queued = match (&now, echo.stream_frame()) {
+        (Some(_), _) => None,
+        (None, None) => Some((state.engine.submit(slot, prepared.item, deadline), None)),
+        (None, Some(frame)) => {
             let item = prepared.item;
             let (answer, ticket) = state.streams.enter(frame, &state.engine, || {
                 state.engine.submit(slot, item, deadline)
             })?;
-            (answer, Some(ticket))
+            Some((answer, Some(ticket)))
         }
     };
     let state = Arc::clone(state);
     let answered = async move {
-        let job = wait_for(Arc::clone(&state), answer, deadline).await?;
-        let stream = ticket.map(|t| {
-            let s = t.answered(job.output.probability);
-            StreamReport {
-                smoothed_probability: s.probability,
-                alert: s.alert,
-                frames_in_window: s.frames,
+        let Some((answer, ticket)) = queued else {
+            return Ok(now.expect("answered now when not queued"));
+        };
+        let waited = || ms_between(received, Instant::now());
+        let waiting = wait_for(Arc::clone(&state), answer, deadline);
+        let answer = if mode == DegradedMode::WhenNeeded {
+            let give_up = deadline - crate::server::degraded::margin(prepared.deadline);
+            tokio::select! {
+                answered = waiting => match answered {
+                    Ok(job) => Answer::Model(job),
+                    Err(e) => match model_miss(&e) {
+                        Some(reason) => Answer::degraded(reason, &can, waited()),
+                        None => return Err(e),
+                    },
+                },
+                () = tokio::time::sleep_until(give_up.into()) => {
+                    Answer::degraded(DegradedReason::Late, &can, waited())
+                }
             }
-        });
-        Ok(Answered { job, stream })
+        } else {
+            Answer::Model(waiting.await?)
+        };
+        let stream = ticket.map(|t| stream_report(t.answered(answer.probability())));
+        Ok(Answered { answer, stream })
     };
     Ok((echo, answered))
+}
+
+/// Why the model's answer did not come, when a degraded one can stand in for it.
+fn model_miss(e: &ApiError) -> Option<DegradedReason> {
+    match e {
+        ApiError::DeadlineExceeded => Some(DegradedReason::Late),
+        ApiError::Model { .. } | ApiError::WorkerPanic { .. } => Some(DegradedReason::ModelFailure),
+        ApiError::NoWorkers { .. } => Some(DegradedReason::NoWorkers),
+        _ => None,
+    }
 }
 
 /// Now, as unix seconds: the timestamp of a frame that gives none.
@@ -246,7 +387,52 @@ pub(super) fn respond(
     received: Instant,
 ) -> PredictResponse {
     state.metrics.observe_stage("decode", decode_ms);
-    let Answered { job, stream } = answered;
+    let Answered { answer, stream } = answered;
+    let total = ms_between(received, Instant::now());
+    let job = match answer {
+        Answer::Model(job) => job,
+        Answer::Degraded {
+            reason,
+            assessment,
+            waited_ms,
+        } => {
+            state.metrics.answers.with_label_values(&["can_rule"]).inc();
+            state
+                .metrics
+                .degraded
+                .with_label_values(&[reason.label()])
+                .inc();
+            let alert = assessment.probability >= state.model.alert_threshold;
+            let explanation = assessment.explanation().filter(|_| alert);
+            let raw_text = match &explanation {
+                Some(reason) => format!("Yes. {reason}"),
+                None => "No.".to_string(),
+            };
+            return PredictResponse {
+                request_id: echo.request_id,
+                vehicle_id: echo.vehicle_id,
+                timestamp: echo.timestamp,
+                alert,
+                probability: assessment.probability,
+                explanation,
+                raw_text,
+                guidance: None,
+                model: ModelRef::from(&state.model),
+                answered_by: AnswerPath::CanRule,
+                degraded: true,
+                degraded_reason: Some(reason),
+                batch_size: 0,
+                timings_ms: TimingsMs {
+                    queue: waited_ms,
+                    decode: decode_ms,
+                    total,
+                    ..TimingsMs::default()
+                },
+                stream,
+            };
+        }
+    };
+    state.metrics.answers.with_label_values(&["model"]).inc();
     let out = job.output;
     let b64 =
         |png: Option<Vec<u8>>| png.map(|p| base64::engine::general_purpose::STANDARD.encode(p));
@@ -265,6 +451,9 @@ pub(super) fn respond(
         raw_text: out.raw_text,
         guidance,
         model: ModelRef::from(&state.model),
+        answered_by: AnswerPath::Model,
+        degraded: false,
+        degraded_reason: None,
         batch_size: job.batch_size,
         timings_ms: TimingsMs {
             queue: job.queue_ms,
@@ -273,7 +462,7 @@ pub(super) fn respond(
             vision: out.timings.vision,
             prefill: out.timings.prefill,
             generate: out.timings.generate,
-            total: ms_between(received, Instant::now()),
+            total,
         },
         stream,
     }
@@ -356,6 +545,14 @@ impl Incoming {
             Incoming::Json(r) => r.deadline_ms,
             Incoming::Multipart(r) => r.deadline_ms,
         }
+    }
+
+    pub(super) fn degraded_mode(&self) -> Option<DegradedMode> {
+        let options = match self {
+            Incoming::Json(r) => r.options.as_ref(),
+            Incoming::Multipart(r) => r.options.as_ref(),
+        };
+        options.and_then(|o| o.degraded)
     }
 
     pub(super) fn into_raw(self, max_image_bytes: usize) -> Result<RawItem, ApiError> {

@@ -18,6 +18,9 @@ pub struct PredictOptions {
     /// Most tokens to generate for the explanation, 1 to the model's limit.
     #[schema(minimum = 1)]
     pub max_new_tokens: Option<usize>,
+    /// When the answer may come from the CAN rule instead of the model (default: the
+    /// server's, `when_needed` unless configured otherwise).
+    pub degraded: Option<crate::server::degraded::DegradedMode>,
 }
 
 /// One frame and the vehicle's signals at its time.
@@ -139,6 +142,16 @@ pub struct TimingsMs {
     pub total: f64,
 }
 
+/// What produced an answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum AnswerPath {
+    /// The vision-language model (with LaneNet guidance when guided).
+    Model,
+    /// The CAN rule alone: a degraded answer.
+    CanRule,
+}
+
 /// The vehicle's stream after this frame (requests with a `vehicle_id`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
 pub struct StreamReport {
@@ -164,6 +177,9 @@ pub struct StreamReport {
     "raw_text": "Yes. Faded Laneline - the left marking is worn and barely visible.",
     "guidance": {"lane_pixel_fraction": 0.031, "lane_count": 2, "coverage_left": 0.028, "coverage_right": 0.034, "nearest_left_offset": 0.21, "nearest_right_offset": 0.19, "mask_width": 512, "mask_height": 256, "binary_png": null, "instance_png": null},
     "model": {"name": "lkalert-qwen2.5-vl-3b-lora", "revision": "2026-01-20", "untrained": false},
+    "answered_by": "model",
+    "degraded": false,
+    "degraded_reason": null,
     "batch_size": 4,
     "timings_ms": {"queue": 3.1, "decode": 1.2, "guidance": 41.0, "vision": 180.5, "prefill": 95.2, "generate": 310.7, "total": 633.0},
     "stream": {"smoothed_probability": 0.74, "alert": true, "frames_in_window": 3}
@@ -183,7 +199,14 @@ pub struct PredictResponse {
     /// `null` when the frame ran unguided.
     pub guidance: Option<GuidanceReport>,
     pub model: ModelRef,
-    /// Items in the batch this frame ran in.
+    /// `model`: the VLM answered. `can_rule`: the CAN rule did (see `degraded`).
+    pub answered_by: AnswerPath,
+    /// True when the model did not answer and the CAN rule did, from the CAN signals alone
+    /// (no guidance, `batch_size` 0; `raw_text` is the rule's answer in the model's form). See
+    /// `degraded_reason` and the README's "Degraded answers".
+    pub degraded: bool,
+    pub degraded_reason: Option<crate::server::degraded::DegradedReason>,
+    /// Items in the batch this frame ran in (0 for a degraded answer).
     pub batch_size: usize,
     pub timings_ms: TimingsMs,
     /// The vehicle's smoothed state after this frame; `null` without a `vehicle_id`.

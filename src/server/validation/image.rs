@@ -16,8 +16,21 @@ pub struct ImageLimits {
     pub max_pixels: u64,
 }
 
-/// Decodes a JPEG or PNG frame to RGB; errors name `field`.
-pub fn decode_frame(bytes: &[u8], limits: &ImageLimits, field: &str) -> Result<RgbImage, ApiError> {
+/// What the header of an acceptable frame says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameHeader {
+    pub format: ImageFormat,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// Checks a frame as far as its header: size, JPEG or PNG, not truncated (JPEG), dimensions
+/// within the limits. What a degraded answer, which never decodes the frame, still checks.
+pub fn check_frame(
+    bytes: &[u8],
+    limits: &ImageLimits,
+    field: &str,
+) -> Result<FrameHeader, ApiError> {
     if bytes.is_empty() {
         return Err(ApiError::invalid(field, "the frame is empty"));
     }
@@ -46,28 +59,45 @@ pub fn decode_frame(bytes: &[u8], limits: &ImageLimits, field: &str) -> Result<R
             ))
         }
     };
-    if format == ImageFormat::Jpeg && !has_jpeg_end(bytes) {
-        // The JPEG decoder fills a truncated scan with grey and succeeds; a cut-off upload
-        // would then be judged on half a frame.
-        return Err(ApiError::invalid(
-            field,
-            "the JPEG is truncated (no end-of-image marker)",
-        ));
-    }
-    if format == ImageFormat::Jpeg {
+    let (width, height) = if format == ImageFormat::Jpeg {
+        if !has_jpeg_end(bytes) {
+            // The JPEG decoder fills a truncated scan with grey and succeeds; a cut-off upload
+            // would then be judged on half a frame.
+            return Err(ApiError::invalid(
+                field,
+                "the JPEG is truncated (no end-of-image marker)",
+            ));
+        }
         // libjpeg-turbo, as PIL and OpenCV decode it (crate::decode): header first.
-        let (width, height) = crate::decode::jpeg_dimensions(bytes)
-            .map_err(|e| ApiError::invalid(field, format!("{e:#}")))?;
-        check_dimensions(width, height, limits, field)?;
+        crate::decode::jpeg_dimensions(bytes)
+            .map_err(|e| ApiError::invalid(field, format!("{e:#}")))?
+    } else {
+        ImageReader::with_format(Cursor::new(bytes), format)
+            .into_dimensions()
+            .map_err(|e| {
+                ApiError::invalid(field, format!("the frame header cannot be read: {e}"))
+            })?
+    };
+    check_dimensions(width, height, limits, field)?;
+    Ok(FrameHeader {
+        format,
+        width,
+        height,
+    })
+}
+
+/// Decodes a JPEG or PNG frame to RGB; errors name `field`.
+pub fn decode_frame(bytes: &[u8], limits: &ImageLimits, field: &str) -> Result<RgbImage, ApiError> {
+    let FrameHeader {
+        format,
+        width,
+        height,
+    } = check_frame(bytes, limits, field)?;
+    if format == ImageFormat::Jpeg {
         let pixels = u64::from(width) * u64::from(height);
         return crate::decode::decode_jpeg(bytes, pixels)
             .map_err(|e| ApiError::invalid(field, format!("the frame cannot be decoded: {e:#}")));
     }
-    let (width, height) = ImageReader::with_format(Cursor::new(bytes), format)
-        .into_dimensions()
-        .map_err(|e| ApiError::invalid(field, format!("the frame header cannot be read: {e}")))?;
-    check_dimensions(width, height, limits, field)?;
-
     let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
     let mut decode_limits = image::Limits::default();
     decode_limits.max_image_width = Some(limits.max_width);

@@ -5,6 +5,6 @@ mod image;
 mod multipart;
 mod request;
 
-pub use self::image::{decode_frame, ImageLimits};
+pub use self::image::{check_frame, decode_frame, FrameHeader, ImageLimits};
 pub use multipart::{raw_from_multipart, raws_from_multipart_batch};
 pub use request::{parse_json, raw_from_json, Prepared, RawItem, Validator};

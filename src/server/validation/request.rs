@@ -7,7 +7,7 @@ use base64::Engine as _;
 use serde::de::DeserializeOwned;
 use uuid::Uuid;
 
-use super::image::{decode_frame, ImageLimits};
+use super::image::{check_frame, decode_frame, ImageLimits};
 use crate::can::{CanSnapshot, PromptTemplate};
 use crate::model::{ItemOptions, ModelInfo, PreparedItem};
 use crate::server::api::types::{PredictOptions, PredictRequest};
@@ -64,6 +64,35 @@ impl Validator {
 
     /// Decodes the frame (CPU work: call off the async runtime) and checks every field.
     pub fn prepare(&self, raw: RawItem, request_id: Uuid) -> Result<Prepared, ApiError> {
+        let (deadline, options) = self.check_fields(&raw)?;
+        let prompt = self.prompt.render(&raw.can, options.guided).map_err(|e| {
+            ApiError::invalid("can", format!("the prompt cannot be rendered: {e:#}"))
+        })?;
+        let frame = decode_frame(&raw.frame, &self.limits, "frame")?;
+        Ok(Prepared {
+            item: PreparedItem {
+                request_id,
+                frame: Arc::new(frame),
+                can: raw.can,
+                prompt,
+                options,
+                vehicle_id: raw.vehicle_id,
+            },
+            timestamp: raw.timestamp,
+            deadline,
+        })
+    }
+
+    /// Every check of [`Validator::prepare`] short of decoding the frame (its header is
+    /// checked): what an answer that never looks at the frame (a degraded one) still needs.
+    pub fn check(&self, raw: &RawItem) -> Result<(), ApiError> {
+        self.check_fields(raw)?;
+        check_frame(&raw.frame, &self.limits, "frame")?;
+        Ok(())
+    }
+
+    /// The fields other than the frame; the deadline and the model options they give.
+    fn check_fields(&self, raw: &RawItem) -> Result<(Duration, ItemOptions), ApiError> {
         raw.can
             .validate()
             .map_err(|e| ApiError::invalid(format!("can.{}", e.field), e.to_string()))?;
@@ -81,23 +110,8 @@ impl Validator {
             }
         }
         let deadline = self.deadline(raw.deadline_ms)?;
-        let options = self.options(raw.options.unwrap_or_default())?;
-        let prompt = self.prompt.render(&raw.can, options.guided).map_err(|e| {
-            ApiError::invalid("can", format!("the prompt cannot be rendered: {e:#}"))
-        })?;
-        let frame = decode_frame(&raw.frame, &self.limits, "frame")?;
-        Ok(Prepared {
-            item: PreparedItem {
-                request_id,
-                frame: Arc::new(frame),
-                can: raw.can,
-                prompt,
-                options,
-                vehicle_id: raw.vehicle_id,
-            },
-            timestamp: raw.timestamp,
-            deadline,
-        })
+        let options = self.options(raw.options.clone().unwrap_or_default())?;
+        Ok((deadline, options))
     }
 
     /// The deadline a request asked for (or the default), checked against the limit.

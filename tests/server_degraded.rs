@@ -1,0 +1,217 @@
+//! Degraded answers over HTTP with the controllable test pipeline: when the model's answer
+//! cannot be had in time (expected wait, deadline about to pass, model failure) or the request
+//! asks for it, the CAN rule answers, marked `degraded` with the reason, instead of 503, 504
+//! or 500; invalid input is still a 4xx, and `degraded: "never"` keeps the refusals.
+
+mod server_support;
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use lkalert::can::risk::assess;
+use lkalert::server::config::ServerConfig;
+use lkalert::server::degraded::DegradedMode;
+use serde_json::{json, Value};
+use server_support::*;
+
+fn one_worker() -> ServerConfig {
+    ServerConfig {
+        workers: 1,
+        max_batch_size: 1,
+        queue_capacity: 8,
+        queue_high_water: 8,
+        max_batch_items: 4,
+        degraded: DegradedMode::WhenNeeded,
+        ..test_config()
+    }
+}
+
+/// A degraded answer for `sample`, checked against the rule; returns the body.
+async fn expect_degraded(r: reqwest::Response, sample: &Sample, reason: &str) -> Value {
+    assert_eq!(r.status(), 200);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["degraded"], true, "{body}");
+    assert_eq!(body["degraded_reason"], reason, "{body}");
+    assert_eq!(body["answered_by"], "can_rule");
+    assert_eq!(body["batch_size"], 0);
+    assert!(body["guidance"].is_null());
+    let rule = assess(&sample.can);
+    let p = body["probability"].as_f64().unwrap() as f32;
+    assert!((p - rule.probability).abs() < 1e-6, "{p} vs {rule:?}");
+    assert_eq!(body["alert"], rule.probability >= THRESHOLD);
+    match rule.explanation().filter(|_| rule.probability >= THRESHOLD) {
+        Some(text) => assert_eq!(body["raw_text"], format!("Yes. {text}")),
+        None => assert_eq!(body["raw_text"], "No."),
+    }
+    body
+}
+
+/// A frame whose CAN snapshot makes the rule alert (low right lane-line confidence).
+fn risky(sample: &Sample, vehicle: &str) -> (Value, Sample) {
+    let mut can = sample.can.clone();
+    can.op_lane_right_prob = 0.25;
+    let risky = Sample {
+        frame_jpeg: sample.frame_jpeg.clone(),
+        can,
+    };
+    (json_body(&risky, vehicle), risky)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn overload_and_a_request_that_asks_get_the_can_rule_at_once() {
+    let s = Arc::new(TestServer::start(one_worker()).await);
+    let sample = &samples(CLIP, 1)[0];
+    // Teach the engine that a batch takes at least 400 ms.
+    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(400);
+    let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
+    assert_eq!(r.status(), 200);
+    let warm: Value = r.json().await.unwrap();
+    assert_eq!(
+        (warm["degraded"].clone(), warm["answered_by"].clone()),
+        (json!(false), json!("model"))
+    );
+
+    s.controls.hold();
+    let send = |vehicle: &str| {
+        let s = Arc::clone(&s);
+        let body = json_body(sample, vehicle);
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+    let running = send("running");
+    s.controls.wait_batches_started(2).await;
+    let queued = [send("queued-1"), send("queued-2")];
+    wait_until(|| s.server.state.engine.queue_occupancy() == 2).await;
+
+    // Due in 500 ms behind 1.2 s of work: the CAN rule answers now.
+    let (mut body, risky) = risky(sample, "hopeless");
+    body["deadline_ms"] = json!(500);
+    let answer = expect_degraded(
+        s.post_json("/v1/predict", &body).await,
+        &risky,
+        "overloaded",
+    )
+    .await;
+    assert_eq!(answer["alert"], true);
+    assert!(answer["explanation"]
+        .as_str()
+        .unwrap()
+        .contains("right at 0.25"));
+    // The rule still checks what it is given: a frame that is no image, a CAN value out of
+    // range.
+    let mut bad_frame = body.clone();
+    bad_frame["frame"] = json!("bm90IGFuIGltYWdl");
+    let r = s.post_json("/v1/predict", &bad_frame).await;
+    expect_problem(r, 422, Some("frame")).await;
+    let mut bad_can = body.clone();
+    bad_can["can"]["vEgo"] = json!(500.0);
+    let r = s.post_json("/v1/predict", &bad_can).await;
+    expect_problem(r, 422, Some("can.vEgo")).await;
+    // `never` keeps the refusal.
+    let mut refuse = body.clone();
+    refuse["options"] = json!({"degraded": "never"});
+    let r = s.post_json("/v1/predict", &refuse).await;
+    let problem = expect_problem(r, 503, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:overloaded");
+    // `always`: answered by the rule without waiting, even with time to spare.
+    let mut asked = json_body(sample, "asked");
+    asked["options"] = json!({"degraded": "always"});
+    asked["deadline_ms"] = json!(60_000);
+    expect_degraded(s.post_json("/v1/predict", &asked).await, sample, "asked").await;
+
+    s.controls.release();
+    assert_eq!(running.await.unwrap(), 200);
+    for q in queued {
+        assert_eq!(q.await.unwrap(), 200);
+    }
+    let run = s.controls.vehicles_run.lock().unwrap().clone();
+    for never_run in ["hopeless", "asked"] {
+        assert!(!run.contains(&Some(never_run.into())), "{run:?}");
+    }
+    let text = s.metrics().await;
+    for (series, n) in [
+        ("lkalert_degraded_total{reason=\"overloaded\"}", 1.0),
+        ("lkalert_degraded_total{reason=\"asked\"}", 1.0),
+        ("lkalert_answers_total{path=\"can_rule\"}", 2.0),
+        ("lkalert_answers_total{path=\"model\"}", 4.0),
+        ("lkalert_refusals_total{reason=\"overloaded\"}", 1.0),
+    ] {
+        assert_eq!(metric(&text, series), n, "{series}");
+    }
+}
+
+/// Work that cannot finish in time is answered by the rule just before its deadline instead of
+/// 504, and the pipeline drops it from its batch.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn work_about_to_miss_its_deadline_is_answered_degraded_instead_of_504() {
+    let s = TestServer::start(one_worker()).await;
+    let sample = &samples(CLIP, 1)[0];
+    s.controls.drop_unwanted.store(true, Ordering::SeqCst);
+    s.controls.hold();
+    let mut body = json_body(sample, "late");
+    body["deadline_ms"] = json!(400);
+    let answer = expect_degraded(s.post_json("/v1/predict", &body).await, sample, "late").await;
+    assert!(answer["timings_ms"]["queue"].as_f64().unwrap() > 0.0);
+    wait_until(|| s.controls.items_dropped.load(Ordering::SeqCst) == 1).await;
+    s.controls.release();
+    let text = s.metrics().await;
+    assert_eq!(
+        metric(&text, "lkalert_degraded_total{reason=\"late\"}"),
+        1.0
+    );
+    assert_eq!(
+        metric(&text, "lkalert_refusals_total{reason=\"deadline\"}"),
+        0.0
+    );
+}
+
+/// The model failing on an item (here: panicking on it, alone) gives that item the rule's
+/// answer instead of 500.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_failure_is_answered_degraded_instead_of_500() {
+    let s = TestServer::start(one_worker()).await;
+    let sample = &samples(CLIP, 1)[0];
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE))
+        .await;
+    expect_degraded(r, sample, "model_failure").await;
+    // The next request is the model's again.
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, "after"))
+        .await;
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["answered_by"], "model", "{body}");
+    check_prediction(&body, &sample.can);
+}
+
+/// In a batch call each item is answered on its own path; a degraded answer counts in its
+/// vehicle's stream like any other.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batch_items_choose_their_own_path_and_degraded_answers_count_in_streams() {
+    let s = TestServer::start(one_worker()).await;
+    let sample = &samples(CLIP, 1)[0];
+    let mut first = json_body(sample, "veh");
+    first["timestamp"] = json!(1.0);
+    first["options"] = json!({"degraded": "always"});
+    let mut second = json_body(sample, "other");
+    second["timestamp"] = json!(1.0);
+    let r = s
+        .post_json("/v1/predict/batch", &json!({"items": [first, second]}))
+        .await;
+    assert_eq!(r.status(), 200);
+    let batch: Value = r.json().await.unwrap();
+    let results = batch["results"].as_array().unwrap();
+    assert_eq!(
+        results[0]["prediction"]["answered_by"], "can_rule",
+        "{batch}"
+    );
+    assert_eq!(results[1]["prediction"]["answered_by"], "model", "{batch}");
+    assert_eq!(results[0]["prediction"]["stream"]["frames_in_window"], 1);
+
+    // The degraded frame was answered: an older frame of its vehicle is now stale.
+    let mut older = json_body(sample, "veh");
+    older["timestamp"] = json!(0.5);
+    let r = s.post_json("/v1/predict", &older).await;
+    let problem = expect_problem(r, 409, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:stale-frame");
+}
