@@ -27,7 +27,12 @@ pub enum Arrival {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StatusClass {
+    /// 200 from the model.
     Ok,
+    /// 200 from the server's CAN rule (`"degraded": true`).
+    Degraded,
+    /// 409: a frame of a vehicle stream made worthless by a newer one (superseded, stale).
+    Superseded,
     /// 503: refused (queue full, expected to miss its deadline, no worker, shutting down).
     Unavailable,
     /// 504: deadline exceeded.
@@ -42,6 +47,7 @@ impl StatusClass {
     pub fn of(status: u16) -> Self {
         match status {
             200 => StatusClass::Ok,
+            409 => StatusClass::Superseded,
             503 => StatusClass::Unavailable,
             504 => StatusClass::Timeout,
             400..=499 => StatusClass::Client4xx,
@@ -49,8 +55,18 @@ impl StatusClass {
         }
     }
 
-    pub const ALL: [StatusClass; 6] = [
+    /// The class of an answer with its JSON body (a prediction: model or degraded).
+    pub fn of_answer(status: u16, prediction: Option<&serde_json::Value>) -> Self {
+        match (Self::of(status), prediction) {
+            (StatusClass::Ok, Some(p)) if p["degraded"] == true => StatusClass::Degraded,
+            (class, _) => class,
+        }
+    }
+
+    pub const ALL: [StatusClass; 8] = [
         StatusClass::Ok,
+        StatusClass::Degraded,
+        StatusClass::Superseded,
         StatusClass::Unavailable,
         StatusClass::Timeout,
         StatusClass::Client4xx,
@@ -61,6 +77,8 @@ impl StatusClass {
     pub fn label(self) -> &'static str {
         match self {
             StatusClass::Ok => "200",
+            StatusClass::Degraded => "200 degraded",
+            StatusClass::Superseded => "409",
             StatusClass::Unavailable => "503",
             StatusClass::Timeout => "504",
             StatusClass::Client4xx => "4xx",
@@ -138,6 +156,12 @@ impl RunResult {
 
     pub fn samples_by_class(&self, class: StatusClass) -> usize {
         self.samples_by.get(&class).copied().unwrap_or(0)
+    }
+
+    /// Answers given (the model's and degraded ones) per second.
+    pub fn answered_sps(&self) -> f64 {
+        (self.samples_ok + self.samples_by_class(StatusClass::Degraded)) as f64
+            / self.elapsed_s.max(1e-9)
     }
 
     pub fn achieved_sps(&self) -> f64 {
@@ -237,6 +261,9 @@ async fn send(request: reqwest::RequestBuilder, batch: usize, intended: Instant)
     let call = StatusClass::of(status);
     let items = if batch > 1 && status == 200 {
         item_classes(&body, batch)
+    } else if status == 200 {
+        let parsed = serde_json::from_slice::<serde_json::Value>(&body).ok();
+        vec![StatusClass::of_answer(status, parsed.as_ref()); batch]
     } else {
         vec![call; batch]
     };
@@ -255,7 +282,10 @@ fn item_classes(body: &[u8], batch: usize) -> Vec<StatusClass> {
             v["results"].as_array().map(|results| {
                 results
                     .iter()
-                    .map(|r| StatusClass::of(r["status"].as_u64().unwrap_or(0) as u16))
+                    .map(|r| {
+                        let status = r["status"].as_u64().unwrap_or(0) as u16;
+                        StatusClass::of_answer(status, Some(&r["prediction"]))
+                    })
                     .collect()
             })
         });
@@ -297,7 +327,11 @@ fn tally(
             Some(code) => {
                 *r.calls_by_code.entry(code).or_insert(0) += 1;
                 r.latency_all_us.saturating_record(us);
-                StatusClass::of(code)
+                // A single request's class is its answer's (a 200 may be degraded).
+                match o.items.as_slice() {
+                    [only] => *only,
+                    _ => StatusClass::of(code),
+                }
             }
             None => StatusClass::Transport,
         };
@@ -361,10 +395,15 @@ mod tests {
 
     #[test]
     fn batch_items_take_their_own_status() {
-        let body = br#"{"results":[{"status":200},{"status":503}]}"#;
+        let body = br#"{"results":[{"status":200},{"status":503},{"status":200,"prediction":{"degraded":true}},{"status":409}]}"#;
         assert_eq!(
-            item_classes(body, 2),
-            vec![StatusClass::Ok, StatusClass::Unavailable]
+            item_classes(body, 4),
+            vec![
+                StatusClass::Ok,
+                StatusClass::Unavailable,
+                StatusClass::Degraded,
+                StatusClass::Superseded
+            ]
         );
         assert_eq!(item_classes(b"{}", 2), vec![StatusClass::Other; 2]);
     }

@@ -20,15 +20,22 @@ pub struct Row {
     pub not_sent_client_saturated: usize,
     pub unfinished: usize,
     /// Samples (= requests unless `batch` > 1) by outcome.
+    /// Answered by the model.
     pub samples_200: usize,
+    /// Answered by the server's CAN rule (degraded).
+    pub samples_200_degraded: usize,
+    pub samples_409: usize,
     pub samples_503: usize,
     pub samples_504: usize,
     pub samples_4xx: usize,
     pub samples_other: usize,
     pub samples_transport_error: usize,
+    /// Model answers per second.
     pub achieved_sps: f64,
+    /// Answers per second, the degraded ones included.
+    pub answered_sps: f64,
     pub elapsed_s: f64,
-    /// Latency of 200 answers from the intended send time, ms.
+    /// Latency of the model's 200 answers from the intended send time, ms.
     pub p50_ms: f64,
     pub p90_ms: f64,
     pub p99_ms: f64,
@@ -63,12 +70,15 @@ impl Row {
             not_sent_client_saturated: r.not_sent,
             unfinished: r.unfinished,
             samples_200: s(StatusClass::Ok),
+            samples_200_degraded: s(StatusClass::Degraded),
+            samples_409: s(StatusClass::Superseded),
             samples_503: s(StatusClass::Unavailable),
             samples_504: s(StatusClass::Timeout),
             samples_4xx: s(StatusClass::Client4xx),
             samples_other: s(StatusClass::Other),
             samples_transport_error: s(StatusClass::Transport),
             achieved_sps: r.achieved_sps(),
+            answered_sps: r.answered_sps(),
             elapsed_s: r.elapsed_s,
             p50_ms: ms(0.5),
             p90_ms: ms(0.9),
@@ -108,8 +118,8 @@ pub fn print_run(r: &RunResult, row: &Row, route: &str) {
         )
     };
     println!(
-        "  achieved {:.3} samples/s over {:.1} s; {latency}",
-        row.achieved_sps, row.elapsed_s
+        "  achieved {:.3} model samples/s ({:.3} answers/s with degraded) over {:.1} s; {latency}",
+        row.achieved_sps, row.answered_sps, row.elapsed_s
     );
     if !r.latency_all_us.is_empty() {
         println!(
@@ -156,11 +166,11 @@ pub fn write_json(path: &Path, rows: &[Row]) -> Result<()> {
 
 pub fn write_csv(path: &Path, rows: &[Row]) -> Result<()> {
     let mut text = String::from(
-        "offered_rps,batch,scheduled,sent,not_sent,unfinished,s200,s503,s504,s4xx,other,transport,achieved_sps,p50_ms,p90_ms,p99_ms,max_ms,server_mean_batch,metrics_agree\n",
+        "offered_rps,batch,scheduled,sent,not_sent,unfinished,s200,s200_degraded,s409,s503,s504,s4xx,other,transport,achieved_sps,p50_ms,p90_ms,p99_ms,max_ms,server_mean_batch,metrics_agree\n",
     );
     for r in rows {
         text.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{:.4},{:.1},{:.1},{:.1},{:.1},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.4},{:.1},{:.1},{:.1},{:.1},{},{}\n",
             r.offered_rps,
             r.batch,
             r.scheduled,
@@ -168,6 +178,8 @@ pub fn write_csv(path: &Path, rows: &[Row]) -> Result<()> {
             r.not_sent_client_saturated,
             r.unfinished,
             r.samples_200,
+            r.samples_200_degraded,
+            r.samples_409,
             r.samples_503,
             r.samples_504,
             r.samples_4xx,

@@ -173,6 +173,11 @@ pub fn compare(before: &Scrape, after: &Scrape, run: &RunResult, route: &str) ->
         refused_503,
     ));
     checks.push(Check::exact(
+        "degraded answers".into(),
+        run.samples_by_class(StatusClass::Degraded) as f64,
+        delta("lkalert_answers_total", &[("path", "can_rule")]),
+    ));
+    checks.push(Check::exact(
         "refusals deadline".into(),
         run.samples_by_class(StatusClass::Timeout) as f64,
         delta(REFUSALS, &[("reason", "deadline")]),

@@ -26,6 +26,9 @@ async fn start_server() -> RunningServer {
         // counts below never depend on how fast the machine is.
         default_deadline_ms: 600_000,
         max_deadline_ms: 600_000,
+        // Refusals as such (the degraded answers standing in for them are counted too, and
+        // checked by the server's own tests).
+        degraded: lkalert::server::degraded::DegradedMode::Never,
         ..ServerConfig::default()
     };
     let pack = lkalert::pack::default_pack().unwrap();
@@ -71,6 +74,8 @@ fn assert_counts_add_up(row: &Value, batch: u64) {
     );
     let samples: u64 = [
         "samples_200",
+        "samples_200_degraded",
+        "samples_409",
         "samples_503",
         "samples_504",
         "samples_4xx",

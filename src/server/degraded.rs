@@ -13,6 +13,7 @@ use utoipa::ToSchema;
     Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, ToSchema, clap::ValueEnum,
 )]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum DegradedMode {
     /// Never: refusals are 503, late answers 504, model failures 500.
     Never,
