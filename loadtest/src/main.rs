@@ -9,6 +9,7 @@
 mod generator;
 mod report;
 mod scrape;
+mod vehicles;
 mod workload;
 
 use std::path::PathBuf;
@@ -75,9 +76,17 @@ struct Args {
     /// Compare the server's /metrics deltas with the counts; exit 1 on a mismatch.
     #[arg(long)]
     check_metrics: bool,
-    /// Folder for loadtest.json / loadtest.csv (and latency_vs_load.svg with --sweep).
+    /// Folder for loadtest.json / loadtest.csv (and latency_vs_load.svg with --sweep;
+    /// streams.json with --vehicles).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Send this many vehicle streams instead of independent requests: each sends its clip's
+    /// frames in order at --hz, with vehicle_id and timestamp (needs --duration).
+    #[arg(long)]
+    vehicles: Option<usize>,
+    /// Frames per second of each vehicle stream.
+    #[arg(long, default_value_t = 2.0)]
+    hz: f64,
 }
 
 fn main() {
@@ -98,9 +107,12 @@ fn main() {
     }
 }
 
-/// Runs every rate; false when a metrics check failed.
+/// Runs every rate (or the vehicle streams); false when a metrics check failed.
 async fn run(args: Args) -> Result<bool> {
     validate(&args)?;
+    if let Some(n) = args.vehicles {
+        return run_vehicles(&args, n).await;
+    }
     let workload = Workload::load(&args.data, args.max_frames, args.deadline_ms)?;
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(args.max_in_flight)
@@ -150,6 +162,69 @@ async fn run(args: Args) -> Result<bool> {
         write_outputs(dir, &rows, args.sweep.is_some())?;
     }
     Ok(rows.iter().all(|r| r.metrics_agree != Some(false)))
+}
+
+async fn run_vehicles(args: &Args, vehicles: usize) -> Result<bool> {
+    let Some(duration) = args.duration else {
+        bail!("--vehicles needs --duration");
+    };
+    if vehicles == 0 || !(args.hz.is_finite() && args.hz > 0.0) {
+        bail!("--vehicles must be at least 1 and --hz positive");
+    }
+    let clips = Workload::load_clips(&args.data, args.max_frames, args.deadline_ms)?;
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(args.max_in_flight)
+        .build()
+        .context("building the HTTP client")?;
+    let target = args.target.trim_end_matches('/').to_string();
+    println!(
+        "{} clips loaded (one per vehicle, cycled); target {target}",
+        clips.len()
+    );
+    let plan = vehicles::StreamPlan {
+        target: target.clone(),
+        vehicles,
+        hz: args.hz,
+        duration: Duration::from_secs_f64(duration),
+        max_in_flight: args.max_in_flight,
+        api_key: args.api_key.clone(),
+        drain: Duration::from_secs_f64(args.drain_s),
+        client_timeout: Duration::from_secs_f64(args.timeout_s),
+    };
+    let key = args.api_key.as_deref();
+    let before = match args.check_metrics {
+        true => Some(Scrape::fetch(&client, &target, key).await?),
+        false => None,
+    };
+    let report = vehicles::run(&plan, &clips, &client).await;
+    vehicles::print(&report);
+    let mut agree = true;
+    let mut checks = Vec::new();
+    if let Some(before) = before {
+        let after = Scrape::fetch(&client, &target, key).await?;
+        checks = vehicles::compare(&before, &after, &report);
+        println!("  /metrics check (server delta vs client counts):");
+        for c in &checks {
+            println!(
+                "    {:<20} expected {:>6}  server {:>6}  {}",
+                c.what,
+                c.expected_min,
+                c.server_delta,
+                if c.ok { "ok" } else { "MISMATCH" }
+            );
+        }
+        agree = checks.iter().all(|c| c.ok);
+    }
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let json =
+            serde_json::json!({ "report": report, "checks": checks, "metrics_agree": agree });
+        let path = dir.join("streams.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    Ok(agree)
 }
 
 fn validate(args: &Args) -> Result<()> {

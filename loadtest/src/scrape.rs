@@ -116,7 +116,7 @@ impl Check {
         }
     }
 
-    fn exact(what: String, expected: f64, delta: f64) -> Self {
+    pub fn exact(what: String, expected: f64, delta: f64) -> Self {
         Self::range(what, expected, expected, delta)
     }
 }

@@ -38,6 +38,35 @@ impl Workload {
         Ok(Workload { items })
     }
 
+    /// The frames of each clip under `data` (sorted by path), at most `max_frames` per clip,
+    /// in order: one vehicle's stream each.
+    pub fn load_clips(
+        data: &Path,
+        max_frames: usize,
+        deadline_ms: Option<u64>,
+    ) -> Result<Vec<Vec<Value>>> {
+        let mut dirs = Vec::new();
+        find_clips(data, &mut dirs)?;
+        dirs.sort();
+        let mut clips = Vec::new();
+        for dir in dirs {
+            let clip = Clip::open(&dir)?;
+            let frames = clip
+                .frame_indices()?
+                .into_iter()
+                .take(max_frames)
+                .map(|k| request_body(&clip, k, deadline_ms))
+                .collect::<Result<Vec<_>>>()?;
+            if !frames.is_empty() {
+                clips.push(frames);
+            }
+        }
+        if clips.is_empty() {
+            bail!("no OpenLKA clip under {}", data.display());
+        }
+        Ok(clips)
+    }
+
     /// The body of single request `i` (cycling through the frames).
     pub fn single(&self, i: usize) -> Vec<u8> {
         serde_json::to_vec(&self.items[i % self.items.len()]).expect("JSON values serialise")

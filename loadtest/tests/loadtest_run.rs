@@ -14,6 +14,10 @@ const DATA: &str = "../../shared/data/openlka-failure-sample";
 /// One worker running batches of one, and room for two waiting requests, so a burst of a few
 /// requests overflows the queue.
 async fn start_server() -> RunningServer {
+    start_with(|c| c).await
+}
+
+async fn start_with(adjust: impl FnOnce(ServerConfig) -> ServerConfig) -> RunningServer {
     let config = ServerConfig {
         bind: "127.0.0.1:0".parse().unwrap(),
         workers: 1,
@@ -31,6 +35,7 @@ async fn start_server() -> RunningServer {
         degraded: lkalert::server::degraded::DegradedMode::Never,
         ..ServerConfig::default()
     };
+    let config = adjust(config);
     let pack = lkalert::pack::default_pack().unwrap();
     let device = candle_core::Device::Cpu;
     let factory = ModelFactory::load(&pack, &device, config.threads_per_worker).unwrap();
@@ -185,6 +190,52 @@ async fn bounded_runs_add_up_and_agree_with_the_server_metrics() {
     assert_counts_add_up(&rows[0], 2);
     assert_eq!(n(&rows[0], "samples_200"), 2, "{}", rows[0]);
 
+    server.shutdown();
+    server.wait().await.unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--vehicles`: every frame of every stream has one outcome, the model's and the degraded
+/// answers, superseded and stale frames agree with the server's counters, and staleness is
+/// reported.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vehicle_streams_add_up_and_agree_with_the_server_metrics() {
+    let server = start_with(|c| ServerConfig {
+        degraded: lkalert::server::degraded::DegradedMode::WhenNeeded,
+        queue_capacity: 8,
+        queue_high_water: 8,
+        ..c
+    })
+    .await;
+    let dir = std::env::temp_dir().join(format!("lkalert-streams-{}", std::process::id()));
+    let output = tokio::process::Command::new(env!("CARGO_BIN_EXE_lkalert-loadtest"))
+        .args(["--target", &format!("http://{}", server.addr)])
+        .args(["--data", DATA, "--max-frames", "4"])
+        .args(["--vehicles", "3", "--hz", "4", "--duration", "1.5"])
+        .args(["--check-metrics", "--out", dir.to_str().unwrap()])
+        .args(["--drain-s", "900", "--timeout-s", "900"])
+        .output()
+        .await
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
+    assert_eq!(output.status.code(), Some(0), "{stdout}");
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("streams.json")).unwrap()).unwrap();
+    let r = &json["report"];
+    // 3 vehicles × 6 frames (1.5 s at 4 Hz).
+    assert_eq!(n(r, "frames_scheduled"), 18, "{r}");
+    assert_eq!(n(r, "frames_sent") + n(r, "not_sent_client_saturated"), 18);
+    assert_eq!(n(r, "unfinished"), 0, "{r}");
+    let outcomes: u64 = r["outcomes"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(outcomes, n(r, "frames_sent"), "{r}");
+    assert!(r["staleness_p95_ms"].as_f64().unwrap() > 0.0, "{r}");
+    assert_eq!(json["metrics_agree"], true, "{json}");
+    assert!(stdout.contains("staleness"), "{stdout}");
     server.shutdown();
     server.wait().await.unwrap();
     let _ = std::fs::remove_dir_all(&dir);
