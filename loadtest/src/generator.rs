@@ -118,6 +118,9 @@ impl Plan {
 /// One answered call.
 struct Outcome {
     status: Option<u16>,
+    /// No connection could be made (the server was not accepting): the request never reached
+    /// it, unlike a connection dropped with the request in flight.
+    not_connected: bool,
     /// Class of each sample the call carried.
     items: Vec<StatusClass>,
     latency: Duration,
@@ -137,6 +140,9 @@ pub struct RunResult {
     pub samples_ok: usize,
     /// Calls whose answer did not arrive within the drain time (neither counted as answered).
     pub unfinished: usize,
+    /// Transport errors where no connection could be made (the request never reached the
+    /// server: e.g. its listener had closed).
+    pub not_connected: usize,
     /// Latency of calls answered 200, µs, from their intended send time.
     pub latency_ok_us: Histogram<u64>,
     /// Latency of every answered call, µs.
@@ -243,20 +249,21 @@ fn authorised(request: reqwest::RequestBuilder, key: Option<&str>) -> reqwest::R
 }
 
 async fn send(request: reqwest::RequestBuilder, batch: usize, intended: Instant) -> Outcome {
-    let transport = |latency| Outcome {
+    let transport = |latency, not_connected| Outcome {
         status: None,
+        not_connected,
         items: vec![StatusClass::Transport; batch],
         latency,
     };
     let response = match request.send().await {
         Ok(r) => r,
-        Err(_) => return transport(intended.elapsed()),
+        Err(e) => return transport(intended.elapsed(), e.is_connect()),
     };
     let status = response.status().as_u16();
     let body = response.bytes().await;
     let latency = intended.elapsed();
     let Ok(body) = body else {
-        return transport(latency);
+        return transport(latency, false);
     };
     let call = StatusClass::of(status);
     let items = if batch > 1 && status == 200 {
@@ -269,6 +276,7 @@ async fn send(request: reqwest::RequestBuilder, batch: usize, intended: Instant)
     };
     Outcome {
         status: Some(status),
+        not_connected: false,
         items,
         latency,
     }
@@ -315,6 +323,7 @@ fn tally(
         samples_by: BTreeMap::new(),
         samples_ok: 0,
         unfinished,
+        not_connected: 0,
         latency_ok_us: histogram(),
         latency_all_us: histogram(),
         latency_refused_us: histogram(),
@@ -322,6 +331,7 @@ fn tally(
         schedule_s: times.last().copied().unwrap_or(0.0),
     };
     for o in outcomes {
+        r.not_connected += usize::from(o.not_connected);
         let us = (o.latency.as_micros() as u64).max(1);
         let class = match o.status {
             Some(code) => {

@@ -30,6 +30,8 @@ pub struct Row {
     pub samples_4xx: usize,
     pub samples_other: usize,
     pub samples_transport_error: usize,
+    /// Of the transport errors, calls that could not connect (never reached the server).
+    pub calls_not_connected: usize,
     /// Model answers per second.
     pub achieved_sps: f64,
     /// Answers per second, the degraded ones included.
@@ -77,6 +79,7 @@ impl Row {
             samples_4xx: s(StatusClass::Client4xx),
             samples_other: s(StatusClass::Other),
             samples_transport_error: s(StatusClass::Transport),
+            calls_not_connected: r.not_connected,
             achieved_sps: r.achieved_sps(),
             answered_sps: r.answered_sps(),
             elapsed_s: r.elapsed_s,
@@ -102,6 +105,12 @@ pub fn print_run(r: &RunResult, row: &Row, route: &str) {
         .map(|c| format!("{} {}", c.label(), r.count(*c)))
         .collect();
     println!("  calls:   {}", calls.join(", "));
+    if r.count(StatusClass::Transport) > 0 {
+        println!(
+            "  of the transport errors, {} could not connect (never reached the server)",
+            r.not_connected
+        );
+    }
     if row.batch > 1 {
         let samples: Vec<String> = StatusClass::ALL
             .iter()

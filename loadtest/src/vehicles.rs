@@ -1,6 +1,6 @@
 //! `--vehicles N --hz H`: N independent vehicle streams, each sending its clip's frames in
-//! order every 1/H s (open loop, staggered starts), with `vehicle_id` and the frame's send time
-//! as `timestamp`. What a fleet back end forwarding its vehicles looks like to the service.
+//! order every 1/H s (open loop, staggered starts), with `vehicle_id` (`vehicle-<n>`) and the
+//! frame's intended send time (unix seconds) as `timestamp`. What a fleet back end forwarding its vehicles looks like to the service.
 //!
 //! Staleness is what a vehicle cares about: at each instant, the age of its newest answered
 //! frame (now minus that frame's send time; before its first answer, the time since its first
@@ -61,6 +61,19 @@ pub struct StreamReport {
     /// Latency of answered frames from their intended send time, ms.
     pub answer_p50_ms: f64,
     pub answer_p99_ms: f64,
+    /// Each vehicle's own figures.
+    pub per_vehicle: Vec<VehicleFigures>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct VehicleFigures {
+    pub vehicle: usize,
+    pub frames: usize,
+    pub model: usize,
+    pub degraded: usize,
+    pub staleness_p50_ms: f64,
+    pub staleness_p95_ms: f64,
+    pub staleness_max_ms: f64,
 }
 
 pub async fn run(
@@ -83,6 +96,12 @@ pub async fn run(
     schedule.sort_by(|a, b| a.0.total_cmp(&b.0));
     let permits = Arc::new(Semaphore::new(plan.max_in_flight));
     let start = Instant::now() + Duration::from_millis(20);
+    // Timestamps on the wall clock, as a vehicle's would be: a later run's frames are newer
+    // than an earlier run's for the same vehicle ids (the server remembers answered frames).
+    let clock_start = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+        + 0.020;
     let mut tasks = Vec::with_capacity(schedule.len());
     let mut not_sent = 0;
     for &(t, v, k) in &schedule {
@@ -95,7 +114,7 @@ pub async fn run(
         let clip = &clips[v % clips.len()];
         let mut body = clip[k % clip.len()].clone();
         body["vehicle_id"] = Value::from(format!("vehicle-{v}"));
-        body["timestamp"] = Value::from(t);
+        body["timestamp"] = Value::from(clock_start + t);
         let mut request = client.post(&url).timeout(plan.client_timeout).json(&body);
         if let Some(key) = &plan.api_key {
             request = request.bearer_auth(key);
@@ -185,7 +204,32 @@ fn report(
         .iter()
         .filter(|f| f.class == StatusClass::Degraded)
         .count();
-    let staleness = staleness(plan, frames);
+    let mut staleness = Histogram::<u64>::new_with_bounds(1, 3_600_000, 3).expect("valid bounds");
+    let mut per_vehicle = Vec::new();
+    for v in 0..plan.vehicles {
+        let mine: Vec<&Frame> = frames.iter().filter(|f| f.vehicle == v).collect();
+        let h = vehicle_staleness(plan, &mine);
+        staleness.add(&h).expect("same bounds");
+        let q = |q: f64| {
+            if h.is_empty() {
+                0.0
+            } else {
+                h.value_at_quantile(q) as f64
+            }
+        };
+        per_vehicle.push(VehicleFigures {
+            vehicle: v,
+            frames: mine.len(),
+            model: mine.iter().filter(|f| f.class == StatusClass::Ok).count(),
+            degraded: mine
+                .iter()
+                .filter(|f| f.class == StatusClass::Degraded)
+                .count(),
+            staleness_p50_ms: q(0.5),
+            staleness_p95_ms: q(0.95),
+            staleness_max_ms: h.max() as f64,
+        });
+    }
     let q = |h: &Histogram<u64>, q: f64| {
         if h.is_empty() {
             0.0
@@ -208,37 +252,35 @@ fn report(
         staleness_max_ms: staleness.max() as f64,
         answer_p50_ms: q(&latency, 0.5),
         answer_p99_ms: q(&latency, 0.99),
+        per_vehicle,
     }
 }
 
-/// Every 50 ms from each vehicle's first frame to the end of the schedule: the age of its
-/// newest answered frame (ms), or the time since its first frame before any answer.
-fn staleness(plan: &StreamPlan, frames: &[Frame]) -> Histogram<u64> {
+/// Every 50 ms from a vehicle's first frame to the end of the schedule: the age of its newest
+/// answered frame (ms), or the time since its first frame before any answer.
+fn vehicle_staleness(plan: &StreamPlan, mine: &[&Frame]) -> Histogram<u64> {
     let mut h = Histogram::<u64>::new_with_bounds(1, 3_600_000, 3).expect("valid bounds");
     let end = plan.duration.as_secs_f64();
-    for v in 0..plan.vehicles {
-        let mine: Vec<&Frame> = frames.iter().filter(|f| f.vehicle == v).collect();
-        let Some(first) = mine.iter().map(|f| f.sent_s).reduce(f64::min) else {
-            continue;
-        };
-        // (answer time, send time of the answered frame), in answer order.
-        let mut answers: Vec<(f64, f64)> = mine
-            .iter()
-            .filter_map(|f| f.answered_s.map(|at| (at, f.sent_s)))
-            .collect();
-        answers.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut newest: Option<f64> = None;
-        let mut next = 0;
-        let samples = ((end - first) / 0.05 + 1e-9).floor() as usize + 1;
-        for i in 0..samples {
-            let t = first + i as f64 * 0.05;
-            while next < answers.len() && answers[next].0 <= t {
-                newest = Some(newest.map_or(answers[next].1, |n: f64| n.max(answers[next].1)));
-                next += 1;
-            }
-            let age = t - newest.unwrap_or(first);
-            h.saturating_record(((age * 1000.0) as u64).max(1));
+    let Some(first) = mine.iter().map(|f| f.sent_s).reduce(f64::min) else {
+        return h;
+    };
+    // (answer time, send time of the answered frame), in answer order.
+    let mut answers: Vec<(f64, f64)> = mine
+        .iter()
+        .filter_map(|f| f.answered_s.map(|at| (at, f.sent_s)))
+        .collect();
+    answers.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut newest: Option<f64> = None;
+    let mut next = 0;
+    let samples = ((end - first) / 0.05 + 1e-9).floor() as usize + 1;
+    for i in 0..samples {
+        let t = first + i as f64 * 0.05;
+        while next < answers.len() && answers[next].0 <= t {
+            newest = Some(newest.map_or(answers[next].1, |n: f64| n.max(answers[next].1)));
+            next += 1;
         }
+        let age = t - newest.unwrap_or(first);
+        h.saturating_record(((age * 1000.0) as u64).max(1));
     }
     h
 }
@@ -252,12 +294,13 @@ pub fn compare(
     let delta =
         |name: &str, labels: &[(&str, &str)]| after.sum(name, labels) - before.sum(name, labels);
     let count = |key: &str| r.outcomes.get(key).copied().unwrap_or(0) as f64;
-    let degraded: f64 = r
+    let degraded: usize = r
         .outcomes
         .iter()
         .filter(|(k, _)| k.starts_with("degraded"))
-        .map(|(_, n)| *n as f64)
+        .map(|(_, n)| *n)
         .sum();
+    let degraded = degraded as f64;
     [
         (
             "superseded frames",
@@ -302,6 +345,19 @@ pub fn print(r: &StreamReport) {
         r.answer_p99_ms,
         100.0 * r.degraded_share
     );
+    let mut worst: Vec<&VehicleFigures> = r.per_vehicle.iter().collect();
+    worst.sort_by(|a, b| b.staleness_max_ms.total_cmp(&a.staleness_max_ms));
+    let shown: Vec<String> = worst
+        .iter()
+        .take(3)
+        .map(|v| {
+            format!(
+                "vehicle-{} (max {:.0} ms, p95 {:.0} ms; {} model, {} degraded of {})",
+                v.vehicle, v.staleness_max_ms, v.staleness_p95_ms, v.model, v.degraded, v.frames
+            )
+        })
+        .collect();
+    println!("  stalest vehicles: {}", shown.join("; "));
 }
 
 #[cfg(test)]
@@ -345,7 +401,8 @@ mod tests {
             frame(1.0, None),
             frame(1.5, Some(1.7)),
         ];
-        let h = staleness(&plan(), &frames);
+        let refs: Vec<&Frame> = frames.iter().collect();
+        let h = vehicle_staleness(&plan(), &refs);
         // 41 samples from 0 to 2 s. Ages: 0..0.2 since the first frame, then 0.2..0.7 since
         // frame 0, 0.2..1.2 since frame 0.5 (the superseded one answers nothing), 0.2..0.5.
         assert_eq!(h.len(), 41);
