@@ -113,8 +113,24 @@ fn replays_a_real_clip_one_json_line_per_frame_then_a_summary() {
         assert!(f["alert"].is_boolean());
         assert!(f["latency_ms"].as_f64().unwrap() > 0.0);
     }
+    // The clip is one vehicle's stream: each answer carries its smoothed state.
+    for line in &lines[..frames.len()] {
+        let smoothed = line["frame"]["smoothed_probability"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&smoothed), "{line}");
+        assert!(line["frame"]["stream_alert"].is_boolean(), "{line}");
+    }
     let summary = &lines.last().unwrap()["summary"];
     assert_eq!(summary["frames"], frames.len() as u64);
+    // Lead time against the clip's labelled failure frames (its annotation.json entries).
+    let failures = lkalert::eval::read_annotations(std::path::Path::new(CLIP)).unwrap();
+    assert!(!failures.is_empty());
+    assert_eq!(summary["failure_frames"], failures.len() as u64);
+    let first_failure = 0.5 * *failures.keys().next().unwrap() as f64;
+    assert_eq!(summary["first_failure_t_s"], first_failure);
+    match summary["first_alert_t_s"].as_f64() {
+        Some(t) => assert_eq!(summary["lead_time_s"].as_f64(), Some(first_failure - t)),
+        None => assert!(summary["lead_time_s"].is_null()),
+    }
     assert_eq!(summary["ok"], frames.len() as u64);
     assert_eq!(summary["by_status"]["200"], frames.len() as u64);
     let alerts = lines[..frames.len()]
@@ -122,6 +138,43 @@ fn replays_a_real_clip_one_json_line_per_frame_then_a_summary() {
         .filter(|l| l["frame"]["alert"] == true)
         .count();
     assert_eq!(summary["alerts"], alerts as u64);
+
+    // Replayed again to the same server: newer frames of the same vehicle, answered (not
+    // refused as older than the first replay's), with the timeline drawn.
+    let svg = std::env::temp_dir().join(format!("lkalert-replay-{}.svg", std::process::id()));
+    let out = replay(&[
+        "--clip",
+        CLIP,
+        "--server",
+        &server.url,
+        "--speed",
+        "0",
+        "--svg",
+        svg.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains(&format!("status 200: {}", frames.len())),
+        "{stdout}"
+    );
+    assert!(stdout.contains("labelled failure frames"), "{stdout}");
+    let picture = std::fs::read_to_string(&svg).unwrap();
+    assert!(picture.starts_with("<svg"), "{picture}");
+    for part in [
+        "alert on 0.50",
+        "alert off 0.40",
+        "labelled failure frame",
+        "polyline",
+    ] {
+        assert!(picture.contains(part), "{part}");
+    }
+    assert_eq!(
+        picture.matches("fill-opacity=\"0.15\"").count(),
+        failures.len(),
+        "one band per failure frame"
+    );
+    let _ = std::fs::remove_file(&svg);
 
     // A problem answer (here 404: no such route) is shown per frame, not fatal ...
     let wrong_route = format!("{}/no-such-prefix", server.url);

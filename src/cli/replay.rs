@@ -7,6 +7,12 @@
 //! does not wait for the server); `--speed 0` sends them one after another as fast as the
 //! server answers.
 //!
+//! Each frame carries the clip folder's name as `vehicle_id` and its send time on the wall
+//! clock as `timestamp`, so the server treats the clip as one vehicle's stream (newest frame wins,
+//! smoothed alert). The summary gives the lead time as the paper means it: how long before
+//! the clip's first labelled failure frame (an `annotation.json` entry) the first alert came,
+//! for the frames' own alerts and for the vehicle's smoothed alert; `--svg` draws the timeline.
+//!
 //! Problems the server answers (4xx/5xx `application/problem+json`) are shown in the timeline;
 //! only an unreachable server stops the replay.
 
@@ -47,6 +53,10 @@ pub struct ReplayArgs {
     /// Vehicle id sent with each frame (default: the clip folder's name).
     #[arg(long)]
     pub vehicle_id: Option<String>,
+    /// Write the alert timeline as SVG: probability, smoothed probability, the on/off
+    /// thresholds, the labelled failure frames.
+    #[arg(long)]
+    pub svg: Option<PathBuf>,
 }
 
 /// What happened to one frame.
@@ -62,9 +72,16 @@ pub struct FrameResult {
     pub latency_ms: f64,
     pub alert: Option<bool>,
     pub probability: Option<f64>,
+    /// The vehicle's smoothed probability and alert state after this frame.
+    pub smoothed_probability: Option<f64>,
+    pub stream_alert: Option<bool>,
+    /// Answered by the CAN rule instead of the model.
+    pub degraded: Option<bool>,
     pub explanation: Option<String>,
     /// `title: detail` of a problem answer.
     pub error: Option<String>,
+    /// The frame is a labelled failure frame of the clip.
+    pub failure: bool,
 }
 
 /// Totals over the replay.
@@ -77,6 +94,15 @@ pub struct Summary {
     pub alerts: usize,
     /// Capture time of the first frame answered with an alert, s.
     pub first_alert_t_s: Option<f64>,
+    /// Capture time of the first frame after which the vehicle's smoothed alert was on, s.
+    pub first_smoothed_alert_t_s: Option<f64>,
+    /// Labelled failure frames in the clip, and the capture time of the first, s.
+    pub failure_frames: usize,
+    pub first_failure_t_s: Option<f64>,
+    /// First failure frame minus first alert, s: positive when the alert came that long
+    /// before the failure (the paper's 1–3 s horizon), negative when after it.
+    pub lead_time_s: Option<f64>,
+    pub smoothed_lead_time_s: Option<f64>,
     pub latency_ms_mean: f64,
     pub latency_ms_max: f64,
     pub wall_s: f64,
@@ -87,6 +113,7 @@ struct Prepared {
     frame: usize,
     t_s: f64,
     csv_row: usize,
+    failure: bool,
     body: Value,
 }
 
@@ -99,9 +126,25 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     runtime.block_on(replay(&args, frames))
 }
 
+/// The vehicle's alert thresholds, from the server's `/v1/model` (`None` if it does not say).
+async fn thresholds(client: &reqwest::Client, args: &ReplayArgs) -> Option<(f64, f64)> {
+    let url = format!("{}/v1/model", args.server.trim_end_matches('/'));
+    let mut request = client.get(url);
+    if let Some(key) = &args.api_key {
+        request = request.bearer_auth(key);
+    }
+    let report: Value = request.send().await.ok()?.json().await.ok()?;
+    let streams = &report["streams"];
+    Some((
+        streams["alert_on"].as_f64()?,
+        streams["alert_off"].as_f64()?,
+    ))
+}
+
 /// Reads every frame of the clip with its snapshot into a request body.
 fn prepare(args: &ReplayArgs) -> Result<Vec<Prepared>> {
     let clip = Clip::open(&args.clip)?;
+    let failures = crate::eval::read_annotations(&clip.dir)?;
     let indices = clip.frame_indices()?;
     if indices.is_empty() {
         bail!("clip folder {} has no frame_NNNN.jpg", clip.dir.display());
@@ -120,6 +163,8 @@ fn prepare(args: &ReplayArgs) -> Result<Vec<Prepared>> {
                 std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
             let csv_row = clip.csv.row_for_frame(k, 0.0);
             let can = clip.csv.snapshot(csv_row)?;
+            let t_s = FRAME_PERIOD_S * k as f64;
+            // `timestamp` is set when the replay starts (see `replay`).
             let mut body = json!({
                 "frame": base64::engine::general_purpose::STANDARD.encode(jpeg),
                 "can": can,
@@ -130,8 +175,9 @@ fn prepare(args: &ReplayArgs) -> Result<Vec<Prepared>> {
             }
             Ok(Prepared {
                 frame: k,
-                t_s: FRAME_PERIOD_S * k as f64,
+                t_s,
                 csv_row,
+                failure: failures.contains_key(&k),
                 body,
             })
         })
@@ -142,6 +188,14 @@ async fn replay(args: &ReplayArgs, frames: Vec<Prepared>) -> Result<()> {
     let client = reqwest::Client::builder()
         .build()
         .context("building the HTTP client")?;
+    // Timestamps are the send times on the wall clock, as a vehicle's would be, so a second
+    // replay of the clip is newer than the first for the server's stream of this vehicle.
+    let unix_now = || {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64())
+    };
+    let clock = unix_now();
     let url = format!("{}/v1/predict", args.server.trim_end_matches('/'));
     if !args.json {
         print_header();
@@ -149,7 +203,8 @@ async fn replay(args: &ReplayArgs, frames: Vec<Prepared>) -> Result<()> {
     let started = Instant::now();
     let mut results = Vec::with_capacity(frames.len());
     if args.speed == 0.0 {
-        for f in frames {
+        for mut f in frames {
+            f.body["timestamp"] = json!(unix_now());
             let r = post(&client, &url, args.api_key.as_deref(), f, Instant::now()).await?;
             emit(&r, args.json);
             results.push(r);
@@ -157,8 +212,9 @@ async fn replay(args: &ReplayArgs, frames: Vec<Prepared>) -> Result<()> {
     } else {
         // Every frame goes out on schedule; answers are printed in frame order.
         let mut pending = Vec::with_capacity(frames.len());
-        for f in frames {
+        for mut f in frames {
             let due = started + Duration::from_secs_f64(f.t_s / args.speed);
+            f.body["timestamp"] = json!(clock + f.t_s / args.speed);
             let (client, url, key) = (client.clone(), url.clone(), args.api_key.clone());
             pending.push(tokio::spawn(async move {
                 tokio::time::sleep_until(due.into()).await;
@@ -172,6 +228,12 @@ async fn replay(args: &ReplayArgs, frames: Vec<Prepared>) -> Result<()> {
         }
     }
     let summary = summarise(&results, started.elapsed().as_secs_f64());
+    if let Some(path) = &args.svg {
+        let (on, off) = thresholds(&client, args).await.unwrap_or((0.5, 0.4));
+        let title = format!("{} (lkalert replay)", args.clip.display());
+        std::fs::write(path, super::timeline::svg(&results, on, off, &title))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     if args.json {
         println!("{}", json!({"summary": summary}));
     } else {
@@ -210,12 +272,19 @@ async fn post(
         latency_ms,
         alert: None,
         probability: None,
+        smoothed_probability: None,
+        stream_alert: None,
+        degraded: None,
         explanation: None,
         error: None,
+        failure: f.failure,
     };
     if status == 200 {
         result.alert = body["alert"].as_bool();
         result.probability = body["probability"].as_f64();
+        result.smoothed_probability = body["stream"]["smoothed_probability"].as_f64();
+        result.stream_alert = body["stream"]["alert"].as_bool();
+        result.degraded = body["degraded"].as_bool();
         result.explanation = body["explanation"].as_str().map(str::to_owned);
     } else {
         let title = body["title"].as_str().unwrap_or("error");
@@ -232,12 +301,28 @@ fn summarise(results: &[FrameResult], wall_s: f64) -> Summary {
     }
     let latencies: Vec<f64> = results.iter().map(|r| r.latency_ms).collect();
     let alerts: Vec<&FrameResult> = results.iter().filter(|r| r.alert == Some(true)).collect();
+    let first = |keep: &dyn Fn(&FrameResult) -> bool| {
+        results
+            .iter()
+            .filter(|r| keep(r))
+            .map(|r| r.t_s)
+            .reduce(f64::min)
+    };
+    let first_alert_t_s = first(&|r| r.alert == Some(true));
+    let first_smoothed_alert_t_s = first(&|r| r.stream_alert == Some(true));
+    let first_failure_t_s = first(&|r| r.failure);
+    let lead = |alert: Option<f64>| Some(first_failure_t_s? - alert?);
     Summary {
         frames: results.len(),
         ok: by_status.get(&200).copied().unwrap_or(0),
         by_status,
         alerts: alerts.len(),
-        first_alert_t_s: alerts.first().map(|r| r.t_s),
+        first_alert_t_s,
+        first_smoothed_alert_t_s,
+        failure_frames: results.iter().filter(|r| r.failure).count(),
+        first_failure_t_s,
+        lead_time_s: lead(first_alert_t_s),
+        smoothed_lead_time_s: lead(first_smoothed_alert_t_s),
         latency_ms_mean: latencies.iter().sum::<f64>() / latencies.len().max(1) as f64,
         latency_ms_max: latencies.iter().copied().fold(0.0, f64::max),
         wall_s,
@@ -299,6 +384,20 @@ fn print_summary(s: &Summary) {
         s.latency_ms_mean,
         s.latency_ms_max
     );
+    let lead = |l: Option<f64>| match l {
+        Some(l) if l >= 0.0 => format!("{l:.1} s before"),
+        Some(l) => format!("{:.1} s after", -l),
+        None => "—".to_string(),
+    };
+    match s.first_failure_t_s {
+        Some(t) => println!(
+            "{} labelled failure frames, the first at t = {t:.1} s; first alert {} it, first smoothed alert {}",
+            s.failure_frames,
+            lead(s.lead_time_s),
+            lead(s.smoothed_lead_time_s)
+        ),
+        None => println!("no labelled failure frames (no annotation.json): no lead time"),
+    }
 }
 
 fn truncate(text: &str, width: usize) -> String {
@@ -312,6 +411,47 @@ fn truncate(text: &str, width: usize) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn frame(t_s: f64, alert: bool, stream_alert: bool, failure: bool) -> FrameResult {
+        FrameResult {
+            frame: (t_s / FRAME_PERIOD_S) as usize,
+            t_s,
+            csv_row: 0,
+            status: 200,
+            latency_ms: 1.0,
+            alert: Some(alert),
+            probability: Some(if alert { 0.9 } else { 0.1 }),
+            smoothed_probability: Some(0.5),
+            stream_alert: Some(stream_alert),
+            degraded: Some(false),
+            explanation: None,
+            error: None,
+            failure,
+        }
+    }
+
+    #[test]
+    fn lead_time_is_first_failure_minus_first_alert() {
+        let frames = [
+            frame(0.0, false, false, false),
+            frame(0.5, true, false, false),
+            frame(1.0, false, true, false),
+            frame(1.5, true, true, false),
+            frame(2.0, true, true, true),
+        ];
+        let s = summarise(&frames, 1.0);
+        assert_eq!(s.first_failure_t_s, Some(2.0));
+        assert_eq!(s.lead_time_s, Some(1.5));
+        assert_eq!(s.smoothed_lead_time_s, Some(1.0));
+        // No failure frame: no lead time; an alert after the failure: negative.
+        let s = summarise(&frames[..4], 1.0);
+        assert_eq!((s.failure_frames, s.lead_time_s), (0, None));
+        let late = [
+            frame(0.0, false, false, true),
+            frame(0.5, true, true, false),
+        ];
+        assert_eq!(summarise(&late, 1.0).lead_time_s, Some(-0.5));
+    }
 
     #[test]
     fn long_text_is_cut_on_a_character_boundary() {
@@ -329,6 +469,7 @@ mod tests {
             api_key: None,
             deadline_ms: None,
             vehicle_id: None,
+            svg: None,
         };
         let err = format!("{:#}", prepare(&args).err().unwrap());
         assert!(err.contains("no/such/clip.csv"), "{err}");
@@ -344,6 +485,7 @@ mod tests {
             api_key: None,
             deadline_ms: None,
             vehicle_id: None,
+            svg: None,
         };
         assert!(format!("{:#}", run(args).unwrap_err()).contains("--speed"));
     }

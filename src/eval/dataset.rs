@@ -200,9 +200,9 @@ fn frame_index(name: &str) -> Option<usize> {
         .ok()
 }
 
-/// Frame index → reason (`None` inside when the entry has no usable reason). A clip without
-/// `annotation.json` has no entries.
-fn read_annotations(dir: &Path) -> Result<BTreeMap<usize, Option<String>>> {
+/// The labelled failure frames of a clip folder: frame index → reason (`None` inside when the
+/// entry has no usable reason). A clip without `annotation.json` has no entries.
+pub fn read_annotations(dir: &Path) -> Result<BTreeMap<usize, Option<String>>> {
     let path = dir.join("annotation.json");
     if !path.exists() {
         return Ok(BTreeMap::new());

@@ -43,8 +43,8 @@ mod report;
 mod runner;
 
 pub use dataset::{
-    load, load_manifest, load_openlka, Dataset, DatasetSummary, FrameSelection, OpenLkaOptions,
-    Sample,
+    load, load_manifest, load_openlka, read_annotations, Dataset, DatasetSummary, FrameSelection,
+    OpenLkaOptions, Sample,
 };
 pub use report::{
     markdown, terminal_table, write_outputs, CONFUSION_FILE, METRICS_FILE, PER_CLIP_FILE,
