@@ -151,3 +151,33 @@ async fn answers_carry_the_smoothed_alert_with_hysteresis() {
         [f, f, f, f, f, f, f, f, f, f, t, t, t, t, t, t, t, f]
     );
 }
+
+/// A frame that replaces its vehicle's queued frame takes over that frame's place in the queue:
+/// it runs before another vehicle's frame that arrived in between, though due later.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replacing_frame_keeps_its_vehicles_place_in_line() {
+    let s = Arc::new(TestServer::start(one_at_a_time()).await);
+    let sample = &samples(CLIP, 1)[0];
+    let send = |body: Value| {
+        let s = Arc::clone(&s);
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+    s.controls.hold();
+    let blocker = send(frame(sample, "blocker", 1.0));
+    s.controls.wait_batches_started(1).await;
+    let first = send(frame(sample, "v", 1.0));
+    wait_until(|| s.server.state.engine.queue_occupancy() == 1).await;
+    let other = send(frame(sample, "w", 1.0));
+    wait_until(|| s.server.state.engine.queue_occupancy() == 2).await;
+    // v's newer frame replaces its first one, and with it its place ahead of w.
+    let newer = send(frame(sample, "v", 1.5));
+    assert_eq!(first.await.unwrap(), 409);
+    wait_until(|| s.server.state.engine.queue_occupancy() == 2).await;
+    s.controls.release();
+    for h in [blocker, newer, other] {
+        assert_eq!(h.await.unwrap(), 200);
+    }
+    let run = s.controls.vehicles_run.lock().unwrap().clone();
+    let order: Vec<&str> = run.iter().map(|v| v.as_deref().unwrap()).collect();
+    assert_eq!(order, ["blocker", "v", "w"]);
+}

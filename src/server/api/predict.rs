@@ -257,7 +257,7 @@ fn degrade_now(
     let stream = match echo.stream_frame() {
         None => None,
         Some(frame) => {
-            let ((), ticket) = state.streams.enter(frame, &state.engine, || ())?;
+            let ((), ticket) = state.streams.enter(frame, &state.engine, |_| ())?;
             Some(stream_report(ticket.answered(answer.probability())))
         }
     };
@@ -306,8 +306,8 @@ pub(super) fn submit(
         (None, None) => Some((state.engine.submit(slot, prepared.item, deadline), None)),
         (None, Some(frame)) => {
             let item = prepared.item;
-            let (answer, ticket) = state.streams.enter(frame, &state.engine, || {
-                state.engine.submit(slot, item, deadline)
+            let (answer, ticket) = state.streams.enter(frame, &state.engine, |place| {
+                state.engine.submit_at(slot, item, deadline, place)
             })?;
             Some((answer, Some(ticket)))
         }

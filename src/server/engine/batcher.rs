@@ -62,6 +62,7 @@ mod tests {
         let job = Job {
             item: test_item(),
             deadline,
+            place: deadline,
             enqueued: Instant::now(),
             reply,
         };

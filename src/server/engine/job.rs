@@ -44,6 +44,8 @@ pub type JobResult = Result<JobOutput, JobError>;
 pub struct Job {
     pub item: PreparedItem,
     pub deadline: Instant,
+    /// Its place in the queue (≤ `deadline`; earlier when it took over a replaced job's).
+    pub place: Instant,
     pub enqueued: Instant,
     pub reply: oneshot::Sender<JobResult>,
 }
@@ -51,6 +53,9 @@ pub struct Job {
 impl super::queue::Queued for Job {
     fn deadline(&self) -> Instant {
         self.deadline
+    }
+    fn place(&self) -> Instant {
+        self.place
     }
     fn enqueued(&self) -> Instant {
         self.enqueued

@@ -100,29 +100,39 @@ impl Engine {
         item: PreparedItem,
         deadline: Instant,
     ) -> oneshot::Receiver<JobResult> {
+        self.submit_at(slot, item, deadline, None)
+    }
+
+    /// [`Engine::submit`], standing in the queue at `place` when that is before `deadline`
+    /// (the place of a job it replaces, from [`Engine::withdraw`]).
+    pub fn submit_at(
+        &self,
+        slot: &mut Slot,
+        item: PreparedItem,
+        deadline: Instant,
+        place: Option<Instant>,
+    ) -> oneshot::Receiver<JobResult> {
         let (reply, answer) = oneshot::channel();
         slot.push(Job {
             item,
             deadline,
+            place: place.map_or(deadline, |p| p.min(deadline)),
             enqueued: Instant::now(),
             reply,
         });
         answer
     }
 
-    /// Answers the queued item of request `request_id` with `why` instead of running it; false
-    /// when it is no longer queued (a worker has started it, or it was answered).
-    pub fn withdraw(&self, request_id: uuid::Uuid, why: JobError) -> bool {
-        match self
+    /// Answers the queued item of request `request_id` with `why` instead of running it, and
+    /// returns its place in the queue; `None` when it is no longer queued (a worker has
+    /// started it, or it was answered).
+    pub fn withdraw(&self, request_id: uuid::Uuid, why: JobError) -> Option<Instant> {
+        let job = self
             .queue
-            .remove_where(|job| job.item.request_id == request_id)
-        {
-            Some(job) => {
-                let _ = job.reply.send(Err(why));
-                true
-            }
-            None => false,
-        }
+            .remove_where(|job| job.item.request_id == request_id)?;
+        let place = job.place;
+        let _ = job.reply.send(Err(why));
+        Some(place)
     }
 
     pub fn queue_occupancy(&self) -> usize {

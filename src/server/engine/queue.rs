@@ -7,7 +7,9 @@
 //! queued items together, so decoding never overfills the queue.
 //!
 //! Items leave in deadline order (ties in arrival order): under load, work whose deadline is
-//! near goes first, and work with slack waits without missing its own.
+//! near goes first, and work with slack waits without missing its own. An item may be placed
+//! earlier than its deadline (see [`Queued::place`]): a vehicle's frame that replaced an older
+//! one keeps the older one's place.
 
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
@@ -15,6 +17,10 @@ use std::time::{Duration, Instant};
 /// What the queue needs to know of an item.
 pub trait Queued {
     fn deadline(&self) -> Instant;
+    /// Where it stands in the queue: its deadline, unless it took over an earlier place.
+    fn place(&self) -> Instant {
+        self.deadline()
+    }
     /// When it entered the queue: the batch gather window starts at the oldest item's.
     fn enqueued(&self) -> Instant;
 }
@@ -176,7 +182,8 @@ impl<T: Queued> JobQueue<T> {
             }
             let oldest = s.items.iter().map(Queued::enqueued).min();
             let until = oldest.map(|oldest| {
-                let budget = s.items[0].deadline().checked_sub(cost(s.items.len() + 1));
+                let earliest = s.items.iter().map(Queued::deadline).min();
+                let budget = earliest.and_then(|d| d.checked_sub(cost(s.items.len() + 1)));
                 (oldest + max_wait).min(budget.unwrap_or(oldest))
             });
             let now = Instant::now();
@@ -202,9 +209,9 @@ impl<T: Queued> JobQueue<T> {
         Some(batch)
     }
 
-    /// Inserts in deadline order, after items with the same deadline.
+    /// Inserts in place order, after items with the same place.
     fn insert(items: &mut Vec<T>, item: T) {
-        let at = items.partition_point(|queued| queued.deadline() <= item.deadline());
+        let at = items.partition_point(|queued| queued.place() <= item.place());
         items.insert(at, item);
     }
 
@@ -272,6 +279,51 @@ mod tests {
     }
 
     const FREE: fn(usize) -> Duration = |_| Duration::ZERO;
+
+    /// An item placed before its deadline goes ahead of items due earlier than it.
+    #[derive(Debug)]
+    struct Placed(u32, Instant, Instant);
+
+    impl Queued for Placed {
+        fn deadline(&self) -> Instant {
+            self.1
+        }
+        fn place(&self) -> Instant {
+            self.2
+        }
+        fn enqueued(&self) -> Instant {
+            self.2
+        }
+    }
+
+    #[test]
+    fn an_item_stands_at_its_place_not_its_deadline() {
+        let now = Instant::now();
+        let q = JobQueue::new(4);
+        let mut r = q.try_reserve(3).unwrap();
+        r.push(Placed(
+            1,
+            now + Duration::from_secs(5),
+            now + Duration::from_secs(5),
+        ));
+        r.push(Placed(
+            2,
+            now + Duration::from_secs(9),
+            now + Duration::from_secs(1),
+        ));
+        r.push(Placed(
+            3,
+            now + Duration::from_secs(7),
+            now + Duration::from_secs(7),
+        ));
+        let order: Vec<u32> = q
+            .pop_batch(3, Duration::ZERO, FREE)
+            .unwrap()
+            .iter()
+            .map(|p| p.0)
+            .collect();
+        assert_eq!(order, [2, 1, 3]);
+    }
 
     #[test]
     fn refuses_when_reserved_plus_queued_reach_capacity() {

@@ -56,12 +56,13 @@ struct Waiting {
 
 /// What takes a queued frame back out: the engine (a fake in tests).
 pub trait Withdraw {
-    /// Answers the queued item of `request_id` with `why`; false if it is no longer queued.
-    fn withdraw(&self, request_id: Uuid, why: JobError) -> bool;
+    /// Answers the queued item of `request_id` with `why` and returns its place in the queue;
+    /// `None` if it is no longer queued.
+    fn withdraw(&self, request_id: Uuid, why: JobError) -> Option<Instant>;
 }
 
 impl Withdraw for Engine {
-    fn withdraw(&self, request_id: Uuid, why: JobError) -> bool {
+    fn withdraw(&self, request_id: Uuid, why: JobError) -> Option<Instant> {
         Engine::withdraw(self, request_id, why)
     }
 }
@@ -156,12 +157,15 @@ impl Streams {
 
     /// Enters `frame` in its stream and, if it may be queued, calls `submit` (which queues it)
     /// under the stream's lock, so a newer frame arriving at the same moment finds it queued.
-    /// An older frame of the vehicle still queued is answered `Superseded` through `queue`.
+    /// An older frame of the vehicle still queued is answered `Superseded` through `queue`,
+    /// and its place in the queue is handed to `submit`: the vehicle keeps its place in line
+    /// (otherwise each replacement, due later, would go to the back, and a vehicle sending
+    /// faster than the queue drains could be passed over again and again).
     pub fn enter<R>(
         self: &Arc<Self>,
         frame: StreamFrame,
         queue: &dyn Withdraw,
-        submit: impl FnOnce() -> R,
+        submit: impl FnOnce(Option<Instant>) -> R,
     ) -> Result<(R, Ticket), StreamRefusal> {
         let mut r = self.lock();
         self.maybe_sweep(&mut r);
@@ -179,6 +183,7 @@ impl Streams {
                 });
             }
         }
+        let mut place = None;
         if let Some(w) = &vehicle.waiting {
             // Equal timestamps: the later arrival wins (a resend replaces the original).
             if frame.timestamp < w.timestamp {
@@ -194,8 +199,9 @@ impl Streams {
                 by: frame.request_id,
                 timestamp: frame.timestamp,
             };
-            // False when a worker already started it: it runs to its end.
-            if queue.withdraw(w.request_id, why) {
+            // None when a worker already started it: it runs to its end.
+            place = queue.withdraw(w.request_id, why);
+            if place.is_some() {
                 self.count("superseded");
             }
         }
@@ -203,7 +209,7 @@ impl Streams {
             timestamp: frame.timestamp,
             request_id: frame.request_id,
         });
-        let submitted = submit();
+        let submitted = submit(place);
         self.publish(&r);
         drop(r);
         self.count("entered");

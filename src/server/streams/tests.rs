@@ -21,15 +21,19 @@ impl FakeQueue {
     }
 }
 
+/// The place every withdrawn frame had.
+fn place() -> Instant {
+    static PLACE: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+    *PLACE.get_or_init(Instant::now)
+}
+
 impl Withdraw for FakeQueue {
-    fn withdraw(&self, request_id: Uuid, why: JobError) -> bool {
+    fn withdraw(&self, request_id: Uuid, why: JobError) -> Option<Instant> {
         let mut q = self.queued.lock().unwrap();
-        let Some(at) = q.iter().position(|id| *id == request_id) else {
-            return false;
-        };
+        let at = q.iter().position(|id| *id == request_id)?;
         q.remove(at);
         self.withdrawn.lock().unwrap().push((request_id, why));
-        true
+        Some(place())
     }
 }
 
@@ -51,8 +55,19 @@ fn frame(vehicle: &str, timestamp: f64) -> StreamFrame {
 }
 
 fn enter(s: &Arc<Streams>, q: &FakeQueue, f: &StreamFrame) -> Result<Ticket, StreamRefusal> {
-    s.enter(f.clone(), q, || q.queued.lock().unwrap().push(f.request_id))
-        .map(|((), t)| t)
+    enter_at(s, q, f).map(|(_, t)| t)
+}
+
+/// Also returns the place `submit` was handed.
+fn enter_at(
+    s: &Arc<Streams>,
+    q: &FakeQueue,
+    f: &StreamFrame,
+) -> Result<(Option<Instant>, Ticket), StreamRefusal> {
+    s.enter(f.clone(), q, |place| {
+        q.queued.lock().unwrap().push(f.request_id);
+        place
+    })
 }
 
 #[test]
@@ -61,7 +76,9 @@ fn a_newer_frame_supersedes_the_queued_one() {
     let old = frame("v", 1.0);
     let _old_ticket = enter(&s, &q, &old).unwrap();
     let new = frame("v", 1.5);
-    let _new_ticket = enter(&s, &q, &new).unwrap();
+    let (inherited, _new_ticket) = enter_at(&s, &q, &new).unwrap();
+    // The new frame takes the old one's place in the queue.
+    assert_eq!(inherited, Some(place()));
     let withdrawn = q.withdrawn.lock().unwrap().clone();
     assert_eq!(
         withdrawn,
@@ -85,8 +102,9 @@ fn a_started_frame_runs_on_and_the_newer_one_waits_behind_it() {
     let old_ticket = enter(&s, &q, &old).unwrap();
     q.start(old.request_id);
     let new = frame("v", 1.5);
-    let new_ticket = enter(&s, &q, &new).unwrap();
+    let (inherited, new_ticket) = enter_at(&s, &q, &new).unwrap();
     assert!(q.withdrawn.lock().unwrap().is_empty());
+    assert_eq!(inherited, None, "nothing to inherit from a started frame");
     // The old one's answer arrives first; the newer one still waits and is then answered.
     old_ticket.answered(0.2);
     let later = new_ticket.answered(0.4);
