@@ -428,6 +428,13 @@ async fn bad_input_gets_a_problem_naming_the_field() {
         )
         .await;
     expect_problem(r, 422, Some("items")).await;
+    // A bound the schema states (`vehicle_id` ≤ 128 characters) refuses the whole call.
+    let mut long = good.clone();
+    long["vehicle_id"] = json!("v".repeat(129));
+    let r = s
+        .post_json("/v1/predict/batch", &json!({"items": [good.clone(), long]}))
+        .await;
+    expect_problem(r, 422, Some("items[1].vehicle_id")).await;
 
     // Unknown route and method.
     expect_problem(
@@ -664,6 +671,28 @@ async fn the_openapi_example_is_answered_and_encodings_are_declared() {
     let form =
         &doc["paths"]["/v1/predict"]["post"]["requestBody"]["content"]["multipart/form-data"];
     assert_eq!(form["encoding"]["can"]["contentType"], "application/json");
+    assert_eq!(schema["properties"]["frame"]["minLength"], 1);
+    assert_eq!(
+        doc["components"]["schemas"]["PredictMultipart"]["additionalProperties"],
+        false
+    );
+    // The batch form: its parts are `items[N].<part>` only, `can` parts JSON.
+    let batch = &doc["components"]["schemas"]["BatchMultipart"];
+    let pattern = batch["patternProperties"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .next()
+        .unwrap()
+        .clone();
+    let re = regex::Regex::new(&pattern).unwrap();
+    assert!(re.is_match("items[12].can") && !re.is_match("items[0].cann"));
+    let form =
+        &doc["paths"]["/v1/predict/batch"]["post"]["requestBody"]["content"]["multipart/form-data"];
+    assert_eq!(
+        form["encoding"]["items[0].can"]["contentType"],
+        "application/json"
+    );
     let r = s.post_json("/v1/predict", &schema["example"]).await;
     assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
 }

@@ -15,7 +15,9 @@ use super::predict::{
 use super::problem::{ApiError, Problem};
 use super::types::*;
 use crate::server::engine::{ms_between, Slot};
-use crate::server::validation::{parse_json, raw_from_json, raws_from_multipart_batch, RawItem};
+use crate::server::validation::{
+    check_vehicle_id, parse_json, raw_from_json, raws_from_multipart_batch, RawItem,
+};
 use crate::server::AppState;
 
 type AppStateRef = State<Arc<AppState>>;
@@ -33,7 +35,7 @@ type AppStateRef = State<Arc<AppState>>;
         (status = 401, description = "Missing or unknown API key", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "The body is over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Neither JSON nor multipart", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "No items, too many items, or an item that is not an object of the right shape", body = Problem, content_type = "application/problem+json",
+        (status = 422, description = "No items, too many items, or an item that is not an object of the right shape (a field of the wrong type, a `vehicle_id` over 128 characters)", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:invalid-field", "title": "A field is invalid", "status": 422, "detail": "40 items; at most 32 per call", "field": "items", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
         (status = 503, description = "The queue cannot take all items, or the service is shutting down", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
@@ -90,6 +92,10 @@ async fn predict_many(
                     .await?;
             let batch: BatchRequest = parse_json(&bytes)?;
             check_count(batch.items.len())?;
+            // What the schema itself bounds refuses the call, like any other shape error.
+            for (i, item) in batch.items.iter().enumerate() {
+                check_vehicle_id(item.vehicle_id.as_deref()).map_err(|e| e.in_item(i))?;
+            }
             let deadline = latest(&mut batch.items.iter().map(|i| i.deadline_ms))?;
             let slot = reserve(state, batch.items.len(), deadline)?;
             let raws = batch
@@ -112,6 +118,9 @@ async fn predict_many(
             };
             let items = within_body_timeout(state, received, read).await?;
             check_count(items.len())?;
+            for (i, item) in items.iter().enumerate() {
+                check_vehicle_id(item.vehicle_id.as_deref()).map_err(|e| e.in_item(i))?;
+            }
             let deadline = latest(&mut items.iter().map(|i| i.deadline_ms))?;
             (
                 reserve(state, items.len(), deadline)?,

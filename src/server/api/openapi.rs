@@ -81,13 +81,35 @@ impl ApiDoc {
 }
 
 /// What the derive cannot say, so that a client generated from the document sends what the
-/// service accepts: the JSON `frame` is base64 of a JPEG or PNG (`contentEncoding`), and the
-/// single-frame form's `can` and `options` parts are JSON text (multipart `encoding`).
+/// service accepts: the JSON `frame` is non-empty base64 of a JPEG or PNG (`contentEncoding`),
+/// the forms' `can` and `options` parts are JSON text (multipart `encoding`), and a form has
+/// no parts but its own (the service answers an unknown part 422).
 fn exact_encodings(doc: &mut serde_json::Value) {
     use serde_json::json;
     if let Some(frame) = doc.pointer_mut("/components/schemas/PredictRequest/properties/frame") {
         frame["contentEncoding"] = json!("base64");
         frame["contentMediaType"] = json!("image/jpeg");
+        frame["minLength"] = json!(1);
+    }
+    if let Some(form) = doc.pointer_mut("/components/schemas/PredictMultipart") {
+        form["additionalProperties"] = json!(false);
+        form["properties"]["frame"]["minLength"] = json!(1);
+    }
+    if let Some(form) = doc.pointer_mut("/components/schemas/BatchMultipart") {
+        form["patternProperties"] = json!({
+            r"^items\[[0-9]+\]\.(frame|can|vehicle_id|timestamp|deadline_ms|options)$": {}
+        });
+        form["additionalProperties"] = json!(false);
+        form["properties"]["items[0].frame"]["minLength"] = json!(1);
+    }
+    let batch = "/paths/~1v1~1predict~1batch/post/requestBody/content/multipart~1form-data";
+    if let Some(form) = doc.pointer_mut(batch) {
+        form["encoding"] = json!({
+            "items[0].frame": {"contentType": "image/jpeg, image/png"},
+            "items[0].can": {"contentType": "application/json"},
+            "items[1].frame": {"contentType": "image/jpeg, image/png"},
+            "items[1].can": {"contentType": "application/json"},
+        });
     }
     for route in ["/v1/predict", "/predict"] {
         let pointer = format!(

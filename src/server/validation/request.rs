@@ -17,6 +17,17 @@ use crate::server::config::ServerConfig;
 /// Longest accepted `vehicle_id`.
 const MAX_VEHICLE_ID_LEN: usize = 128;
 
+/// A `vehicle_id` is at most [`MAX_VEHICLE_ID_LEN`] characters (the schema's `maxLength`).
+pub fn check_vehicle_id(id: Option<&str>) -> Result<(), ApiError> {
+    match id {
+        Some(id) if id.chars().count() > MAX_VEHICLE_ID_LEN => Err(ApiError::invalid(
+            "vehicle_id",
+            format!("longer than {MAX_VEHICLE_ID_LEN} characters"),
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// A request item whose frame is still encoded.
 #[derive(Debug, Clone)]
 pub struct RawItem {
@@ -96,14 +107,7 @@ impl Validator {
         raw.can
             .validate()
             .map_err(|e| ApiError::invalid(format!("can.{}", e.field), e.to_string()))?;
-        if let Some(id) = &raw.vehicle_id {
-            if id.chars().count() > MAX_VEHICLE_ID_LEN {
-                return Err(ApiError::invalid(
-                    "vehicle_id",
-                    format!("longer than {MAX_VEHICLE_ID_LEN} characters"),
-                ));
-            }
-        }
+        check_vehicle_id(raw.vehicle_id.as_deref())?;
         if let Some(t) = raw.timestamp {
             if !t.is_finite() {
                 return Err(ApiError::invalid("timestamp", "not a finite number"));
