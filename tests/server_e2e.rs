@@ -89,6 +89,11 @@ impl Drop for Server {
 }
 
 /// The shared request body, with a deadline far above any machine's time for the real pipeline.
+async fn metrics_text(client: &reqwest::Client, server: &Server) -> String {
+    let r = client.get(server.url("/metrics")).send().await.unwrap();
+    r.text().await.unwrap()
+}
+
 /// A request for `s` from a vehicle of its own (frames of one vehicle would supersede each
 /// other: `server_streams.rs` tests that).
 fn json_body(s: &Sample) -> Value {
@@ -316,14 +321,7 @@ async fn real_frames_through_the_embedded_default_pack() {
     }
 
     // The server counted what was sent.
-    let metrics = client
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = metrics_text(&client, &server).await;
     let processed = metrics
         .lines()
         .find_map(|l| l.strip_prefix("lkalert_samples_processed_total "))
@@ -430,14 +428,7 @@ async fn a_vehicle_stream_through_the_binary() {
     assert_eq!(problem["newer_timestamp"], 10.5);
     check_schema(&problem, "Problem");
 
-    let metrics = client
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = metrics_text(&client, &server).await;
     for (series, want) in [
         ("lkalert_stream_frames_total{outcome=\"entered\"}", 2.0),
         ("lkalert_stream_frames_total{outcome=\"stale\"}", 1.0),

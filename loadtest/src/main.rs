@@ -114,10 +114,7 @@ async fn run(args: Args) -> Result<bool> {
         return run_vehicles(&args, n).await;
     }
     let workload = Workload::load(&args.data, args.max_frames, args.deadline_ms)?;
-    let client = reqwest::Client::builder()
-        .pool_max_idle_per_host(args.max_in_flight)
-        .build()
-        .context("building the HTTP client")?;
+    let client = http_client(&args)?;
     let target = args.target.trim_end_matches('/').to_string();
     let rates = args.sweep.clone().unwrap_or_else(|| vec![args.rate]);
     println!(
@@ -141,10 +138,7 @@ async fn run(args: Args) -> Result<bool> {
             client_timeout: Duration::from_secs_f64(args.timeout_s),
         };
         let key = args.api_key.as_deref();
-        let before = match args.check_metrics {
-            true => Some(Scrape::fetch(&client, &target, key).await?),
-            false => None,
-        };
+        let before = scrape_if_checking(&args, &client, &target).await?;
         let result = generator::run(&plan, &workload, &client).await;
         let (checks, mean_batch) = match before {
             Some(before) => {
@@ -172,10 +166,7 @@ async fn run_vehicles(args: &Args, vehicles: usize) -> Result<bool> {
         bail!("--vehicles must be at least 1 and --hz positive");
     }
     let clips = Workload::load_clips(&args.data, args.max_frames, args.deadline_ms)?;
-    let client = reqwest::Client::builder()
-        .pool_max_idle_per_host(args.max_in_flight)
-        .build()
-        .context("building the HTTP client")?;
+    let client = http_client(args)?;
     let target = args.target.trim_end_matches('/').to_string();
     println!(
         "{} clips loaded (one per vehicle, cycled); target {target}",
@@ -192,10 +183,7 @@ async fn run_vehicles(args: &Args, vehicles: usize) -> Result<bool> {
         client_timeout: Duration::from_secs_f64(args.timeout_s),
     };
     let key = args.api_key.as_deref();
-    let before = match args.check_metrics {
-        true => Some(Scrape::fetch(&client, &target, key).await?),
-        false => None,
-    };
+    let before = scrape_if_checking(args, &client, &target).await?;
     let report = vehicles::run(&plan, &clips, &client).await;
     vehicles::print(&report);
     let mut agree = true;
@@ -225,6 +213,27 @@ async fn run_vehicles(args: &Args, vehicles: usize) -> Result<bool> {
         println!("wrote {}", path.display());
     }
     Ok(agree)
+}
+
+fn http_client(args: &Args) -> Result<reqwest::Client> {
+    reqwest::Client::builder()
+        .pool_max_idle_per_host(args.max_in_flight)
+        .build()
+        .context("building the HTTP client")
+}
+
+/// The server's metrics before a run, when `--check-metrics` asks for the comparison.
+async fn scrape_if_checking(
+    args: &Args,
+    client: &reqwest::Client,
+    target: &str,
+) -> Result<Option<Scrape>> {
+    match args.check_metrics {
+        true => Ok(Some(
+            Scrape::fetch(client, target, args.api_key.as_deref()).await?,
+        )),
+        false => Ok(None),
+    }
 }
 
 fn validate(args: &Args) -> Result<()> {

@@ -223,6 +223,7 @@ mod tests {
                 .collect(),
             samples_ok: ok,
             unfinished: 0,
+            not_connected: 0,
             latency_ok_us: h(),
             latency_all_us: h(),
             latency_refused_us: h(),
