@@ -435,6 +435,12 @@ async fn bad_input_gets_a_problem_naming_the_field() {
         .post_json("/v1/predict/batch", &json!({"items": [good.clone(), long]}))
         .await;
     expect_problem(r, 422, Some("items[1].vehicle_id")).await;
+    let mut zero = good.clone();
+    zero["options"] = json!({"max_new_tokens": 0});
+    let r = s
+        .post_json("/v1/predict/batch", &json!({"items": [zero]}))
+        .await;
+    expect_problem(r, 422, Some("items[0].options.max_new_tokens")).await;
 
     // Unknown route and method.
     expect_problem(
