@@ -35,7 +35,7 @@ static ALLOCATOR: Counting = Counting;
 struct NothingQueued;
 
 impl Withdraw for NothingQueued {
-    fn withdraw(&self, _: uuid::Uuid, _: JobError) -> Option<std::time::Instant> {
+    fn withdraw(&self, _: u64, _: JobError) -> Option<std::time::Instant> {
         None
     }
 }
@@ -68,7 +68,7 @@ fn state_for_100k_vehicles_stays_under_the_stated_bound() {
                 timestamp: k as f64 * 0.5,
                 request_id: uuid::Uuid::new_v4(),
             };
-            let ((), ticket) = streams.enter(frame, &NothingQueued, |_| ()).unwrap();
+            let ((), ticket) = streams.enter(frame, &NothingQueued, |_, _| ()).unwrap();
             ticket.answered(0.5);
         }
     }
@@ -86,6 +86,6 @@ fn state_for_100k_vehicles_stays_under_the_stated_bound() {
         timestamp: 0.0,
         request_id: uuid::Uuid::new_v4(),
     };
-    drop(streams.enter(frame, &NothingQueued, |_| ()).unwrap());
+    drop(streams.enter(frame, &NothingQueued, |_, _| ()).unwrap());
     assert!(streams.len() <= vehicles);
 }

@@ -39,6 +39,8 @@ pub struct ReplayArgs {
     #[arg(long)]
     pub server: String,
     /// Playback speed: 1 = the clip's own 2 Hz, 2 = twice as fast, 0 = as fast as possible.
+    /// Timestamps are send times, so at other speeds than 1 the server's smoothing window
+    /// spans `speed` times as much of the clip.
     #[arg(long, default_value_t = 1.0)]
     pub speed: f64,
     /// One JSON object per frame, then a summary object, instead of the text timeline.

@@ -160,7 +160,11 @@ impl ServerConfig {
         if self.grace_period_s == 0 {
             bail!("config `grace_period_s` must be at least 1");
         }
-        if self.unready_before_close_ms * 4 > self.grace_period_s * 1000 {
+        if self.vehicle_idle_s == 0 {
+            bail!("config `vehicle_idle_s` must be at least 1");
+        }
+        if self.unready_before_close_ms.saturating_mul(4) > self.grace_period_s.saturating_mul(1000)
+        {
             bail!(
                 "config `unready_before_close_ms` = {} is above a quarter of `grace_period_s` = {}: too little of the grace period would be left to finish accepted work",
                 self.unready_before_close_ms,

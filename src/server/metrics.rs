@@ -151,8 +151,8 @@ impl Metrics {
         let dropped_while_running = IntCounterVec::new(
             Opts::new(
                 "dropped_while_running_total",
-                "Items dropped from a running batch because nobody waited for them any more \
-                 (deadline, client_gone)",
+                "Items dropped from a running batch because nobody waited for them any more: \
+                 deadline, client_gone, answered_otherwise (degraded or shutting down)",
             ),
             &["reason"],
         )
@@ -160,8 +160,9 @@ impl Metrics {
         let stream_frames = IntCounterVec::new(
             Opts::new(
                 "stream_frames_total",
-                "Frames naming a vehicle_id: entered the queue, superseded by a newer frame of \
-                 the vehicle, or refused as older than its newest answered frame (stale)",
+                "Frames naming a vehicle_id: entered their vehicle's stream (queued, or answered \
+                 degraded at once), superseded by a newer frame of the vehicle, or refused as \
+                 older than its newest answered frame (stale)",
             ),
             &["outcome"],
         )

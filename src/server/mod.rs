@@ -77,8 +77,16 @@ impl AppState {
             config.max_body_bytes,
             config.retry_after_s,
         );
+        let smoothing = config.smoothing(&model);
+        if smoothing.off > smoothing.on {
+            anyhow::bail!(
+                "the vehicle alert would turn off at {} above where it turns on at {}: set the pack's `alert.alert_off` at most its `alert_on` (default: `alert.threshold`)",
+                smoothing.off,
+                smoothing.on
+            );
+        }
         let streams = Arc::new(streams::Streams::new(
-            config.smoothing(&model),
+            smoothing,
             config.max_vehicles,
             Duration::from_secs(config.vehicle_idle_s),
             Arc::clone(&metrics),

@@ -257,7 +257,7 @@ fn degrade_now(
     let stream = match echo.stream_frame() {
         None => None,
         Some(frame) => {
-            let ((), ticket) = state.streams.enter(frame, &state.engine, |_| ())?;
+            let ((), ticket) = state.streams.enter(frame, &state.engine, |_, _| ())?;
             Some(stream_report(ticket.answered(answer.probability())))
         }
     };
@@ -303,39 +303,59 @@ pub(super) fn submit(
     let can = prepared.item.can.clone();
     let queued = match (&now, echo.stream_frame()) {
         (Some(_), _) => None,
-        (None, None) => Some((state.engine.submit(slot, prepared.item, deadline), None)),
+        (None, None) => Some((
+            state
+                .engine
+                .submit(slot, prepared.item, deadline, None, None),
+            None,
+        )),
         (None, Some(frame)) => {
             let item = prepared.item;
-            let (answer, ticket) = state.streams.enter(frame, &state.engine, |place| {
-                state.engine.submit_at(slot, item, deadline, place)
+            let (submitted, ticket) = state.streams.enter(frame, &state.engine, |place, key| {
+                state.engine.submit(slot, item, deadline, place, Some(key))
             })?;
-            Some((answer, Some(ticket)))
+            Some((submitted, Some(ticket)))
         }
     };
     let state = Arc::clone(state);
     let answered = async move {
-        let Some((answer, ticket)) = queued else {
+        let Some(((mut receiver, settle), ticket)) = queued else {
             return Ok(now.expect("answered now when not queued"));
         };
         let waited = || ms_between(received, Instant::now());
-        let waiting = wait_for(Arc::clone(&state), answer, deadline);
-        let answer = if mode == DegradedMode::WhenNeeded {
-            let give_up = deadline - crate::server::degraded::margin(prepared.deadline);
+        let result = if mode == DegradedMode::WhenNeeded {
+            // Give up on the model just before the deadline (at the latest when it is half
+            // spent, for a budget of a few ms), leaving time to write the answer.
+            let margin =
+                crate::server::degraded::margin(prepared.deadline).min(prepared.deadline / 2);
+            let give_up = deadline.checked_sub(margin).unwrap_or(received);
             tokio::select! {
-                answered = waiting => match answered {
-                    Ok(job) => Answer::Model(job),
+                answered = wait_for(&state, &mut receiver, deadline) => match answered {
+                    Ok(job) => Ok(Answer::Model(job)),
                     Err(e) => match model_miss(&e) {
-                        Some(reason) => Answer::degraded(reason, &can, waited()),
-                        None => return Err(e),
+                        Some(reason) => Ok(Answer::degraded(reason, &can, waited())),
+                        None => Err(e),
                     },
                 },
                 () = tokio::time::sleep_until(give_up.into()) => {
-                    Answer::degraded(DegradedReason::Late, &can, waited())
+                    Ok(Answer::degraded(DegradedReason::Late, &can, waited()))
                 }
             }
         } else {
-            Answer::Model(waiting.await?)
+            wait_for(&state, &mut receiver, deadline)
+                .await
+                .map(Answer::Model)
         };
+        // Answered otherwise than by the model (degraded, shutting down): say so before the
+        // receiver goes, so the worker that drops the job does not count a client that left.
+        if matches!(
+            result,
+            Ok(Answer::Degraded { .. }) | Err(ApiError::ShuttingDown { .. })
+        ) {
+            settle.answered_otherwise();
+        }
+        drop(receiver);
+        let answer = result?;
         let stream = ticket.map(|t| stream_report(t.answered(answer.probability())));
         Ok(Answered { answer, stream })
     };
@@ -361,8 +381,8 @@ fn unix_now() -> f64 {
 
 /// The answer, or 504 at the deadline, or 503 when a shutdown gives up on waiting.
 pub(super) async fn wait_for(
-    state: Arc<AppState>,
-    answer: oneshot::Receiver<JobResult>,
+    state: &AppState,
+    answer: &mut oneshot::Receiver<JobResult>,
     deadline: Instant,
 ) -> Result<JobOutput, ApiError> {
     tokio::select! {
@@ -386,7 +406,6 @@ pub(super) fn respond(
     decode_ms: f64,
     received: Instant,
 ) -> PredictResponse {
-    state.metrics.observe_stage("decode", decode_ms);
     let Answered { answer, stream } = answered;
     let total = ms_between(received, Instant::now());
     let job = match answer {
@@ -404,9 +423,10 @@ pub(super) fn respond(
                 .inc();
             let alert = assessment.probability >= state.model.alert_threshold;
             let explanation = assessment.explanation().filter(|_| alert);
-            let raw_text = match &explanation {
-                Some(reason) => format!("Yes. {reason}"),
-                None => "No.".to_string(),
+            let raw_text = match (alert, &explanation) {
+                (true, Some(reason)) => format!("Yes. {reason}"),
+                (true, None) => "Yes.".to_string(),
+                (false, _) => "No.".to_string(),
             };
             return PredictResponse {
                 request_id: echo.request_id,
@@ -433,6 +453,8 @@ pub(super) fn respond(
         }
     };
     state.metrics.answers.with_label_values(&["model"]).inc();
+    // Only frames that were decoded: a degraded answer's frame never is.
+    state.metrics.observe_stage("decode", decode_ms);
     let out = job.output;
     let b64 =
         |png: Option<Vec<u8>>| png.map(|p| base64::engine::general_purpose::STANDARD.encode(p));

@@ -17,6 +17,7 @@ use super::job::Job;
 pub struct Triage {
     pub run: Vec<Job>,
     pub expired: Vec<Job>,
+    /// Dropped because the client went away (not those the server answered otherwise).
     pub abandoned: usize,
 }
 
@@ -35,7 +36,7 @@ pub fn triage(
         if job.deadline <= now {
             t.expired.push(job);
         } else if job.is_abandoned() {
-            t.abandoned += 1;
+            t.abandoned += usize::from(!job.is_settled());
         } else if job.deadline <= now + batch_cost {
             hopeful.push(job);
         } else {
@@ -61,6 +62,8 @@ mod tests {
         let (reply, rx) = oneshot::channel();
         let job = Job {
             item: test_item(),
+            key: None,
+            settled: Default::default(),
             deadline,
             place: deadline,
             enqueued: Instant::now(),

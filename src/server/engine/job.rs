@@ -1,5 +1,7 @@
 //! A queued unit of work and the answer it gets.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 use tokio::sync::oneshot;
@@ -43,6 +45,12 @@ pub type JobResult = Result<JobOutput, JobError>;
 
 pub struct Job {
     pub item: PreparedItem,
+    /// The server's own key for the job when a vehicle stream may withdraw it (request ids
+    /// come from clients and need not be unique).
+    pub key: Option<u64>,
+    /// Set by the requester when it stopped waiting because the server answered it another
+    /// way (degraded, shutting down): then a closed reply is not a client that left.
+    pub settled: Arc<AtomicBool>,
     pub deadline: Instant,
     /// Its place in the queue (≤ `deadline`; earlier when it took over a replaced job's).
     pub place: Instant,
@@ -66,5 +74,21 @@ impl Job {
     /// The requester went away (client disconnect, or its own deadline timer fired).
     pub fn is_abandoned(&self) -> bool {
         self.reply.is_closed()
+    }
+
+    /// The requester was answered another way (see [`Settle`]).
+    pub fn is_settled(&self) -> bool {
+        self.settled.load(Ordering::SeqCst)
+    }
+}
+
+/// The requester's side of [`Job::settled`].
+#[derive(Clone, Default)]
+pub struct Settle(pub(super) Arc<AtomicBool>);
+
+impl Settle {
+    /// Call before dropping the answer's receiver when the request was answered otherwise.
+    pub fn answered_otherwise(&self) {
+        self.0.store(true, Ordering::SeqCst);
     }
 }

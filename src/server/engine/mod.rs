@@ -20,7 +20,7 @@ use tokio::sync::oneshot;
 
 pub use admission::{Backlog, WouldMiss};
 pub use cost::CostModel;
-pub use job::{JobError, JobOutput, JobResult};
+pub use job::{JobError, JobOutput, JobResult, Settle};
 pub use queue::Reservation;
 pub use worker::{ms_between, BatchPolicy};
 
@@ -93,43 +93,37 @@ impl Engine {
     }
 
     /// Queues one prepared item in a reserved place; the receiver gets its answer. Dropping
-    /// the receiver before a worker starts the item cancels it.
+    /// the receiver before a worker starts the item cancels it (call
+    /// [`Settle::answered_otherwise`] first when the request was answered some other way).
+    /// `place`: stand in the queue there when it is before `deadline` (the place of a job it
+    /// replaces, from [`Engine::withdraw`]); `key`: the key `withdraw` finds it by.
     pub fn submit(
         &self,
         slot: &mut Slot,
         item: PreparedItem,
         deadline: Instant,
-    ) -> oneshot::Receiver<JobResult> {
-        self.submit_at(slot, item, deadline, None)
-    }
-
-    /// [`Engine::submit`], standing in the queue at `place` when that is before `deadline`
-    /// (the place of a job it replaces, from [`Engine::withdraw`]).
-    pub fn submit_at(
-        &self,
-        slot: &mut Slot,
-        item: PreparedItem,
-        deadline: Instant,
         place: Option<Instant>,
-    ) -> oneshot::Receiver<JobResult> {
+        key: Option<u64>,
+    ) -> (oneshot::Receiver<JobResult>, Settle) {
         let (reply, answer) = oneshot::channel();
+        let settle = Settle::default();
         slot.push(Job {
             item,
+            key,
+            settled: std::sync::Arc::clone(&settle.0),
             deadline,
             place: place.map_or(deadline, |p| p.min(deadline)),
             enqueued: Instant::now(),
             reply,
         });
-        answer
+        (answer, settle)
     }
 
-    /// Answers the queued item of request `request_id` with `why` instead of running it, and
-    /// returns its place in the queue; `None` when it is no longer queued (a worker has
-    /// started it, or it was answered).
-    pub fn withdraw(&self, request_id: uuid::Uuid, why: JobError) -> Option<Instant> {
-        let job = self
-            .queue
-            .remove_where(|job| job.item.request_id == request_id)?;
+    /// Answers the queued job of `key` with `why` instead of running it, and returns its
+    /// place in the queue; `None` when it is no longer queued (a worker has started it, or it
+    /// was answered).
+    pub fn withdraw(&self, key: u64, why: JobError) -> Option<Instant> {
+        let job = self.queue.remove_where(|job| job.key == Some(key))?;
         let place = job.place;
         let _ = job.reply.send(Err(why));
         Some(place)

@@ -35,7 +35,7 @@ pub enum Refused {
 }
 
 struct State<T> {
-    /// Sorted by deadline.
+    /// Sorted by place (the deadline, or an earlier place taken over).
     items: Vec<T>,
     reserved: usize,
     closed: bool,
@@ -162,6 +162,8 @@ impl<T: Queued> JobQueue<T> {
     /// `n` is expected to take (so waiting for company cannot make an item late). Returns the
     /// items with the earliest deadlines, or `None` once the queue is closed and drained, which
     /// tells a worker to exit.
+    ///
+    /// (Items leave in place order: their deadline, or the earlier place they took over.)
     pub fn pop_batch(
         &self,
         max_items: usize,

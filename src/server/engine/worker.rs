@@ -252,6 +252,7 @@ impl WorkerPool {
             .map(|job| {
                 let waiting = Waiting {
                     reply: job.reply,
+                    settled: job.settled,
                     queue_ms: ms_between(job.enqueued, started),
                     deadline: job.deadline,
                 };
@@ -302,7 +303,9 @@ impl WorkerPool {
                 continue;
             }
             if w.reply.is_closed() {
-                self.metrics.refuse(Refusal::Cancelled);
+                if !w.settled.load(std::sync::atomic::Ordering::SeqCst) {
+                    self.metrics.refuse(Refusal::Cancelled);
+                }
                 continue;
             }
             let one = std::slice::from_ref(&item);
@@ -344,10 +347,13 @@ impl WorkerPool {
         }
     }
 
-    /// An item the pipeline dropped because nobody waited for it: a 504 if its deadline passed
-    /// (the handler may already have answered it), nothing if its client left.
+    /// An item the pipeline dropped because nobody waited for it: answered otherwise by the
+    /// server (degraded, shutting down), past its deadline (504; the handler may already have
+    /// answered it), or its client left.
     fn dropped(&self, w: Waiting) {
-        let reason = if Instant::now() >= w.deadline {
+        let reason = if w.settled.load(std::sync::atomic::Ordering::SeqCst) {
+            "answered_otherwise"
+        } else if Instant::now() >= w.deadline {
             let _ = w.reply.send(Err(JobError::DeadlineExceeded));
             "deadline"
         } else {
@@ -391,12 +397,20 @@ impl WorkerPool {
     }
 }
 
-/// Every item failed with a model error: the batch failed as a whole (an item error of its
-/// own, such as a bad field, does not count).
+/// Every item the batch still ran failed with a model error: the batch failed as a whole (an
+/// item error of its own, such as a bad field, does not count; dropped items are left out).
 fn failed_whole(results: &[Result<ItemOutput, ItemError>]) -> bool {
-    results
+    let ran = results
         .iter()
-        .all(|r| matches!(r, Err(ItemError::Model(_))))
+        .filter(|r| !matches!(r, Err(ItemError::Cancelled)));
+    let mut any = false;
+    for r in ran {
+        if !matches!(r, Err(ItemError::Model(_))) {
+            return false;
+        }
+        any = true;
+    }
+    any
 }
 
 struct Alive<'a>(&'a WorkerPool);
@@ -418,6 +432,7 @@ impl Drop for Alive<'_> {
 
 struct Waiting {
     reply: tokio::sync::oneshot::Sender<JobResult>,
+    settled: std::sync::Arc<std::sync::atomic::AtomicBool>,
     queue_ms: f64,
     deadline: Instant,
 }
@@ -447,4 +462,28 @@ fn fit_results(
 
 pub fn ms_between(from: Instant, to: Instant) -> f64 {
     to.saturating_duration_since(from).as_secs_f64() * 1000.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_batch_failed_whole_when_every_item_it_ran_failed_with_the_model() {
+        let model = || Err(ItemError::Model("boom".into()));
+        let dropped = || Err(ItemError::Cancelled);
+        let invalid = || {
+            Err(ItemError::Invalid {
+                field: "frame".into(),
+                reason: "no".into(),
+            })
+        };
+        assert!(failed_whole(&[model(), model()]));
+        // Dropped items do not hide a batch failure (its other items are re-run alone)…
+        assert!(failed_whole(&[model(), dropped()]));
+        // …nor make one: nothing ran, nothing failed.
+        assert!(!failed_whole(&[dropped(), dropped()]));
+        // An item's own error is not the model failing.
+        assert!(!failed_whole(&[model(), invalid()]));
+    }
 }

@@ -52,18 +52,20 @@ pub struct StreamFrame {
 struct Waiting {
     timestamp: f64,
     request_id: Uuid,
+    /// The server's key of the queued job (request ids come from clients, need not be unique).
+    key: u64,
 }
 
 /// What takes a queued frame back out: the engine (a fake in tests).
 pub trait Withdraw {
-    /// Answers the queued item of `request_id` with `why` and returns its place in the queue;
-    /// `None` if it is no longer queued.
-    fn withdraw(&self, request_id: Uuid, why: JobError) -> Option<Instant>;
+    /// Answers the queued job of `key` with `why` and returns its place in the queue; `None`
+    /// if it is no longer queued.
+    fn withdraw(&self, key: u64, why: JobError) -> Option<Instant>;
 }
 
 impl Withdraw for Engine {
-    fn withdraw(&self, request_id: Uuid, why: JobError) -> Option<Instant> {
-        Engine::withdraw(self, request_id, why)
+    fn withdraw(&self, key: u64, why: JobError) -> Option<Instant> {
+        Engine::withdraw(self, key, why)
     }
 }
 
@@ -72,6 +74,7 @@ impl Withdraw for Engine {
 pub struct Ticket {
     streams: Arc<Streams>,
     frame: StreamFrame,
+    key: u64,
     answered: bool,
 }
 
@@ -83,14 +86,14 @@ impl Ticket {
     /// Records the frame's answer; the vehicle's smoothed state after it.
     pub fn answered(mut self, probability: f32) -> Smoothed {
         self.answered = true;
-        self.streams.answered(&self.frame, probability)
+        self.streams.answered(&self.frame, self.key, probability)
     }
 }
 
 impl Drop for Ticket {
     fn drop(&mut self) {
         if !self.answered {
-            self.streams.left(&self.frame);
+            self.streams.left(&self.frame, self.key);
         }
     }
 }
@@ -111,6 +114,8 @@ struct Registry {
 
 pub struct Streams {
     registry: Mutex<Registry>,
+    /// Keys for the frames entered.
+    next_key: std::sync::atomic::AtomicU64,
     smoothing: Smoothing,
     max_vehicles: usize,
     idle: Duration,
@@ -129,6 +134,7 @@ impl Streams {
                 vehicles: HashMap::new(),
                 last_sweep: Instant::now(),
             }),
+            next_key: std::sync::atomic::AtomicU64::new(0),
             smoothing,
             max_vehicles: max_vehicles.max(1),
             idle,
@@ -160,13 +166,17 @@ impl Streams {
     /// An older frame of the vehicle still queued is answered `Superseded` through `queue`,
     /// and its place in the queue is handed to `submit`: the vehicle keeps its place in line
     /// (otherwise each replacement, due later, would go to the back, and a vehicle sending
-    /// faster than the queue drains could be passed over again and again).
+    /// faster than the queue drains could be passed over again and again). `submit` also gets
+    /// the key to queue the frame's job under, which `queue.withdraw` finds it by.
     pub fn enter<R>(
         self: &Arc<Self>,
         frame: StreamFrame,
         queue: &dyn Withdraw,
-        submit: impl FnOnce(Option<Instant>) -> R,
+        submit: impl FnOnce(Option<Instant>, u64) -> R,
     ) -> Result<(R, Ticket), StreamRefusal> {
+        let key = self
+            .next_key
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let mut r = self.lock();
         self.maybe_sweep(&mut r);
         if !r.vehicles.contains_key(&frame.vehicle) {
@@ -176,6 +186,7 @@ impl Streams {
         vehicle.last_seen = Some(Instant::now());
         if let Some(newest) = vehicle.newest_answered {
             if frame.timestamp < newest {
+                self.publish(&r);
                 drop(r);
                 self.count("stale");
                 return Err(StreamRefusal::Stale {
@@ -191,6 +202,7 @@ impl Streams {
                     by: w.request_id,
                     timestamp: w.timestamp,
                 };
+                self.publish(&r);
                 drop(r);
                 self.count("superseded");
                 return Err(refusal);
@@ -200,7 +212,7 @@ impl Streams {
                 timestamp: frame.timestamp,
             };
             // None when a worker already started it: it runs to its end.
-            place = queue.withdraw(w.request_id, why);
+            place = queue.withdraw(w.key, why);
             if place.is_some() {
                 self.count("superseded");
             }
@@ -208,21 +220,23 @@ impl Streams {
         vehicle.waiting = Some(Waiting {
             timestamp: frame.timestamp,
             request_id: frame.request_id,
+            key,
         });
-        let submitted = submit(place);
+        let submitted = submit(place, key);
         self.publish(&r);
         drop(r);
         self.count("entered");
         let ticket = Ticket {
             streams: Arc::clone(self),
             frame,
+            key,
             answered: false,
         };
         Ok((submitted, ticket))
     }
 
     /// Records the answer to `frame` and returns its vehicle's smoothed state.
-    fn answered(&self, frame: &StreamFrame, probability: f32) -> Smoothed {
+    fn answered(&self, frame: &StreamFrame, key: u64, probability: f32) -> Smoothed {
         let mut r = self.lock();
         if !r.vehicles.contains_key(&frame.vehicle) {
             // Forgotten while the frame ran (idle expiry or the cap): starts afresh.
@@ -230,11 +244,7 @@ impl Streams {
         }
         let vehicle = r.vehicles.entry(frame.vehicle.clone()).or_default();
         vehicle.last_seen = Some(Instant::now());
-        if vehicle
-            .waiting
-            .as_ref()
-            .is_some_and(|w| w.request_id == frame.request_id)
-        {
+        if vehicle.waiting.as_ref().is_some_and(|w| w.key == key) {
             vehicle.waiting = None;
         }
         vehicle.newest_answered = Some(
@@ -250,14 +260,10 @@ impl Streams {
     }
 
     /// `frame` ended without an answer (refused, late, failed): it no longer waits.
-    fn left(&self, frame: &StreamFrame) {
+    fn left(&self, frame: &StreamFrame, key: u64) {
         let mut r = self.lock();
         if let Some(vehicle) = r.vehicles.get_mut(&frame.vehicle) {
-            if vehicle
-                .waiting
-                .as_ref()
-                .is_some_and(|w| w.request_id == frame.request_id)
-            {
+            if vehicle.waiting.as_ref().is_some_and(|w| w.key == key) {
                 vehicle.waiting = None;
             }
         }
@@ -308,10 +314,11 @@ impl Streams {
         if r.vehicles.len() < self.max_vehicles {
             return;
         }
-        let mut by_age: Vec<(Option<Instant>, String)> = r
+        // Vehicles with a frame waiting go last (their frame could no longer be superseded).
+        let mut by_age: Vec<((bool, Option<Instant>), String)> = r
             .vehicles
             .iter()
-            .map(|(k, v)| (v.last_seen, k.clone()))
+            .map(|(k, v)| ((v.waiting.is_some(), v.last_seen), k.clone()))
             .collect();
         let evict = (by_age.len() / 16).max(1);
         by_age.select_nth_unstable_by_key(evict - 1, |(seen, _)| *seen);

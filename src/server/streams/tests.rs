@@ -8,16 +8,16 @@ const SMOOTH: Smoothing = Smoothing {
     off: 0.4,
 };
 
-/// A queue where every frame stays queued until withdrawn.
+/// A queue where every frame stays queued until withdrawn: (key, request id).
 #[derive(Default)]
 struct FakeQueue {
-    queued: Mutex<Vec<Uuid>>,
+    queued: Mutex<Vec<(u64, Uuid)>>,
     withdrawn: Mutex<Vec<(Uuid, JobError)>>,
 }
 
 impl FakeQueue {
     fn start(&self, id: Uuid) {
-        self.queued.lock().unwrap().retain(|q| *q != id);
+        self.queued.lock().unwrap().retain(|q| q.1 != id);
     }
 }
 
@@ -28,10 +28,10 @@ fn place() -> Instant {
 }
 
 impl Withdraw for FakeQueue {
-    fn withdraw(&self, request_id: Uuid, why: JobError) -> Option<Instant> {
+    fn withdraw(&self, key: u64, why: JobError) -> Option<Instant> {
         let mut q = self.queued.lock().unwrap();
-        let at = q.iter().position(|id| *id == request_id)?;
-        q.remove(at);
+        let at = q.iter().position(|q| q.0 == key)?;
+        let (_, request_id) = q.remove(at);
         self.withdrawn.lock().unwrap().push((request_id, why));
         Some(place())
     }
@@ -64,8 +64,8 @@ fn enter_at(
     q: &FakeQueue,
     f: &StreamFrame,
 ) -> Result<(Option<Instant>, Ticket), StreamRefusal> {
-    s.enter(f.clone(), q, |place| {
-        q.queued.lock().unwrap().push(f.request_id);
+    s.enter(f.clone(), q, |place, key| {
+        q.queued.lock().unwrap().push((key, f.request_id));
         place
     })
 }
@@ -180,4 +180,24 @@ fn state_is_bounded_by_the_cap_and_idle_expiry() {
         s.metrics.streams_expired.with_label_values(&["idle"]).get(),
         1
     );
+}
+
+#[test]
+fn a_request_id_used_twice_does_not_confuse_the_streams() {
+    let (s, q) = (streams(10, Duration::from_secs(60)), FakeQueue::default());
+    let first = frame("v", 1.0);
+    let first_ticket = enter(&s, &q, &first).unwrap();
+    // A client reusing its request id for the next frame.
+    let again = StreamFrame {
+        timestamp: 1.5,
+        ..first.clone()
+    };
+    let again_ticket = enter(&s, &q, &again).unwrap();
+    assert_eq!(q.withdrawn.lock().unwrap().len(), 1);
+    // The withdrawn frame's ticket ends without an answer: the newer frame still waits, so an
+    // older frame is superseded by it.
+    drop(first_ticket);
+    let err = enter(&s, &q, &frame("v", 1.2)).err().unwrap();
+    assert!(matches!(err, StreamRefusal::Superseded { timestamp, .. } if timestamp == 1.5));
+    drop(again_ticket);
 }
