@@ -437,3 +437,37 @@ async fn a_vehicle_stream_through_the_binary() {
         assert_eq!(server_support::metric(&metrics, series), want, "{series}");
     }
 }
+
+/// A degraded answer through the binary: a request asking for it is answered by the CAN rule,
+/// without the model.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_degraded_answer_through_the_binary() {
+    let server = Server::start(&["--workers", "1"]);
+    let client = reqwest::Client::new();
+    let sample = &samples(CLIP, 1)[0];
+    let mut body = json_body(sample);
+    body["options"] = json!({"degraded": "always"});
+    let r = client
+        .post(server.url("/v1/predict"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let answer: Value = r.json().await.unwrap();
+    check_schema(&answer, "PredictResponse");
+    assert_eq!(answer["degraded"], true);
+    assert_eq!(answer["degraded_reason"], "asked");
+    assert_eq!(answer["answered_by"], "can_rule");
+    let rule = lkalert::can::risk::assess(&sample.can);
+    assert!((answer["probability"].as_f64().unwrap() as f32 - rule.probability).abs() < 1e-6);
+    let metrics = metrics_text(&client, &server).await;
+    assert_eq!(
+        server_support::metric(&metrics, "lkalert_degraded_total{reason=\"asked\"}"),
+        1.0
+    );
+    assert_eq!(
+        server_support::metric(&metrics, "lkalert_samples_processed_total"),
+        0.0
+    );
+}
