@@ -12,6 +12,8 @@
 //! per-worker mutable state such as KV caches lives in each pipeline (`&mut self`). A worker
 //! replaced after a panic gets a fresh pipeline, so no half-updated cache survives.
 
+pub mod smoothing;
+
 use std::sync::Arc;
 
 use image::RgbImage;

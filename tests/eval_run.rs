@@ -195,6 +195,70 @@ fn all_frames_keeps_unannotated_frames_without_a_reference() {
             .count(),
         37
     );
+    // The annotated frames are the clips' labelled failure frames.
+    assert_eq!(
+        data.samples.iter().filter(|s| s.failure_frame).count(),
+        data.summary.annotated_frames
+    );
+}
+
+/// Per clip, the lead time of the first alert against the clip's first labelled failure frame
+/// (its first `annotation.json` entry), with every frame of the clip evaluated: here the model
+/// says "Yes" from the frame two before the first failure frame (one second ahead at 2 Hz).
+#[test]
+fn per_clip_lead_time_against_the_first_failure_frame() {
+    let options = OpenLkaOptions {
+        frames: FrameSelection::All,
+        label_yes: true,
+    };
+    let data = eval::load(Path::new(SAMPLE), options).unwrap();
+    let first_failure = |clip: &str| {
+        data.samples
+            .iter()
+            .filter(|s| s.clip.as_deref() == Some(clip) && s.failure_frame)
+            .filter_map(|s| s.frame)
+            .min()
+    };
+    let answers: Vec<Option<String>> = data
+        .samples
+        .iter()
+        .map(|s| {
+            let first = first_failure(s.clip.as_deref().unwrap());
+            let yes = matches!((first, s.frame), (Some(f), Some(k)) if k + 2 >= f);
+            Some(if yes { "Yes. scripted" } else { "No." }.to_string())
+        })
+        .collect();
+    let pipeline = Arc::new(ScriptedPipeline::new(answers));
+    let prompt = PromptTemplate::default_template();
+    let report = eval::run(
+        &factory(&pipeline),
+        &data.samples,
+        &data.summary,
+        &prompt,
+        &quiet(8),
+    )
+    .unwrap();
+    let mut checked = 0;
+    for clip in &report.per_clip {
+        let Some(f) = first_failure(&clip.clip) else {
+            assert_eq!(clip.lead.lead_time_s, None, "{}", clip.clip);
+            continue;
+        };
+        assert_eq!(
+            clip.lead.first_failure_t_s,
+            Some(0.5 * f as f64),
+            "{}",
+            clip.clip
+        );
+        // Frame f-2 exists when f >= 2: the alert came 1 s ahead; else at frame 0.
+        let ahead = 0.5 * f.min(2) as f64;
+        assert_eq!(clip.lead.lead_time_s, Some(ahead), "{}", clip.clip);
+        // The smoothed alert (0.9s after 0.1s) cannot come before the raw one.
+        let smoothed = clip.lead.smoothed_lead_time_s.unwrap();
+        assert!(smoothed <= ahead + 1e-9, "{}: {smoothed}", clip.clip);
+        checked += 1;
+    }
+    assert!(checked >= 10, "{checked} clips with failure frames");
 }
 
 #[test]

@@ -21,6 +21,9 @@ pub struct Sample {
     pub can: CanSnapshot,
     /// The reference verdict: an LKA failure is coming ("Yes").
     pub label_yes: bool,
+    /// A labelled failure frame: an `annotation.json` entry (OpenLKA), a "Yes" sample
+    /// (manifest). The lead time of a clip's alerts is measured against the first.
+    pub failure_frame: bool,
     /// The reference reason for a "Yes" sample, when known.
     pub reason: Option<String>,
 }
@@ -152,6 +155,7 @@ pub fn load_openlka(root: &Path, options: OpenLkaOptions) -> Result<Dataset> {
                 image: clip.frame_path(k),
                 can,
                 label_yes: options.label_yes,
+                failure_frame: options.label_yes && reason.is_some(),
                 reason: reason.flatten(),
             });
         }
@@ -317,6 +321,7 @@ fn manifest_sample(line: &str, line_no: usize, base: &Path) -> Result<Sample> {
         image,
         can: parsed.can,
         label_yes,
+        failure_frame: label_yes,
         reason,
     })
 }

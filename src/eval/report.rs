@@ -101,16 +101,19 @@ pub fn markdown(report: &Report) -> String {
     let _ = writeln!(md, "| No | {} | {} |\n", m.false_positive, m.true_negative);
     let _ = writeln!(
         md,
-        "| Clip | Samples | Acc | BLEU-4 | ROUGE-L |\n|---|---|---|---|---|"
+        "| Clip | Samples | Acc | BLEU-4 | ROUGE-L | Lead, s | Smoothed lead, s |\n|---|---|---|---|---|---|---|"
     );
+    let seconds = |s: Option<f64>| s.map_or("-".to_string(), |s| format!("{s:+.1}"));
     for clip in &report.per_clip {
         let (bleu, rouge_l) = text_cells(clip.text);
         let _ = writeln!(
             md,
-            "| {} | {} | {:.2} | {bleu} | {rouge_l} |",
+            "| {} | {} | {:.2} | {bleu} | {rouge_l} | {} | {} |",
             clip.clip,
             clip.samples,
-            100.0 * clip.accuracy
+            100.0 * clip.accuracy,
+            seconds(clip.lead.lead_time_s),
+            seconds(clip.lead.smoothed_lead_time_s)
         );
     }
     md
@@ -159,10 +162,25 @@ pub fn terminal_table(report: &Report) -> String {
 }
 
 fn per_clip_csv(report: &Report) -> Result<String> {
+    let seconds = |s: Option<f64>| s.map(|s| format!("{s:.1}")).unwrap_or_default();
     let mut writer = csv::Writer::from_writer(Vec::new());
     writer.write_record([
-        "clip", "samples", "tp", "fp", "tn", "fn", "accuracy", "bleu-4", "rouge-1", "rouge-2",
+        "clip",
+        "samples",
+        "tp",
+        "fp",
+        "tn",
+        "fn",
+        "accuracy",
+        "bleu-4",
+        "rouge-1",
+        "rouge-2",
         "rouge-l",
+        "first_failure_t_s",
+        "first_alert_t_s",
+        "first_smoothed_alert_t_s",
+        "lead_time_s",
+        "smoothed_lead_time_s",
     ])?;
     for c in &report.per_clip {
         let m = &c.confusion;
@@ -179,6 +197,11 @@ fn per_clip_csv(report: &Report) -> Result<String> {
             text(|t| t.rouge_1).unwrap_or_default(),
             text(|t| t.rouge_2).unwrap_or_default(),
             text(|t| t.rouge_l).unwrap_or_default(),
+            seconds(c.lead.first_failure_t_s),
+            seconds(c.lead.first_alert_t_s),
+            seconds(c.lead.first_smoothed_alert_t_s),
+            seconds(c.lead.lead_time_s),
+            seconds(c.lead.smoothed_lead_time_s),
         ])?;
     }
     let bytes = writer.into_inner().context("finishing the per-clip CSV")?;

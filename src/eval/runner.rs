@@ -12,7 +12,8 @@ use uuid::Uuid;
 
 use super::dataset::{DatasetSummary, Sample};
 use super::metrics::{ClassMetrics, ConfusionMatrix, TextScorer, TextScores};
-use crate::can::PromptTemplate;
+use crate::can::{PromptTemplate, FRAME_PERIOD_S};
+use crate::model::smoothing::{self, Smoother, Smoothing};
 use crate::model::{
     parse_answer, ItemError, ItemOptions, ItemOutput, ModelInfo, Pipeline, PipelineFactory,
     PreparedItem, Wanted,
@@ -54,6 +55,8 @@ pub struct Prediction {
     pub image: String,
     /// "Yes" or "No".
     pub label: &'static str,
+    /// A labelled failure frame (see `Sample::failure_frame`).
+    pub failure_frame: bool,
     /// The verdict of the model's text: "Yes", "No", or `None` when the text is neither (or
     /// the model failed).
     pub predicted: Option<&'static str>,
@@ -80,6 +83,53 @@ pub struct ClipResult {
     pub accuracy: f64,
     /// Mean text scores over the clip's scored samples.
     pub text: Option<TextScores>,
+    #[serde(flatten)]
+    pub lead: LeadTime,
+}
+
+/// When a clip's first alerts came against its first labelled failure frame, on the clip's
+/// clock (frame k at 0.5·k s). Raw: the frames' own alerts; smoothed: the alert state of the
+/// clip played as one vehicle's stream through the service's smoothing (the pack's settings,
+/// else a 1.5 s window and an off threshold 0.1 below on). Lead = failure − alert: positive when
+/// the alert came that long before the failure (the paper's 1–3 s horizon), negative after.
+/// `None` where a clip has no frame numbers, no failure frame, or no alert.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct LeadTime {
+    pub first_failure_t_s: Option<f64>,
+    pub first_alert_t_s: Option<f64>,
+    pub first_smoothed_alert_t_s: Option<f64>,
+    pub lead_time_s: Option<f64>,
+    pub smoothed_lead_time_s: Option<f64>,
+}
+
+/// The lead times of one clip's predictions (any order).
+pub fn lead_time(predictions: &[&Prediction], smoothing: &Smoothing) -> LeadTime {
+    let mut timed: Vec<(f64, &Prediction)> = predictions
+        .iter()
+        .filter_map(|p| p.frame.map(|k| (FRAME_PERIOD_S * k as f64, *p)))
+        .collect();
+    timed.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut smoother = Smoother::default();
+    let mut first_smoothed = None;
+    for (t, p) in &timed {
+        if let Some(probability) = p.probability {
+            if smoother.add(smoothing, *t, probability).alert && first_smoothed.is_none() {
+                first_smoothed = Some(*t);
+            }
+        }
+    }
+    let first =
+        |keep: &dyn Fn(&Prediction) -> bool| timed.iter().find(|(_, p)| keep(p)).map(|x| x.0);
+    let first_failure = first(&|p| p.failure_frame);
+    let first_alert = first(&|p| p.alert == Some(true));
+    let lead = |alert: Option<f64>| Some(first_failure? - alert?);
+    LeadTime {
+        first_failure_t_s: first_failure,
+        first_alert_t_s: first_alert,
+        first_smoothed_alert_t_s: first_smoothed,
+        lead_time_s: lead(first_alert),
+        smoothed_lead_time_s: lead(first_smoothed),
+    }
 }
 
 /// Everything an evaluation measured.
@@ -278,6 +328,7 @@ fn score(sample: &Sample, output: Result<ItemOutput, String>, scorer: &TextScore
         frame: sample.frame,
         image: sample.image.display().to_string(),
         label: verdict(sample.label_yes),
+        failure_frame: sample.failure_frame,
         predicted: None,
         correct: false,
         alert: None,
@@ -312,7 +363,13 @@ fn summarise(
 ) -> Report {
     let answered: Vec<&Prediction> = predictions.iter().filter(|p| p.error.is_none()).collect();
     let (confusion, text, text_samples) = aggregate(&answered);
-    let per_clip = per_clip(&answered);
+    let smoothing = Smoothing::resolve(
+        model.smoothing,
+        model.alert_threshold,
+        smoothing::DEFAULT_WINDOW_S,
+        smoothing::DEFAULT_OFF_MARGIN,
+    );
+    let per_clip = per_clip(&answered, &smoothing);
     let inference_seconds = inference.as_secs_f64();
     Report {
         method: format!(
@@ -366,7 +423,7 @@ fn mean_scores(scores: &[TextScores]) -> Option<TextScores> {
     })
 }
 
-fn per_clip(answered: &[&Prediction]) -> Vec<ClipResult> {
+fn per_clip(answered: &[&Prediction], smoothing: &Smoothing) -> Vec<ClipResult> {
     let mut groups: BTreeMap<String, Vec<&Prediction>> = BTreeMap::new();
     for p in answered {
         let key = p.clip.clone().unwrap_or_else(|| "-".to_string());
@@ -382,7 +439,69 @@ fn per_clip(answered: &[&Prediction]) -> Vec<ClipResult> {
                 accuracy: confusion.metrics().accuracy,
                 confusion,
                 text,
+                lead: lead_time(&preds, smoothing),
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn prediction(frame: usize, probability: f32, failure: bool) -> Prediction {
+        Prediction {
+            id: format!("clip/frame_{frame:04}"),
+            clip: Some("clip".into()),
+            frame: Some(frame),
+            image: String::new(),
+            label: "Yes",
+            failure_frame: failure,
+            predicted: None,
+            correct: false,
+            alert: Some(probability >= 0.5),
+            probability: Some(probability),
+            answer: None,
+            reference: None,
+            scores: None,
+            error: None,
+        }
+    }
+
+    #[test]
+    fn lead_time_against_the_first_failure_frame() {
+        let s = Smoothing {
+            window_s: 1.5,
+            on: 0.5,
+            off: 0.4,
+        };
+        // Frames 0..8 at 0.5 s; the failure is labelled from frame 6 (t = 3 s). One spike at
+        // frame 1, then high from frame 3.
+        let p = [0.1, 0.9, 0.1, 0.8, 0.8, 0.8, 0.9, 0.9];
+        let preds: Vec<Prediction> = p
+            .iter()
+            .enumerate()
+            .map(|(k, &p)| prediction(k, p, k >= 6))
+            .collect();
+        let refs: Vec<&Prediction> = preds.iter().rev().collect();
+        let lead = lead_time(&refs, &s);
+        assert_eq!(lead.first_failure_t_s, Some(3.0));
+        assert_eq!(lead.first_alert_t_s, Some(0.5));
+        assert_eq!(lead.lead_time_s, Some(2.5));
+        // Smoothed: mean(0.1, 0.9) = 0.5 at 0.5 s is already on (the window holds two frames).
+        assert_eq!(lead.first_smoothed_alert_t_s, Some(0.5));
+        // Without the spike, the smoothed alert waits for the sustained rise: frame 3 (1.5 s)
+        // mean(0.1, 0.1, 0.1, 0.8) = 0.275, frame 4 0.45, frame 5 0.625.
+        let mut calm = preds.clone();
+        calm[1] = prediction(1, 0.1, false);
+        let refs: Vec<&Prediction> = calm.iter().collect();
+        let lead = lead_time(&refs, &s);
+        assert_eq!(lead.first_alert_t_s, Some(1.5));
+        assert_eq!(lead.first_smoothed_alert_t_s, Some(2.5));
+        assert_eq!(lead.smoothed_lead_time_s, Some(0.5));
+        // No failure frame: no lead time.
+        let none: Vec<Prediction> = (0..3).map(|k| prediction(k, 0.9, false)).collect();
+        let refs: Vec<&Prediction> = none.iter().collect();
+        assert_eq!(lead_time(&refs, &s).lead_time_s, None);
+    }
 }

@@ -89,8 +89,8 @@ impl Default for ServerConfig {
             unready_before_close_ms: 2000,
             retry_after_s: 1,
             degraded: Default::default(),
-            smoothing_window_ms: 1500,
-            alert_off_margin: 0.1,
+            smoothing_window_ms: (crate::model::smoothing::DEFAULT_WINDOW_S * 1000.0) as u64,
+            alert_off_margin: crate::model::smoothing::DEFAULT_OFF_MARGIN,
             max_vehicles: 100_000,
             vehicle_idle_s: 300,
             log_json: false,
@@ -101,15 +101,12 @@ impl Default for ServerConfig {
 impl ServerConfig {
     /// The smoothing of vehicle streams: the pack's values, the rest from these settings.
     pub fn smoothing(&self, model: &crate::model::ModelInfo) -> crate::server::streams::Smoothing {
-        let pack = model.smoothing;
-        let on = pack.on.unwrap_or(model.alert_threshold);
-        crate::server::streams::Smoothing {
-            window_s: pack
-                .window_s
-                .map_or(self.smoothing_window_ms as f64 / 1000.0, f64::from),
-            on,
-            off: pack.off.unwrap_or((on - self.alert_off_margin).max(0.0)),
-        }
+        crate::server::streams::Smoothing::resolve(
+            model.smoothing,
+            model.alert_threshold,
+            self.smoothing_window_ms as f64 / 1000.0,
+            self.alert_off_margin,
+        )
     }
 
     pub fn from_toml_file(path: &Path) -> Result<Self> {

@@ -11,13 +11,11 @@
 //! - a frame older than one still waiting, or older than the newest answered one, is refused
 //!   the same way (409 `superseded` / `stale-frame`) before it is queued;
 //! - each answer carries the vehicle's smoothed probability and alert state
-//!   ([`smoothing::Smoother`]).
+//!   ([`crate::model::smoothing::Smoother`]).
 //!
 //! State is bounded: at most `max_vehicles` vehicles, each with at most
-//! [`smoothing::MAX_FRAMES`] frames; a vehicle not heard from for `idle` is forgotten, and at the
+//! [`crate::model::smoothing::MAX_FRAMES`] frames; a vehicle not heard from for `idle` is forgotten, and at the
 //! cap the least recently seen go first. Both are counted in metrics.
-
-pub mod smoothing;
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -25,10 +23,10 @@ use std::time::{Duration, Instant};
 
 use uuid::Uuid;
 
+use crate::model::smoothing::Smoother;
+pub use crate::model::smoothing::{Smoothed, Smoothing};
 use crate::server::engine::{Engine, JobError};
 use crate::server::metrics::Metrics;
-use smoothing::Smoother;
-pub use smoothing::{Smoothed, Smoothing};
 
 /// Why a frame of a stream was not queued.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]

@@ -1,5 +1,6 @@
 //! A vehicle's smoothed alert: the mean probability of its frames within a time window, and an
-//! alert state with hysteresis, so one noisy frame neither raises nor drops an alert.
+//! alert state with hysteresis, so one noisy frame neither raises nor drops an alert. The
+//! service keeps one per vehicle stream; the eval runner replays each clip through one.
 
 use std::collections::VecDeque;
 
@@ -13,6 +14,29 @@ pub struct Smoothing {
     pub on: f32,
     /// …and off only when it falls below this (≤ `on`).
     pub off: f32,
+}
+
+/// The window when neither the pack nor the server sets one, s.
+pub const DEFAULT_WINDOW_S: f64 = 1.5;
+/// How far below the on threshold the alert turns off when neither says.
+pub const DEFAULT_OFF_MARGIN: f32 = 0.1;
+
+impl Smoothing {
+    /// The pack's settings, the rest from `window_s` and `off_margin` below the on threshold
+    /// (which defaults to the pack's alert threshold).
+    pub fn resolve(
+        pack: super::AlertSmoothing,
+        alert_threshold: f32,
+        window_s: f64,
+        off_margin: f32,
+    ) -> Self {
+        let on = pack.on.unwrap_or(alert_threshold);
+        Smoothing {
+            window_s: pack.window_s.map_or(window_s, f64::from),
+            on,
+            off: pack.off.unwrap_or((on - off_margin).max(0.0)),
+        }
+    }
 }
 
 /// Most frames kept per vehicle: a vehicle sending faster than this many frames per window is
