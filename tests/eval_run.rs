@@ -298,7 +298,15 @@ fn answering_the_reference_scores_perfectly_and_writes_every_file() {
 
     let dir = out_dir("perfect");
     let files = eval::write_outputs(&report, &dir).unwrap();
-    assert_eq!(files.len(), 5);
+    // Five report files and one alert timeline per clip.
+    assert_eq!(files.len(), 5 + 18);
+    let timelines: Vec<_> = std::fs::read_dir(dir.join(eval::TIMELINES_DIR))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(timelines.len(), 18);
+    let picture = std::fs::read_to_string(&timelines[0]).unwrap();
+    assert!(picture.starts_with("<svg") && picture.contains("labelled failure frame"));
     let metrics: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join(eval::METRICS_FILE)).unwrap())
             .unwrap();

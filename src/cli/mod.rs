@@ -9,7 +9,6 @@ pub mod guidance;
 pub mod healthcheck;
 pub mod replay;
 pub mod serve;
-mod timeline;
 pub mod vlm;
 
 #[derive(Debug, Parser)]

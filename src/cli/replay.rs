@@ -26,6 +26,7 @@ use serde::Serialize;
 use serde_json::{json, Value};
 
 use crate::can::{Clip, FRAME_PERIOD_S};
+use crate::eval::timeline::{self, TimelineFrame};
 
 /// Longest explanation shown in the text timeline, characters.
 const EXPLANATION_WIDTH: usize = 48;
@@ -233,7 +234,8 @@ async fn replay(args: &ReplayArgs, frames: Vec<Prepared>) -> Result<()> {
     if let Some(path) = &args.svg {
         let (on, off) = thresholds(&client, args).await.unwrap_or((0.5, 0.4));
         let title = format!("{} (lkalert replay)", args.clip.display());
-        std::fs::write(path, super::timeline::svg(&results, on, off, &title))
+        let frames: Vec<TimelineFrame> = results.iter().map(timeline_frame).collect();
+        std::fs::write(path, timeline::svg(&frames, on, off, &title))
             .with_context(|| format!("writing {}", path.display()))?;
     }
     if args.json {
@@ -242,6 +244,18 @@ async fn replay(args: &ReplayArgs, frames: Vec<Prepared>) -> Result<()> {
         print_summary(&summary);
     }
     Ok(())
+}
+
+fn timeline_frame(r: &FrameResult) -> TimelineFrame {
+    TimelineFrame {
+        t_s: r.t_s,
+        probability: r.probability,
+        smoothed_probability: r.smoothed_probability,
+        alert: r.alert,
+        stream_alert: r.stream_alert,
+        degraded: r.degraded == Some(true),
+        failure: r.failure,
+    }
 }
 
 /// Posts one frame; a server that cannot be reached is an error, any answer is a result.

@@ -41,6 +41,7 @@ mod dataset;
 pub mod metrics;
 mod report;
 mod runner;
+pub mod timeline;
 
 pub use dataset::{
     load, load_manifest, load_openlka, read_annotations, Dataset, DatasetSummary, FrameSelection,
@@ -48,6 +49,6 @@ pub use dataset::{
 };
 pub use report::{
     markdown, terminal_table, write_outputs, CONFUSION_FILE, METRICS_FILE, PER_CLIP_FILE,
-    PREDICTIONS_FILE, TABLE_FILE,
+    PREDICTIONS_FILE, TABLE_FILE, TIMELINES_DIR,
 };
 pub use runner::{run, ClipResult, EvalOptions, Prediction, Report};

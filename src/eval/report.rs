@@ -10,12 +10,14 @@ use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::metrics::TextScores;
-use super::runner::Report;
+use super::runner::{ClipResult, Report};
 
 pub const METRICS_FILE: &str = "metrics.json";
 pub const PREDICTIONS_FILE: &str = "predictions.jsonl";
 pub const TABLE_FILE: &str = "table.md";
 pub const PER_CLIP_FILE: &str = "per_clip.csv";
+/// Folder of the per-clip alert timelines (SVG).
+pub const TIMELINES_DIR: &str = "timelines";
 pub const CONFUSION_FILE: &str = "confusion_matrix.svg";
 
 /// Writes every output file into `dir` (created if needed); returns their paths.
@@ -31,7 +33,7 @@ pub fn write_outputs(report: &Report, dir: &Path) -> Result<Vec<PathBuf>> {
     write(&path(TABLE_FILE), markdown(report).as_bytes())?;
     write(&path(PER_CLIP_FILE), per_clip_csv(report)?.as_bytes())?;
     confusion_svg(report, &path(CONFUSION_FILE))?;
-    Ok([
+    let mut written: Vec<PathBuf> = [
         METRICS_FILE,
         PREDICTIONS_FILE,
         TABLE_FILE,
@@ -40,7 +42,48 @@ pub fn write_outputs(report: &Report, dir: &Path) -> Result<Vec<PathBuf>> {
     ]
     .iter()
     .map(|n| path(n))
-    .collect())
+    .collect();
+    written.extend(write_timelines(report, &path(TIMELINES_DIR))?);
+    Ok(written)
+}
+
+/// One alert timeline per clip with frame numbers, `<clip with / as __>.svg`.
+fn write_timelines(report: &Report, dir: &Path) -> Result<Vec<PathBuf>> {
+    let clips: Vec<&ClipResult> = report
+        .per_clip
+        .iter()
+        .filter(|c| !c.timeline.is_empty())
+        .collect();
+    if clips.is_empty() {
+        return Ok(Vec::new());
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let s = crate::model::smoothing::Smoothing::resolve(
+        report.model.smoothing,
+        report.model.alert_threshold,
+        crate::model::smoothing::DEFAULT_WINDOW_S,
+        crate::model::smoothing::DEFAULT_OFF_MARGIN,
+    );
+    let mut written = Vec::new();
+    for clip in clips {
+        let name: String = clip
+            .clip
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        let file = dir.join(format!("{name}.svg"));
+        let title = format!("{} ({})", clip.clip, report.method);
+        let svg = super::timeline::svg(&clip.timeline, f64::from(s.on), f64::from(s.off), &title);
+        write(&file, svg.as_bytes())?;
+        written.push(file);
+    }
+    Ok(written)
 }
 
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {

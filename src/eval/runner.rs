@@ -85,6 +85,9 @@ pub struct ClipResult {
     pub text: Option<TextScores>,
     #[serde(flatten)]
     pub lead: LeadTime,
+    /// The clip's frames for its timeline picture (`timelines/` of the output folder).
+    #[serde(skip)]
+    pub timeline: Vec<super::timeline::TimelineFrame>,
 }
 
 /// When a clip's first alerts came against its first labelled failure frame, on the clip's
@@ -102,8 +105,12 @@ pub struct LeadTime {
     pub smoothed_lead_time_s: Option<f64>,
 }
 
-/// The lead times of one clip's predictions (any order).
-pub fn lead_time(predictions: &[&Prediction], smoothing: &Smoothing) -> LeadTime {
+/// The lead times of one clip's predictions (any order), and the clip's frames in time order
+/// for its timeline.
+fn lead_and_timeline(
+    predictions: &[&Prediction],
+    smoothing: &Smoothing,
+) -> (LeadTime, Vec<super::timeline::TimelineFrame>) {
     let mut timed: Vec<(f64, &Prediction)> = predictions
         .iter()
         .filter_map(|p| p.frame.map(|k| (FRAME_PERIOD_S * k as f64, *p)))
@@ -111,25 +118,37 @@ pub fn lead_time(predictions: &[&Prediction], smoothing: &Smoothing) -> LeadTime
     timed.sort_by(|a, b| a.0.total_cmp(&b.0));
     let mut smoother = Smoother::default();
     let mut first_smoothed = None;
+    let mut timeline = Vec::with_capacity(timed.len());
     for (t, p) in &timed {
-        if let Some(probability) = p.probability {
-            if smoother.add(smoothing, *t, probability).alert && first_smoothed.is_none() {
-                first_smoothed = Some(*t);
-            }
+        let smoothed = p
+            .probability
+            .map(|probability| smoother.add(smoothing, *t, probability));
+        if smoothed.is_some_and(|s| s.alert) && first_smoothed.is_none() {
+            first_smoothed = Some(*t);
         }
+        timeline.push(super::timeline::TimelineFrame {
+            t_s: *t,
+            probability: p.probability.map(f64::from),
+            smoothed_probability: smoothed.map(|s| f64::from(s.probability)),
+            alert: p.alert,
+            stream_alert: smoothed.map(|s| s.alert),
+            degraded: false,
+            failure: p.failure_frame,
+        });
     }
     let first =
         |keep: &dyn Fn(&Prediction) -> bool| timed.iter().find(|(_, p)| keep(p)).map(|x| x.0);
     let first_failure = first(&|p| p.failure_frame);
     let first_alert = first(&|p| p.alert == Some(true));
     let lead = |alert: Option<f64>| Some(first_failure? - alert?);
-    LeadTime {
+    let lead = LeadTime {
         first_failure_t_s: first_failure,
         first_alert_t_s: first_alert,
         first_smoothed_alert_t_s: first_smoothed,
         lead_time_s: lead(first_alert),
         smoothed_lead_time_s: lead(first_smoothed),
-    }
+    };
+    (lead, timeline)
 }
 
 /// Everything an evaluation measured.
@@ -433,13 +452,15 @@ fn per_clip(answered: &[&Prediction], smoothing: &Smoothing) -> Vec<ClipResult> 
         .into_iter()
         .map(|(clip, preds)| {
             let (confusion, text, _) = aggregate(&preds);
+            let (lead, timeline) = lead_and_timeline(&preds, smoothing);
             ClipResult {
                 clip,
                 samples: preds.len(),
                 accuracy: confusion.metrics().accuracy,
                 confusion,
                 text,
-                lead: lead_time(&preds, smoothing),
+                lead,
+                timeline,
             }
         })
         .collect()
@@ -484,7 +505,7 @@ mod tests {
             .map(|(k, &p)| prediction(k, p, k >= 6))
             .collect();
         let refs: Vec<&Prediction> = preds.iter().rev().collect();
-        let lead = lead_time(&refs, &s);
+        let lead = lead_and_timeline(&refs, &s).0;
         assert_eq!(lead.first_failure_t_s, Some(3.0));
         assert_eq!(lead.first_alert_t_s, Some(0.5));
         assert_eq!(lead.lead_time_s, Some(2.5));
@@ -495,13 +516,13 @@ mod tests {
         let mut calm = preds.clone();
         calm[1] = prediction(1, 0.1, false);
         let refs: Vec<&Prediction> = calm.iter().collect();
-        let lead = lead_time(&refs, &s);
+        let lead = lead_and_timeline(&refs, &s).0;
         assert_eq!(lead.first_alert_t_s, Some(1.5));
         assert_eq!(lead.first_smoothed_alert_t_s, Some(2.5));
         assert_eq!(lead.smoothed_lead_time_s, Some(0.5));
         // No failure frame: no lead time.
         let none: Vec<Prediction> = (0..3).map(|k| prediction(k, 0.9, false)).collect();
         let refs: Vec<&Prediction> = none.iter().collect();
-        assert_eq!(lead_time(&refs, &s).lead_time_s, None);
+        assert_eq!(lead_and_timeline(&refs, &s).0.lead_time_s, None);
     }
 }

@@ -1,11 +1,28 @@
-//! The alert timeline of a replayed clip as SVG: each frame's probability, the vehicle's
-//! smoothed probability, the on/off thresholds of its alert, the labelled failure frames, and
-//! where the first alerts came.
+//! The alert timeline of a clip as SVG (`lkalert replay --svg`, and per clip in `lkalert eval
+//! --out`): each frame's probability, the smoothed probability, the on/off thresholds of the
+//! alert, the labelled failure frames, and where the first alerts came.
 
 use std::fmt::Write as _;
 
-use super::replay::FrameResult;
 use crate::can::FRAME_PERIOD_S;
+
+/// One frame on the timeline.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TimelineFrame {
+    /// On the clip's (or the replay's) clock, s.
+    pub t_s: f64,
+    /// `None`: not answered (superseded, refused, failed).
+    pub probability: Option<f64>,
+    pub smoothed_probability: Option<f64>,
+    pub alert: Option<bool>,
+    pub stream_alert: Option<bool>,
+    /// Answered by the CAN rule instead of the model.
+    pub degraded: bool,
+    /// A labelled failure frame.
+    pub failure: bool,
+}
+
+type FrameResult = TimelineFrame;
 
 const WIDTH: f64 = 900.0;
 const HEIGHT: f64 = 380.0;
@@ -120,11 +137,7 @@ pub fn svg(frames: &[FrameResult], on: f64, off: f64, title: &str) -> String {
         match f.probability {
             // Hollow dots: the CAN rule answered (degraded).
             Some(p) => {
-                let fill = if f.degraded == Some(true) {
-                    "white"
-                } else {
-                    "#1f77b4"
-                };
+                let fill = if f.degraded { "white" } else { "#1f77b4" };
                 let _ = writeln!(
                     s,
                     r##"<circle cx="{:.1}" cy="{:.1}" r="3" fill="{fill}" stroke="#1f77b4"/>"##,
