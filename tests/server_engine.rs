@@ -456,7 +456,14 @@ async fn shutdown_is_unready_first_and_answers_everything_within_the_grace_perio
         took >= grace - grace / 5 - Duration::from_millis(100),
         "gave up early: {took:?}"
     );
-    // The running row was dropped once its answer was given up on; the queued one never ran.
-    assert_eq!(s.controls.items_dropped.load(Ordering::SeqCst), 1);
-    assert_eq!(s.controls.batches_started.load(Ordering::SeqCst), 1);
+    // The running row was dropped once its answer was given up on. The queued one is dropped
+    // too: unstarted (its answer was given at the same moment), or, if the worker took it
+    // before its handler let go, as soon as it is started.
+    assert!(s.controls.items_dropped.load(Ordering::SeqCst) >= 1);
+    wait_until(|| {
+        s.controls.items_dropped.load(Ordering::SeqCst)
+            == s.controls.batches_started.load(Ordering::SeqCst)
+    })
+    .await;
+    assert!(s.controls.batches_started.load(Ordering::SeqCst) <= 2);
 }
