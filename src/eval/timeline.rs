@@ -22,8 +22,6 @@ pub struct TimelineFrame {
     pub failure: bool,
 }
 
-type FrameResult = TimelineFrame;
-
 const WIDTH: f64 = 900.0;
 const HEIGHT: f64 = 380.0;
 const LEFT: f64 = 60.0;
@@ -38,7 +36,7 @@ fn escape(text: &str) -> String {
 }
 
 /// The whole picture for `frames` (in any order).
-pub fn svg(frames: &[FrameResult], on: f64, off: f64, title: &str) -> String {
+pub fn svg(frames: &[TimelineFrame], on: f64, off: f64, title: &str) -> String {
     let end = frames
         .iter()
         .map(|f| f.t_s)
@@ -49,7 +47,7 @@ pub fn svg(frames: &[FrameResult], on: f64, off: f64, title: &str) -> String {
     let plot_h = HEIGHT - TOP - BOTTOM;
     let x = |t: f64| LEFT + t / end * plot_w;
     let y = |p: f64| TOP + (1.0 - p.clamp(0.0, 1.0)) * plot_h;
-    let mut sorted: Vec<&FrameResult> = frames.iter().collect();
+    let mut sorted: Vec<&TimelineFrame> = frames.iter().collect();
     sorted.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
 
     let mut s = String::new();
@@ -116,7 +114,7 @@ pub fn svg(frames: &[FrameResult], on: f64, off: f64, title: &str) -> String {
         );
     }
     // The two curves, through the answered frames only.
-    let curve = |value: &dyn Fn(&FrameResult) -> Option<f64>| -> String {
+    let curve = |value: &dyn Fn(&TimelineFrame) -> Option<f64>| -> String {
         sorted
             .iter()
             .filter_map(|f| value(f).map(|v| format!("{:.1},{:.1}", x(f.t_s), y(v))))
@@ -158,7 +156,7 @@ pub fn svg(frames: &[FrameResult], on: f64, off: f64, title: &str) -> String {
     }
     // First alerts.
     let first =
-        |keep: &dyn Fn(&FrameResult) -> bool| sorted.iter().find(|f| keep(f)).map(|f| f.t_s);
+        |keep: &dyn Fn(&TimelineFrame) -> bool| sorted.iter().find(|f| keep(f)).map(|f| f.t_s);
     for (t, colour, label) in [
         (first(&|f| f.alert == Some(true)), "#1f77b4", "first alert"),
         (
