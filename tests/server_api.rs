@@ -536,15 +536,7 @@ async fn metrics_count_what_was_sent() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn model_health_and_readiness() {
     let s = TestServer::start(test_config()).await;
-    let body: Value = s
-        .client
-        .get(s.url("/v1/model"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let body: Value = s.get_json("/v1/model").await;
     assert_eq!(body["model"]["name"], "test-pipeline");
     assert_eq!(body["model"]["untrained"], true);
     assert_eq!(body["limits"]["max_batch_size"], 8);
@@ -663,15 +655,7 @@ async fn a_body_that_trickles_in_is_cut_off_and_frees_its_queue_place() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_openapi_example_is_answered_and_encodings_are_declared() {
     let s = TestServer::start(test_config()).await;
-    let doc: Value = s
-        .client
-        .get(s.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let doc: Value = s.get_json("/openapi.json").await;
     let schema = &doc["components"]["schemas"]["PredictRequest"];
     assert_eq!(schema["properties"]["frame"]["contentEncoding"], "base64");
     let form =

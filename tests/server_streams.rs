@@ -101,15 +101,7 @@ async fn answers_carry_the_smoothed_alert_with_hysteresis() {
     let s = TestServer::start(one_at_a_time()).await;
     let sample = &samples(CLIP, 1)[0];
     // Embedded thresholds: on at the pack's 0.5, off below 0.4; window 1.5 s.
-    let report: Value = s
-        .client
-        .get(s.url("/v1/model"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let report: Value = s.get_json("/v1/model").await;
     assert_eq!(report["streams"]["alert_on"], 0.5);
     assert!((report["streams"]["alert_off"].as_f64().unwrap() - 0.4).abs() < 1e-6);
     assert_eq!(report["streams"]["smoothing_window_s"], 1.5);

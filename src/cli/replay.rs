@@ -26,7 +26,7 @@ use serde::Serialize;
 use serde_json::{json, Value};
 
 use crate::can::{Clip, FRAME_PERIOD_S};
-use crate::eval::timeline::{self, TimelineFrame};
+use crate::eval::timeline::{self, LeadTime, TimelineFrame};
 
 /// Longest explanation shown in the text timeline, characters.
 const EXPLANATION_WIDTH: usize = 48;
@@ -95,17 +95,11 @@ pub struct Summary {
     /// Answers by HTTP status.
     pub by_status: BTreeMap<u16, usize>,
     pub alerts: usize,
-    /// Capture time of the first frame answered with an alert, s.
-    pub first_alert_t_s: Option<f64>,
-    /// Capture time of the first frame after which the vehicle's smoothed alert was on, s.
-    pub first_smoothed_alert_t_s: Option<f64>,
-    /// Labelled failure frames in the clip, and the capture time of the first, s.
+    /// Labelled failure frames in the clip.
     pub failure_frames: usize,
-    pub first_failure_t_s: Option<f64>,
-    /// First failure frame minus first alert, s: positive when the alert came that long
-    /// before the failure (the paper's 1–3 s horizon), negative when after it.
-    pub lead_time_s: Option<f64>,
-    pub smoothed_lead_time_s: Option<f64>,
+    /// The first raw and smoothed alerts against the first failure frame, on the clip's clock.
+    #[serde(flatten)]
+    pub lead: LeadTime,
     pub latency_ms_mean: f64,
     pub latency_ms_max: f64,
     pub wall_s: f64,
@@ -316,29 +310,14 @@ fn summarise(results: &[FrameResult], wall_s: f64) -> Summary {
         *by_status.entry(r.status).or_insert(0) += 1;
     }
     let latencies: Vec<f64> = results.iter().map(|r| r.latency_ms).collect();
-    let alerts: Vec<&FrameResult> = results.iter().filter(|r| r.alert == Some(true)).collect();
-    let first = |keep: &dyn Fn(&FrameResult) -> bool| {
-        results
-            .iter()
-            .filter(|r| keep(r))
-            .map(|r| r.t_s)
-            .reduce(f64::min)
-    };
-    let first_alert_t_s = first(&|r| r.alert == Some(true));
-    let first_smoothed_alert_t_s = first(&|r| r.stream_alert == Some(true));
-    let first_failure_t_s = first(&|r| r.failure);
-    let lead = |alert: Option<f64>| Some(first_failure_t_s? - alert?);
+    let timeline: Vec<TimelineFrame> = results.iter().map(timeline_frame).collect();
     Summary {
         frames: results.len(),
         ok: by_status.get(&200).copied().unwrap_or(0),
         by_status,
-        alerts: alerts.len(),
-        first_alert_t_s,
-        first_smoothed_alert_t_s,
+        alerts: results.iter().filter(|r| r.alert == Some(true)).count(),
         failure_frames: results.iter().filter(|r| r.failure).count(),
-        first_failure_t_s,
-        lead_time_s: lead(first_alert_t_s),
-        smoothed_lead_time_s: lead(first_smoothed_alert_t_s),
+        lead: LeadTime::of(&timeline),
         latency_ms_mean: latencies.iter().sum::<f64>() / latencies.len().max(1) as f64,
         latency_ms_max: latencies.iter().copied().fold(0.0, f64::max),
         wall_s,
@@ -393,7 +372,8 @@ fn print_summary(s: &Summary) {
         s.wall_s,
         s.ok,
         s.alerts,
-        s.first_alert_t_s
+        s.lead
+            .first_alert_t_s
             .map(|t| format!(" (first at t = {t:.1} s)"))
             .unwrap_or_default(),
         statuses.join(", "),
@@ -405,12 +385,12 @@ fn print_summary(s: &Summary) {
         Some(l) => format!("{:.1} s after", -l),
         None => "—".to_string(),
     };
-    match s.first_failure_t_s {
+    match s.lead.first_failure_t_s {
         Some(t) => println!(
             "{} labelled failure frames, the first at t = {t:.1} s; first alert {} it, first smoothed alert {}",
             s.failure_frames,
-            lead(s.lead_time_s),
-            lead(s.smoothed_lead_time_s)
+            lead(s.lead.lead_time_s),
+            lead(s.lead.smoothed_lead_time_s)
         ),
         None => println!("no labelled failure frames (no annotation.json): no lead time"),
     }
@@ -456,17 +436,17 @@ mod tests {
             frame(2.0, true, true, true),
         ];
         let s = summarise(&frames, 1.0);
-        assert_eq!(s.first_failure_t_s, Some(2.0));
-        assert_eq!(s.lead_time_s, Some(1.5));
-        assert_eq!(s.smoothed_lead_time_s, Some(1.0));
+        assert_eq!(s.lead.first_failure_t_s, Some(2.0));
+        assert_eq!(s.lead.lead_time_s, Some(1.5));
+        assert_eq!(s.lead.smoothed_lead_time_s, Some(1.0));
         // No failure frame: no lead time; an alert after the failure: negative.
         let s = summarise(&frames[..4], 1.0);
-        assert_eq!((s.failure_frames, s.lead_time_s), (0, None));
+        assert_eq!((s.failure_frames, s.lead.lead_time_s), (0, None));
         let late = [
             frame(0.0, false, false, true),
             frame(0.5, true, true, false),
         ];
-        assert_eq!(summarise(&late, 1.0).lead_time_s, Some(-0.5));
+        assert_eq!(summarise(&late, 1.0).lead.lead_time_s, Some(-0.5));
     }
 
     #[test]

@@ -12,6 +12,7 @@ use uuid::Uuid;
 
 use super::dataset::{DatasetSummary, Sample};
 use super::metrics::{ClassMetrics, ConfusionMatrix, TextScorer, TextScores};
+use super::timeline::LeadTime;
 use crate::can::{PromptTemplate, FRAME_PERIOD_S};
 use crate::model::smoothing::{self, Smoother, Smoothing};
 use crate::model::{
@@ -90,21 +91,6 @@ pub struct ClipResult {
     pub timeline: Vec<super::timeline::TimelineFrame>,
 }
 
-/// When a clip's first alerts came against its first labelled failure frame, on the clip's
-/// clock (frame k at 0.5·k s). Raw: the frames' own alerts; smoothed: the alert state of the
-/// clip played as one vehicle's stream through the service's smoothing (the pack's settings,
-/// else a 1.5 s window and an off threshold 0.1 below on). Lead = failure − alert: positive when
-/// the alert came that long before the failure (the paper's 1–3 s horizon), negative after.
-/// `None` where a clip has no frame numbers, no failure frame, or no alert.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
-pub struct LeadTime {
-    pub first_failure_t_s: Option<f64>,
-    pub first_alert_t_s: Option<f64>,
-    pub first_smoothed_alert_t_s: Option<f64>,
-    pub lead_time_s: Option<f64>,
-    pub smoothed_lead_time_s: Option<f64>,
-}
-
 /// The lead times of one clip's predictions (any order), and the clip's frames in time order
 /// for its timeline.
 fn lead_and_timeline(
@@ -116,16 +102,13 @@ fn lead_and_timeline(
         .filter_map(|p| p.frame.map(|k| (FRAME_PERIOD_S * k as f64, *p)))
         .collect();
     timed.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // The clip played as one vehicle's stream through the service's smoothing.
     let mut smoother = Smoother::default();
-    let mut first_smoothed = None;
     let mut timeline = Vec::with_capacity(timed.len());
     for (t, p) in &timed {
         let smoothed = p
             .probability
             .map(|probability| smoother.add(smoothing, *t, probability));
-        if smoothed.is_some_and(|s| s.alert) && first_smoothed.is_none() {
-            first_smoothed = Some(*t);
-        }
         timeline.push(super::timeline::TimelineFrame {
             t_s: *t,
             probability: p.probability.map(f64::from),
@@ -136,19 +119,7 @@ fn lead_and_timeline(
             failure: p.failure_frame,
         });
     }
-    let first =
-        |keep: &dyn Fn(&Prediction) -> bool| timed.iter().find(|(_, p)| keep(p)).map(|x| x.0);
-    let first_failure = first(&|p| p.failure_frame);
-    let first_alert = first(&|p| p.alert == Some(true));
-    let lead = |alert: Option<f64>| Some(first_failure? - alert?);
-    let lead = LeadTime {
-        first_failure_t_s: first_failure,
-        first_alert_t_s: first_alert,
-        first_smoothed_alert_t_s: first_smoothed,
-        lead_time_s: lead(first_alert),
-        smoothed_lead_time_s: lead(first_smoothed),
-    };
-    (lead, timeline)
+    (LeadTime::of(&timeline), timeline)
 }
 
 /// Everything an evaluation measured.

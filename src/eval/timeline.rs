@@ -4,7 +4,48 @@
 
 use std::fmt::Write as _;
 
+use serde::Serialize;
+
 use crate::can::FRAME_PERIOD_S;
+
+/// When a clip's first alerts came against its first labelled failure frame (`lkalert replay`,
+/// and per clip in `lkalert eval`). Raw: the frames' own alerts; smoothed: the alert state of
+/// the clip as one vehicle's stream (the server's, or in eval the same smoothing replayed: the
+/// pack's settings, else a 1.5 s window and an off threshold 0.1 below on). Lead = failure −
+/// alert: positive when the alert came that long before the failure (the paper's 1–3 s
+/// horizon), negative after. `None` without a failure frame or without an alert.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct LeadTime {
+    pub first_failure_t_s: Option<f64>,
+    pub first_alert_t_s: Option<f64>,
+    pub first_smoothed_alert_t_s: Option<f64>,
+    pub lead_time_s: Option<f64>,
+    pub smoothed_lead_time_s: Option<f64>,
+}
+
+impl LeadTime {
+    /// From a timeline's frames, in any order.
+    pub fn of(frames: &[TimelineFrame]) -> Self {
+        let first = |keep: &dyn Fn(&TimelineFrame) -> bool| {
+            frames
+                .iter()
+                .filter(|f| keep(f))
+                .map(|f| f.t_s)
+                .reduce(f64::min)
+        };
+        let first_failure = first(&|f| f.failure);
+        let first_alert = first(&|f| f.alert == Some(true));
+        let first_smoothed = first(&|f| f.stream_alert == Some(true));
+        let lead = |alert: Option<f64>| Some(first_failure? - alert?);
+        LeadTime {
+            first_failure_t_s: first_failure,
+            first_alert_t_s: first_alert,
+            first_smoothed_alert_t_s: first_smoothed,
+            lead_time_s: lead(first_alert),
+            smoothed_lead_time_s: lead(first_smoothed),
+        }
+    }
+}
 
 /// One frame on the timeline.
 #[derive(Debug, Clone, PartialEq)]

@@ -59,9 +59,11 @@ impl DegradedReason {
 
 /// How long before its deadline a waiting request gives up on the model and answers degraded:
 /// a tenth of its budget, between 2 and 25 ms (the degraded answer itself takes microseconds;
-/// the margin covers writing the response).
+/// the margin covers writing the response), and never more than half the budget.
 pub fn margin(budget: Duration) -> Duration {
-    (budget / 10).clamp(Duration::from_millis(2), Duration::from_millis(25))
+    (budget / 10)
+        .clamp(Duration::from_millis(2), Duration::from_millis(25))
+        .min(budget / 2)
 }
 
 #[cfg(test)]

@@ -289,45 +289,38 @@ pub(super) fn submit(
         timestamp: prepared.timestamp,
     };
     let deadline = received + prepared.deadline;
-    let now = if mode == DegradedMode::Always {
-        Some(degrade_now(
-            state,
-            &echo,
-            &prepared.item.can,
-            DegradedReason::Asked,
-            0.0,
-        )?)
+    // `Err`: answered by the rule already (`always`), nothing queued.
+    let queued = if mode == DegradedMode::Always {
+        let can = &prepared.item.can;
+        Err(degrade_now(state, &echo, can, DegradedReason::Asked, 0.0)?)
     } else {
-        None
-    };
-    let can = prepared.item.can.clone();
-    let queued = match (&now, echo.stream_frame()) {
-        (Some(_), _) => None,
-        (None, None) => Some((
-            state
-                .engine
-                .submit(slot, prepared.item, deadline, None, None),
-            None,
-        )),
-        (None, Some(frame)) => {
-            let item = prepared.item;
-            let (submitted, ticket) = state.streams.enter(frame, &state.engine, |place, key| {
-                state.engine.submit(slot, item, deadline, place, Some(key))
-            })?;
-            Some((submitted, Some(ticket)))
-        }
+        let can = prepared.item.can.clone();
+        let item = prepared.item;
+        Ok(match echo.stream_frame() {
+            None => (
+                state.engine.submit(slot, item, deadline, None, None),
+                None,
+                can,
+            ),
+            Some(frame) => {
+                let (submitted, ticket) =
+                    state.streams.enter(frame, &state.engine, |place, key| {
+                        state.engine.submit(slot, item, deadline, place, Some(key))
+                    })?;
+                (submitted, Some(ticket), can)
+            }
+        })
     };
     let state = Arc::clone(state);
     let answered = async move {
-        let Some(((mut receiver, settle), ticket)) = queued else {
-            return Ok(now.expect("answered now when not queued"));
+        let ((mut receiver, settle), ticket, can) = match queued {
+            Ok(queued) => queued,
+            Err(answered) => return Ok(answered),
         };
         let waited = || ms_between(received, Instant::now());
         let result = if mode == DegradedMode::WhenNeeded {
-            // Give up on the model just before the deadline (at the latest when it is half
-            // spent, for a budget of a few ms), leaving time to write the answer.
-            let margin =
-                crate::server::degraded::margin(prepared.deadline).min(prepared.deadline / 2);
+            // Give up on the model just before the deadline, leaving time to write the answer.
+            let margin = crate::server::degraded::margin(prepared.deadline);
             let give_up = deadline.checked_sub(margin).unwrap_or(received);
             tokio::select! {
                 answered = wait_for(&state, &mut receiver, deadline) => match answered {

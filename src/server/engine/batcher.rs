@@ -36,7 +36,7 @@ pub fn triage(
         if job.deadline <= now {
             t.expired.push(job);
         } else if job.is_abandoned() {
-            t.abandoned += usize::from(!job.is_settled());
+            t.abandoned += usize::from(!job.settled.is_answered_otherwise());
         } else if job.deadline <= now + batch_cost {
             hopeful.push(job);
         } else {

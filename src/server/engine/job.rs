@@ -50,7 +50,7 @@ pub struct Job {
     pub key: Option<u64>,
     /// Set by the requester when it stopped waiting because the server answered it another
     /// way (degraded, shutting down): then a closed reply is not a client that left.
-    pub settled: Arc<AtomicBool>,
+    pub settled: Settle,
     pub deadline: Instant,
     /// Its place in the queue (≤ `deadline`; earlier when it took over a replaced job's).
     pub place: Instant,
@@ -75,20 +75,19 @@ impl Job {
     pub fn is_abandoned(&self) -> bool {
         self.reply.is_closed()
     }
-
-    /// The requester was answered another way (see [`Settle`]).
-    pub fn is_settled(&self) -> bool {
-        self.settled.load(Ordering::SeqCst)
-    }
 }
 
-/// The requester's side of [`Job::settled`].
+/// Shared by a job and its requester: whether the requester was answered another way.
 #[derive(Clone, Default)]
-pub struct Settle(pub(super) Arc<AtomicBool>);
+pub struct Settle(Arc<AtomicBool>);
 
 impl Settle {
     /// Call before dropping the answer's receiver when the request was answered otherwise.
     pub fn answered_otherwise(&self) {
         self.0.store(true, Ordering::SeqCst);
+    }
+
+    pub fn is_answered_otherwise(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
     }
 }

@@ -110,7 +110,7 @@ impl Engine {
         slot.push(Job {
             item,
             key,
-            settled: std::sync::Arc::clone(&settle.0),
+            settled: settle.clone(),
             deadline,
             place: place.map_or(deadline, |p| p.min(deadline)),
             enqueued: Instant::now(),

@@ -303,7 +303,7 @@ impl WorkerPool {
                 continue;
             }
             if w.reply.is_closed() {
-                if !w.settled.load(std::sync::atomic::Ordering::SeqCst) {
+                if !w.settled.is_answered_otherwise() {
                     self.metrics.refuse(Refusal::Cancelled);
                 }
                 continue;
@@ -351,7 +351,7 @@ impl WorkerPool {
     /// server (degraded, shutting down), past its deadline (504; the handler may already have
     /// answered it), or its client left.
     fn dropped(&self, w: Waiting) {
-        let reason = if w.settled.load(std::sync::atomic::Ordering::SeqCst) {
+        let reason = if w.settled.is_answered_otherwise() {
             "answered_otherwise"
         } else if Instant::now() >= w.deadline {
             let _ = w.reply.send(Err(JobError::DeadlineExceeded));
@@ -432,7 +432,7 @@ impl Drop for Alive<'_> {
 
 struct Waiting {
     reply: tokio::sync::oneshot::Sender<JobResult>,
-    settled: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    settled: super::job::Settle,
     queue_ms: f64,
     deadline: Instant,
 }
