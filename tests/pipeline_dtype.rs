@@ -1,12 +1,13 @@
-//! A pack asking for half precision on the CPU computes in f32 and says so in `/v1/model`'s
-//! model description (the CPU has no native half-precision matrix kernels in this build).
+//! A pack asking for half precision on the CPU computes in it only with native products (bf16
+//! through MKL on a CPU with bf16 instructions); otherwise in f32, saying so in `/v1/model`'s
+//! model description.
 
 use lkalert::model::PipelineFactory;
 use lkalert::pack::{default_pack, DtypeSetting, PerDeviceDtype};
 use lkalert::pipeline::ModelFactory;
 
 #[test]
-fn bf16_on_the_cpu_computes_in_f32_and_says_so() {
+fn bf16_on_the_cpu_computes_in_bf16_with_mkl_else_in_f32_saying_why() {
     let mut pack = default_pack().unwrap();
     pack.manifest.vlm.dtype = Some(DtypeSetting::PerDevice(PerDeviceDtype {
         cpu: Some("bf16".into()),
@@ -15,11 +16,34 @@ fn bf16_on_the_cpu_computes_in_f32_and_says_so() {
     let info = ModelFactory::load(&pack, &candle_core::Device::Cpu, 1)
         .unwrap()
         .info();
-    assert_eq!(
-        (info.requested_dtype.as_str(), info.dtype.as_str()),
-        ("bf16", "f32")
-    );
-    assert!(info.dtype_note.unwrap().contains("f32"));
+    match lkalert::vlm::bf16_gemm::get() {
+        Ok(_) => {
+            assert_eq!(
+                (info.requested_dtype.as_str(), info.dtype.as_str()),
+                ("bf16", "bf16")
+            );
+            assert_eq!(info.dtype_note, None);
+        }
+        Err(why) => {
+            assert_eq!(
+                (info.requested_dtype.as_str(), info.dtype.as_str()),
+                ("bf16", "f32")
+            );
+            let note = info.dtype_note.unwrap();
+            assert!(note.contains("f32") && note.contains(why), "{note}");
+        }
+    }
+}
+
+/// Where the CI installed MKL on a CPU with bf16 instructions, the native path must be taken.
+#[test]
+fn mkl_is_used_where_it_was_required() {
+    if std::env::var_os("LKALERT_REQUIRE_MKL").is_some() && lkalert::vlm::bf16_gemm::cpu_has_bf16()
+    {
+        if let Err(why) = lkalert::vlm::bf16_gemm::get() {
+            panic!("MKL was required: {why}");
+        }
+    }
 }
 
 #[test]

@@ -2,7 +2,9 @@
 # Installs the system packages lkalert builds against, when they are missing (Debian/Ubuntu,
 # as root): a C compiler (the tokenizer's vendored oniguruma) and libjpeg-turbo's static
 # TurboJPEG library (JPEG frames decode exactly as PIL and OpenCV decode them; see build.rs).
-# Installs nothing when both are there. Used by README's commands and by .ci/run.
+# Installs nothing when both are there. With --with-mkl it also installs MKL's runtime
+# (tools/fetch-mkl.sh), which native bf16 on the CPU loads and the tests exercise. Used by
+# README's commands and by .ci/run.
 set -euo pipefail
 
 need=()
@@ -13,4 +15,8 @@ if ((${#need[@]})); then
   echo "setup-system: installing ${need[*]}" >&2
   apt-get update
   DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "${need[@]}"
+fi
+
+if [[ "${1:-}" == --with-mkl ]]; then
+  "$(dirname "$0")/fetch-mkl.sh"
 fi

@@ -1,12 +1,18 @@
 //! Which dtype the VLM computes in, given the one asked for and the device.
 //!
-//! On the CPU this build has matrix kernels for f32 only: candle's CPU backend widens bf16 and
-//! f16 operands to f32 inside every product, so a half-precision decoder re-reads and converts
-//! every weight at every decoding step (17× slower than f32 on the 3B-shaped benchmark). A pack
-//! that asks for bf16 or f16 on the CPU therefore computes in f32, its weights widened once at
-//! load, and says so in the log and in `/v1/model`. CUDA computes in what was asked.
+//! candle's CPU backend widens bf16 and f16 operands to f32 inside every product, so a
+//! half-precision decoder on candle alone re-reads and converts every weight at every decoding
+//! step (17× slower than f32 on the 3B-shaped benchmark). On the CPU a bf16 pack therefore
+//! computes in bf16 only where MKL's native bf16 GEMM can be used ([`super::bf16_gemm`]: a CPU
+//! with bf16 instructions and MKL found at run time); otherwise, and for f16, it computes in f32
+//! (weights widened once at load) and says why in the log and in `/v1/model`. CUDA computes in
+//! what was asked.
+
+use std::sync::OnceLock;
 
 use candle_core::{DType, Device};
+
+use super::bf16_gemm;
 
 /// The dtype asked for, the one used, and why they differ.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -17,22 +23,38 @@ pub struct DtypePlan {
     pub reason: Option<&'static str>,
 }
 
-const CPU_HALF: &str = "no native half-precision matrix kernels on the CPU in this build: \
-                        computing in f32 (weights widened once at load)";
+const CPU_F16: &str = "no native f16 matrix kernels on the CPU in this build: computing in f32 \
+                       (weights widened once at load)";
+
+/// Why a bf16 pack computes in f32 on this CPU, or `None` when it can compute in bf16.
+fn cpu_bf16_fallback() -> Option<&'static str> {
+    static REASON: OnceLock<Option<String>> = OnceLock::new();
+    REASON
+        .get_or_init(|| {
+            bf16_gemm::get().err().map(|why| {
+                format!(
+                    "no native bf16 matrix products here ({why}): computing in f32 (weights \
+                     widened once at load)"
+                )
+            })
+        })
+        .as_deref()
+}
 
 pub fn plan(requested: DType, device: &Device) -> DtypePlan {
-    let half = matches!(requested, DType::BF16 | DType::F16);
-    if half && matches!(device, Device::Cpu) {
-        return DtypePlan {
-            requested,
-            computes: DType::F32,
-            reason: Some(CPU_HALF),
-        };
-    }
+    let fallback = match (requested, device) {
+        (DType::F16, Device::Cpu) => Some(CPU_F16),
+        (DType::BF16, Device::Cpu) => cpu_bf16_fallback(),
+        _ => None,
+    };
     DtypePlan {
         requested,
-        computes: requested,
-        reason: None,
+        computes: if fallback.is_some() {
+            DType::F32
+        } else {
+            requested
+        },
+        reason: fallback,
     }
 }
 
@@ -60,14 +82,24 @@ mod tests {
     use super::*;
 
     #[test]
-    fn half_precision_on_the_cpu_computes_in_f32_and_says_why() {
-        for half in [DType::BF16, DType::F16] {
-            let p = plan(half, &Device::Cpu);
-            assert_eq!((p.requested, p.computes), (half, DType::F32));
-            assert!(p.reason.is_some());
-        }
+    fn f16_on_the_cpu_computes_in_f32_and_says_why() {
+        let p = plan(DType::F16, &Device::Cpu);
+        assert_eq!((p.requested, p.computes), (DType::F16, DType::F32));
+        assert!(p.reason.is_some());
         let p = plan(DType::F32, &Device::Cpu);
         assert_eq!((p.computes, p.reason), (DType::F32, None));
+    }
+
+    #[test]
+    fn bf16_on_the_cpu_computes_in_bf16_only_with_native_products() {
+        let p = plan(DType::BF16, &Device::Cpu);
+        match bf16_gemm::get() {
+            Ok(_) => assert_eq!((p.computes, p.reason), (DType::BF16, None)),
+            Err(why) => {
+                assert_eq!(p.computes, DType::F32);
+                assert!(p.reason.is_some_and(|r| r.contains(why)), "{p:?}");
+            }
+        }
     }
 
     #[test]

@@ -6,7 +6,8 @@
 //! handles it badly: it packs (copies) the whole right-hand side before multiplying, so every
 //! weight is read twice and written once per step. [`Linear`] keeps candle's GEMM for prompts
 //! (many rows) and, on the CPU in f32, streams each weight row once through dot products against
-//! all activation rows instead.
+//! all activation rows instead. bf16 on a CPU with MKL goes to its native bf16 GEMM
+//! ([`super::bf16_gemm`]) at every size.
 //!
 //! Row `i` of the output depends only on row `i` of the input (the same dot products in the same
 //! order whatever the batch), so a prompt decoded in a batch of up to [`GEMV_MAX_ROWS`] gets
@@ -15,6 +16,7 @@
 use anyhow::Result;
 use candle_core::{DType, Device, Module, Tensor};
 
+use super::bf16_gemm;
 use super::kernels::{self, gemv_rows, with_cpu_f32};
 
 /// Up to this many activation rows, the CPU uses the matrix-vector path: past it the weights are
@@ -73,6 +75,9 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if bf16_gemm::handles(x) && bf16_gemm::handles(self.inner.weight()) {
+            return bf16_gemm::linear(x, self.inner.weight(), self.inner.bias());
+        }
         if self.uses_gemv(x) {
             return self
                 .forward_gemv(x)

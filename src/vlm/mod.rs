@@ -2,6 +2,7 @@
 //!
 //! - [`config`]: `config.json` in both layouts.
 //! - [`dtype`]: the dtype computed in on each device.
+//! - [`bf16_gemm`]: native bf16 products on the CPU (MKL, loaded at run time).
 //! - [`weights`]: memory-mapped safetensors, both tensor-name conventions, shape checks.
 //! - [`lora`]: PEFT LoRA adapters merged into the decoder at load.
 //! - [`image_processor`]: transformers' Qwen2-VL image processor (smart_resize, patchify).
@@ -15,6 +16,7 @@
 //! - [`pipeline`]: the [`Vlm`] facade: checkpoint directory in, "images + text → answer".
 
 mod attention;
+pub mod bf16_gemm;
 pub mod config;
 pub mod dtype;
 pub mod generate;

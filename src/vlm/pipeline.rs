@@ -93,6 +93,11 @@ impl Vlm {
                 "{reason}"
             );
         }
+        if plan.computes == DType::BF16 && matches!(device, Device::Cpu) {
+            if let Ok(mkl) = super::bf16_gemm::get() {
+                tracing::info!(library = %mkl.source, "bf16 matrix products on the CPU through MKL");
+            }
+        }
         let model = Qwen2Vl::load(model_dir, adapter, plan.computes, device)?;
         let special = prompter.special();
         if special.image_pad != model.config.image_token_id {

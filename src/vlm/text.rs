@@ -7,6 +7,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Embedding, RmsNorm};
 
 use super::attention;
+use super::bf16_gemm;
 use super::config::TextConfig;
 use super::linear::Linear;
 use super::weights::Weights;
@@ -158,7 +159,21 @@ impl Attention {
         let k = cache.keys().narrow(2, 0, total)?.contiguous()?;
         let v = cache.values().narrow(2, 0, total)?.contiguous()?;
         let q = q.reshape((b, nkv, n_rep * l, hd))?;
-        let scores = (q.matmul(&k.t()?)? * scale)?.to_dtype(DType::F32)?;
+        let scores = bf16_gemm::matmul(&q, &k.t()?)?;
+        if bf16_gemm::handles(&scores) {
+            // Score row r is query position r % l of batch row r / (nkv · n_rep · l).
+            let mask = mask
+                .map(|m| m.flatten_all()?.to_vec1::<f32>())
+                .transpose()?;
+            let row = |r: usize| (r / (nkv * n_rep * l)) * l + r % l;
+            let mask = mask.as_deref().map(|values| bf16_gemm::RowMask {
+                values,
+                row_of: &row,
+            });
+            let probs = bf16_gemm::scaled_softmax(&scores, scale, mask)?;
+            return Ok(bf16_gemm::matmul(&probs, &v)?.reshape((b, self.num_heads, l, hd))?);
+        }
+        let scores = (scores * scale)?.to_dtype(DType::F32)?;
         let scores = match mask {
             Some(mask) => scores
                 .reshape((b, nkv, n_rep, l, total))?
@@ -167,7 +182,7 @@ impl Attention {
             None => scores,
         };
         let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(q.dtype())?;
-        Ok(probs.matmul(&v)?.reshape((b, self.num_heads, l, hd))?)
+        Ok(bf16_gemm::matmul(&probs, &v)?.reshape((b, self.num_heads, l, hd))?)
     }
 }
 
