@@ -16,7 +16,7 @@ fn bf16_on_the_cpu_computes_in_bf16_with_mkl_else_in_f32_saying_why() {
     let info = ModelFactory::load(&pack, &candle_core::Device::Cpu, 1)
         .unwrap()
         .info();
-    match lkalert::vlm::bf16_gemm::get() {
+    match lkalert::vlm::mkl::bf16() {
         Ok(_) => {
             assert_eq!(
                 (info.requested_dtype.as_str(), info.dtype.as_str()),
@@ -35,13 +35,18 @@ fn bf16_on_the_cpu_computes_in_bf16_with_mkl_else_in_f32_saying_why() {
     }
 }
 
-/// Where the CI installed MKL on a CPU with bf16 instructions, the native path must be taken.
+/// Where the CI installed MKL, it loads; on a CPU with bf16 instructions, with native bf16.
 #[test]
 fn mkl_is_used_where_it_was_required() {
-    if std::env::var_os("LKALERT_REQUIRE_MKL").is_some() && lkalert::vlm::bf16_gemm::cpu_has_bf16()
-    {
-        if let Err(why) = lkalert::vlm::bf16_gemm::get() {
+    use lkalert::vlm::mkl;
+    if std::env::var_os("LKALERT_REQUIRE_MKL").is_some() {
+        if let Err(why) = mkl::get() {
             panic!("MKL was required: {why}");
+        }
+        if mkl::cpu_has_bf16() {
+            if let Err(why) = mkl::bf16() {
+                panic!("native bf16 was required: {why}");
+            }
         }
     }
 }

@@ -242,6 +242,16 @@ fn qwen2_vl_lora_matches_peft() {
     check_alone("qwen2_vl_tiny", true);
 }
 
+/// Where MKL is loaded the tests above go through its products; the same checks with every
+/// product left to candle, as on a machine without MKL.
+#[test]
+fn candle_products_match_transformers_too() {
+    lkalert::vlm::mkl::with_candle_products(|| {
+        check_alone("qwen2_5_vl_tiny", false);
+        check_alone("qwen2_vl_tiny", true);
+    });
+}
+
 /// Two prompts of different lengths and image sizes in one forward give each one's own result.
 #[test]
 fn batched_equals_unbatched() {

@@ -3,7 +3,7 @@
 //! candle's CPU backend widens bf16 and f16 operands to f32 inside every product, so a
 //! half-precision decoder on candle alone re-reads and converts every weight at every decoding
 //! step (17× slower than f32 on the 3B-shaped benchmark). On the CPU a bf16 pack therefore
-//! computes in bf16 only where MKL's native bf16 GEMM can be used ([`super::bf16_gemm`]: a CPU
+//! computes in bf16 only where MKL's native bf16 GEMM can be used ([`super::mkl`]: a CPU
 //! with bf16 instructions and MKL found at run time); otherwise, and for f16, it computes in f32
 //! (weights widened once at load) and says why in the log and in `/v1/model`. CUDA computes in
 //! what was asked.
@@ -12,7 +12,7 @@ use std::sync::OnceLock;
 
 use candle_core::{DType, Device};
 
-use super::bf16_gemm;
+use super::mkl;
 
 /// The dtype asked for, the one used, and why they differ.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -31,7 +31,7 @@ fn cpu_bf16_fallback() -> Option<&'static str> {
     static REASON: OnceLock<Option<String>> = OnceLock::new();
     REASON
         .get_or_init(|| {
-            bf16_gemm::get().err().map(|why| {
+            mkl::bf16().err().map(|why| {
                 format!(
                     "no native bf16 matrix products here ({why}): computing in f32 (weights \
                      widened once at load)"
@@ -93,7 +93,7 @@ mod tests {
     #[test]
     fn bf16_on_the_cpu_computes_in_bf16_only_with_native_products() {
         let p = plan(DType::BF16, &Device::Cpu);
-        match bf16_gemm::get() {
+        match mkl::bf16() {
             Ok(_) => assert_eq!((p.computes, p.reason), (DType::BF16, None)),
             Err(why) => {
                 assert_eq!(p.computes, DType::F32);

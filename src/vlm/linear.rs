@@ -6,8 +6,8 @@
 //! handles it badly: it packs (copies) the whole right-hand side before multiplying, so every
 //! weight is read twice and written once per step. [`Linear`] keeps candle's GEMM for prompts
 //! (many rows) and, on the CPU in f32, streams each weight row once through dot products against
-//! all activation rows instead. bf16 on a CPU with MKL goes to its native bf16 GEMM
-//! ([`super::bf16_gemm`]) at every size.
+//! all activation rows instead. Where MKL is loaded ([`super::mkl`]), prompts go to its GEMM
+//! instead of candle's, and bf16 (on a CPU with bf16 instructions) to its bf16 GEMM at every size.
 //!
 //! Row `i` of the output depends only on row `i` of the input (the same dot products in the same
 //! order whatever the batch), so a prompt decoded in a batch of up to [`GEMV_MAX_ROWS`] gets
@@ -16,8 +16,8 @@
 use anyhow::Result;
 use candle_core::{DType, Device, Module, Tensor};
 
-use super::bf16_gemm;
 use super::kernels::{self, gemv_rows, with_cpu_f32};
+use super::mkl;
 
 /// Up to this many activation rows, the CPU uses the matrix-vector path: past it the weights are
 /// re-used enough that a blocked GEMM wins.
@@ -75,8 +75,8 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        if bf16_gemm::handles(x) && bf16_gemm::handles(self.inner.weight()) {
-            return bf16_gemm::linear(x, self.inner.weight(), self.inner.bias());
+        if mkl::takes_linear(x, self.inner.weight()) {
+            return mkl::linear(x, self.inner.weight(), self.inner.bias());
         }
         if self.uses_gemv(x) {
             return self

@@ -2,7 +2,7 @@
 //!
 //! - [`config`]: `config.json` in both layouts.
 //! - [`dtype`]: the dtype computed in on each device.
-//! - [`bf16_gemm`]: native bf16 products on the CPU (MKL, loaded at run time).
+//! - [`mkl`]: matrix products on the CPU through MKL (f32 prompts, native bf16), loaded at run time.
 //! - [`weights`]: memory-mapped safetensors, both tensor-name conventions, shape checks.
 //! - [`lora`]: PEFT LoRA adapters merged into the decoder at load.
 //! - [`image_processor`]: transformers' Qwen2-VL image processor (smart_resize, patchify).
@@ -16,7 +16,6 @@
 //! - [`pipeline`]: the [`Vlm`] facade: checkpoint directory in, "images + text → answer".
 
 mod attention;
-pub mod bf16_gemm;
 pub mod config;
 pub mod dtype;
 pub mod generate;
@@ -24,6 +23,7 @@ pub mod image_processor;
 mod kernels;
 pub mod linear;
 pub mod lora;
+pub mod mkl;
 pub mod model;
 pub mod pipeline;
 pub mod prompt;

@@ -94,7 +94,7 @@ impl Vlm {
             );
         }
         if plan.computes == DType::BF16 && matches!(device, Device::Cpu) {
-            if let Ok(mkl) = super::bf16_gemm::get() {
+            if let Ok(mkl) = super::mkl::bf16() {
                 tracing::info!(library = %mkl.source, "bf16 matrix products on the CPU through MKL");
             }
         }

@@ -7,9 +7,9 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Embedding, RmsNorm};
 
 use super::attention;
-use super::bf16_gemm;
 use super::config::TextConfig;
 use super::linear::Linear;
+use super::mkl;
 use super::weights::Weights;
 
 fn linear(w: &Weights, name: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
@@ -159,21 +159,21 @@ impl Attention {
         let k = cache.keys().narrow(2, 0, total)?.contiguous()?;
         let v = cache.values().narrow(2, 0, total)?.contiguous()?;
         let q = q.reshape((b, nkv, n_rep * l, hd))?;
-        let scores = bf16_gemm::matmul(&q, &k.t()?)?;
-        if bf16_gemm::handles(&scores) {
-            // Score row r is query position r % l of batch row r / (nkv · n_rep · l).
-            let mask = mask
-                .map(|m| m.flatten_all()?.to_vec1::<f32>())
-                .transpose()?;
-            let row = |r: usize| (r / (nkv * n_rep * l)) * l + r % l;
-            let mask = mask.as_deref().map(|values| bf16_gemm::RowMask {
-                values,
-                row_of: &row,
-            });
-            let probs = bf16_gemm::scaled_softmax(&scores, scale, mask)?;
-            return Ok(bf16_gemm::matmul(&probs, &v)?.reshape((b, self.num_heads, l, hd))?);
+        let kt = k.t()?;
+        // Score row r is query position r % l of batch row r / (nkv · n_rep · l).
+        let mask_values = match mask {
+            Some(m) if mkl::takes_attention(&q) => Some(m.flatten_all()?.to_vec1::<f32>()?),
+            _ => None,
+        };
+        let row = |r: usize| (r / (nkv * n_rep * l)) * l + r % l;
+        let row_mask = mask_values.as_deref().map(|values| mkl::RowMask {
+            values,
+            row_of: &row,
+        });
+        if let Some(probs) = mkl::attention_probs(&q, &kt, scale, row_mask)? {
+            return Ok(mkl::matmul(&probs, &v)?.reshape((b, self.num_heads, l, hd))?);
         }
-        let scores = (scores * scale)?.to_dtype(DType::F32)?;
+        let scores = (q.matmul(&kt)? * scale)?.to_dtype(DType::F32)?;
         let scores = match mask {
             Some(mask) => scores
                 .reshape((b, nkv, n_rep, l, total))?
@@ -182,7 +182,7 @@ impl Attention {
             None => scores,
         };
         let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(q.dtype())?;
-        Ok(bf16_gemm::matmul(&probs, &v)?.reshape((b, self.num_heads, l, hd))?)
+        Ok(probs.matmul(&v)?.reshape((b, self.num_heads, l, hd))?)
     }
 }
 

@@ -9,9 +9,9 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{LayerNorm, RmsNorm};
 
-use super::bf16_gemm;
 use super::config::{Family, VisionConfig};
 use super::linear::Linear;
+use super::mkl;
 use super::weights::Weights;
 
 const VISION_NORM_EPS: f64 = 1e-6;
@@ -186,15 +186,15 @@ fn attention_in_chunks(
     let mut chunks = Vec::new();
     for first in (0..len).step_by(rows) {
         let q = q.narrow(q.rank() - 2, first, rows.min(len - first))?;
-        let scores = bf16_gemm::matmul(&q, &kt)?;
         // transformers computes the vision softmax in f32.
-        let probs = if bf16_gemm::handles(&scores) {
-            bf16_gemm::scaled_softmax(&scores, scale, None)?
-        } else {
-            candle_nn::ops::softmax_last_dim(&(scores * scale)?.to_dtype(DType::F32)?)?
-                .to_dtype(dtype)?
+        let probs = match mkl::attention_probs(&q, &kt, scale, None)? {
+            Some(probs) => probs,
+            None => {
+                candle_nn::ops::softmax_last_dim(&(q.matmul(&kt)? * scale)?.to_dtype(DType::F32)?)?
+                    .to_dtype(dtype)?
+            }
         };
-        chunks.push(bf16_gemm::matmul(&probs, v)?);
+        chunks.push(mkl::matmul(&probs, v)?);
     }
     Ok(Tensor::cat(&chunks, q.rank() - 2)?)
 }
@@ -433,7 +433,7 @@ impl VisionTower {
             bail!("image grid {g:?} is not a multiple of the merge size {merge}");
         }
         let xs = pixel_values.to_dtype(self.dtype)?.to_device(&self.device)?;
-        let mut xs = bf16_gemm::matmul(&xs, &self.patch_embed)?;
+        let mut xs = mkl::matmul(&xs, &self.patch_embed)?;
         let rope = VisionRope::new(grids, self.cfg.head_dim(), merge, &self.device)?;
         let full = full_cu_seqlens(grids);
         let embeds = match self.family {

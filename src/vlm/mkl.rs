@@ -1,0 +1,988 @@
+//! Matrix products on the CPU through Intel MKL, loaded at run time: its f32 GEMM for prompts,
+//! and its native bf16 GEMM (`cblas_gemm_bf16bf16f32`) on CPUs with bf16 instructions.
+//!
+//! candle's CPU backend widens bf16 operands to f32 inside every product, which makes a bf16
+//! decoder many times slower than f32; MKL multiplies bf16 directly (AVX512_BF16 or AMX tiles,
+//! f32 accumulation, as PyTorch's oneDNN does), so a bf16 pack computes in bf16 where the CPU
+//! has bf16 instructions and MKL loads ([`super::dtype`]). In f32, MKL's GEMM (the one PyTorch
+//! uses on Intel CPUs) is faster than candle's on prompt-sized products; decoding's few rows keep
+//! the project's own matrix-vector kernels ([`super::linear`]), whose rows do not depend on the
+//! batch.
+//!
+//! MKL is not linked: it is found at run time — the library named by `LKALERT_MKL`, else
+//! `libmkl_rt.so.3` / `.so.2` / `.so` on the loader's path (the PyPI `mkl` wheel, Debian's
+//! `libmkl-rt`; `tools/fetch-mkl.sh` installs one). Without it every product is candle's.
+//!
+//! MKL runs single-threaded here (its sequential layer, which needs no OpenMP runtime); the
+//! products are split over the caller's rayon threads, so a worker's thread budget holds.
+
+use std::sync::OnceLock;
+
+use candle_core::{DType, Device, Storage, Tensor, D};
+use half::bf16;
+use rayon::prelude::*;
+
+const ROW_MAJOR: i32 = 101;
+const NO_TRANS: i32 = 111;
+const TRANS: i32 = 112;
+const MKL_THREADING_SEQUENTIAL: i32 = 1;
+
+/// Products with more rows than this go to MKL in f32; fewer stay on candle (attention of short
+/// prompts) or the decoding kernels.
+pub const F32_MIN_ROWS: usize = 8;
+
+/// Columns of the output per parallel task when the output has few rows (decoding: a few rows
+/// against a large weight): small enough to balance the threads.
+const COLS_PER_SMALL_TASK: usize = 256;
+/// Up to this many rows an output counts as few.
+const FEW_ROWS: usize = 16;
+
+type GemmBf16 = unsafe extern "C" fn(
+    layout: i32,
+    trans_a: i32,
+    trans_b: i32,
+    m: i32,
+    n: i32,
+    k: i32,
+    alpha: f32,
+    a: *const u16,
+    lda: i32,
+    b: *const u16,
+    ldb: i32,
+    beta: f32,
+    c: *mut f32,
+    ldc: i32,
+);
+
+type Sgemm = unsafe extern "C" fn(
+    layout: i32,
+    trans_a: i32,
+    trans_b: i32,
+    m: i32,
+    n: i32,
+    k: i32,
+    alpha: f32,
+    a: *const f32,
+    lda: i32,
+    b: *const f32,
+    ldb: i32,
+    beta: f32,
+    c: *mut f32,
+    ldc: i32,
+);
+
+/// MKL's GEMMs, loaded.
+pub struct Mkl {
+    /// `None` in an MKL too old to have it.
+    gemm_bf16: Option<GemmBf16>,
+    sgemm: Sgemm,
+    /// Where it was loaded from, for the log.
+    pub source: String,
+    _lib: libloading::Library,
+}
+
+/// A matrix operand in memory: row-major, or the transpose of a row-major matrix.
+#[derive(Debug)]
+pub struct Operand<'a, T> {
+    pub data: &'a [T],
+    /// Whether the matrix is stored transposed (its columns are contiguous).
+    pub transposed: bool,
+    /// Distance between consecutive stored rows.
+    pub ld: usize,
+}
+
+impl<T> Clone for Operand<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Operand<'_, T> {}
+
+/// The loaded library, or why there is none (the first call decides).
+pub fn get() -> Result<&'static Mkl, &'static str> {
+    static LOADED: OnceLock<Result<Mkl, String>> = OnceLock::new();
+    LOADED.get_or_init(load).as_ref().map_err(|e| e.as_str())
+}
+
+/// MKL for native bf16 products: loaded, with its bf16 GEMM, on a CPU with bf16 instructions.
+pub fn bf16() -> Result<&'static Mkl, &'static str> {
+    if !cpu_has_bf16() {
+        return Err("the CPU has no bf16 instructions (AVX512_BF16)");
+    }
+    let mkl = get()?;
+    match mkl.gemm_bf16 {
+        Some(_) => Ok(mkl),
+        None => Err("this MKL has no bf16 GEMM (MKL 2020 or later needed)"),
+    }
+}
+
+thread_local! {
+    static CANDLE_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with every product on this thread left to candle, as where MKL is missing (the
+/// tests check both paths in one process).
+pub fn with_candle_products<R>(f: impl FnOnce() -> R) -> R {
+    let before = CANDLE_ONLY.replace(true);
+    let out = f();
+    CANDLE_ONLY.set(before);
+    out
+}
+
+/// Whether the CPU has bf16 dot-product instructions (AVX512_BF16; AMX-BF16 machines have it
+/// too). Without them MKL would widen to f32 itself, and our f32 kernels are as good.
+pub fn cpu_has_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+fn load() -> Result<Mkl, String> {
+    if !cfg!(target_arch = "x86_64") {
+        return Err("MKL is x86-64 only".into());
+    }
+    let candidates: Vec<String> = match std::env::var("LKALERT_MKL") {
+        Ok(path) if !path.is_empty() => vec![path],
+        _ => ["libmkl_rt.so.3", "libmkl_rt.so.2", "libmkl_rt.so"]
+            .map(String::from)
+            .to_vec(),
+    };
+    let mut errors = Vec::new();
+    for name in &candidates {
+        // SAFETY: loading MKL runs its initialisers, which have no preconditions.
+        match unsafe { libloading::Library::new(name) } {
+            Ok(lib) => return bind(lib, name),
+            Err(e) => errors.push(format!("{name}: {e}")),
+        }
+    }
+    Err(format!(
+        "MKL not found (set LKALERT_MKL to libmkl_rt.so): {}",
+        errors.join("; ")
+    ))
+}
+
+fn bind(lib: libloading::Library, name: &str) -> Result<Mkl, String> {
+    // SAFETY: the symbols have these C signatures in every MKL that exports them (mkl_cblas.h,
+    // mkl_service.h; LP64 interface, the default of the runtime library).
+    unsafe {
+        let set_layer = lib
+            .get::<unsafe extern "C" fn(i32) -> i32>(b"MKL_Set_Threading_Layer\0")
+            .map_err(|e| format!("{name}: {e}"))?;
+        set_layer(MKL_THREADING_SEQUENTIAL);
+        let sgemm = *lib
+            .get::<Sgemm>(b"cblas_sgemm\0")
+            .map_err(|e| format!("{name}: {e}"))?;
+        let gemm_bf16 = lib
+            .get::<GemmBf16>(b"cblas_gemm_bf16bf16f32\0")
+            .ok()
+            .map(|f| *f);
+        Ok(Mkl {
+            gemm_bf16,
+            sgemm,
+            source: name.to_string(),
+            _lib: lib,
+        })
+    }
+}
+
+/// The output, handed to parallel tasks that each write their own columns.
+struct OutPtr<T>(*mut T);
+impl<T> Clone for OutPtr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for OutPtr<T> {}
+// SAFETY: every task writes only its own columns (see `Mkl::gemm_bf16`, `Mkl::sgemm`).
+unsafe impl<T> Send for OutPtr<T> {}
+unsafe impl<T> Sync for OutPtr<T> {}
+
+impl<T> OutPtr<T> {
+    /// The output from element `i` on (a method, so closures capture the whole wrapper).
+    ///
+    /// # Safety
+    /// `i` is within the output.
+    unsafe fn at(self, i: usize) -> *mut T {
+        self.0.add(i)
+    }
+}
+
+/// Columns per parallel task: one slice of `b` per thread for prompts (each thread's MKL call
+/// packs only its slice, once), small slices for decoding's few rows (balance).
+fn cols_per_task(m: usize, n: usize) -> usize {
+    if m <= FEW_ROWS {
+        COLS_PER_SMALL_TASK
+    } else {
+        n.div_ceil(rayon::current_num_threads().max(1))
+            .next_multiple_of(64)
+    }
+}
+
+thread_local! {
+    /// Each thread's f32 accumulator tile, kept between calls: a fresh one per call would be
+    /// page-faulted and zeroed anew (tens of MB for a prompt's MLP).
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+impl Mkl {
+    /// `out (m, n) = a (m, k) · b (k, n) + bias` in f32; `out` is row-major with `n` columns.
+    /// The columns are split over the current rayon pool ([`cols_per_task`]).
+    pub fn sgemm(
+        &self,
+        (m, n, k): (usize, usize, usize),
+        a: Operand<f32>,
+        b: Operand<f32>,
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        assert!(out.len() >= m * n, "output too small");
+        assert!(a.data.len() >= extent(m, k, a) && b.data.len() >= extent(k, n, b));
+        assert!(
+            bias.is_none_or(|bias| bias.len() == n),
+            "bias of the wrong length"
+        );
+        if m == 0 || n == 0 {
+            return;
+        }
+        if k == 0 {
+            out[..m * n].fill(0.0);
+        }
+        let per_task = cols_per_task(m, n);
+        let dst = OutPtr(out.as_mut_ptr());
+        (0..n.div_ceil(per_task)).into_par_iter().for_each(|t| {
+            let c0 = t * per_task;
+            let cols = per_task.min(n - c0);
+            let trans = |transposed| if transposed { TRANS } else { NO_TRANS };
+            let b = offset_cols(b, c0);
+            if k > 0 {
+                // SAFETY: MKL writes rows 0..m, columns c0..c0+cols of `out` (ldc = n), this
+                // task's alone; `a` and `b` are in bounds (checked above).
+                unsafe {
+                    (self.sgemm)(
+                        ROW_MAJOR,
+                        trans(a.transposed),
+                        trans(b.transposed),
+                        m as i32,
+                        cols as i32,
+                        k as i32,
+                        1.0,
+                        a.data.as_ptr(),
+                        a.ld as i32,
+                        b.data.as_ptr(),
+                        b.ld as i32,
+                        0.0,
+                        dst.at(c0),
+                        n as i32,
+                    )
+                }
+            }
+            if let Some(bias) = bias {
+                for i in 0..m {
+                    // SAFETY: row i, columns c0..c0+cols belong to this task alone.
+                    let row = unsafe { std::slice::from_raw_parts_mut(dst.at(i * n + c0), cols) };
+                    row.iter_mut().zip(&bias[c0..]).for_each(|(v, b)| *v += b);
+                }
+            }
+        });
+    }
+
+    /// `out (m, n) = a (m, k) · b (k, n) + bias`, accumulated in f32 and rounded once to bf16;
+    /// `out` is row-major with `n` columns. The columns are split over the current rayon pool
+    /// ([`cols_per_task`]). Panics without a bf16 GEMM (see [`bf16`]).
+    pub fn gemm_bf16(
+        &self,
+        (m, n, k): (usize, usize, usize),
+        a: Operand<bf16>,
+        b: Operand<bf16>,
+        bias: Option<&[f32]>,
+        out: &mut [bf16],
+    ) {
+        let gemm = self.gemm_bf16.expect("MKL without a bf16 GEMM");
+        assert!(out.len() >= m * n, "output too small");
+        assert!(a.data.len() >= extent(m, k, a) && b.data.len() >= extent(k, n, b));
+        assert!(
+            bias.is_none_or(|bias| bias.len() == n),
+            "bias of the wrong length"
+        );
+        if m == 0 || n == 0 {
+            return;
+        }
+        let per_task = if m <= FEW_ROWS {
+            COLS_PER_SMALL_TASK
+        } else {
+            n.div_ceil(rayon::current_num_threads().max(1))
+                .next_multiple_of(64)
+        };
+        let dst = OutPtr(out.as_mut_ptr());
+        (0..n.div_ceil(per_task)).into_par_iter().for_each(|t| {
+            let c0 = t * per_task;
+            let cols = per_task.min(n - c0);
+            SCRATCH.with_borrow_mut(|tile| {
+                // Grown, never cleared: with beta = 0 MKL writes every element without reading.
+                if tile.len() < m * cols {
+                    tile.resize(m * cols, 0.0);
+                }
+                let tile = &mut tile[..m * cols];
+                if k > 0 {
+                    // SAFETY: `tile` holds m × cols; `b` from column c0 stays in bounds.
+                    unsafe { call_bf16(gemm, m, cols, k, a, offset_cols(b, c0), tile.as_mut_ptr()) }
+                } else {
+                    tile.fill(0.0);
+                }
+                for (i, row) in tile.chunks(cols).enumerate() {
+                    // SAFETY: row i, columns c0..c0+cols of `out` belong to this task alone.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(dst.at(i * n + c0), cols) };
+                    match bias {
+                        Some(bias) => {
+                            for ((d, &v), &b) in dst.iter_mut().zip(row).zip(&bias[c0..]) {
+                                *d = bf16::from_f32(v + b);
+                            }
+                        }
+                        None => {
+                            for (d, &v) in dst.iter_mut().zip(row) {
+                                *d = bf16::from_f32(v);
+                            }
+                        }
+                    }
+                }
+            })
+        });
+    }
+}
+
+/// One bf16 MKL call on raw parts, into a tile of `n` columns.
+unsafe fn call_bf16(
+    gemm: GemmBf16,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Operand<bf16>,
+    b: Operand<bf16>,
+    c: *mut f32,
+) {
+    let trans = |transposed| if transposed { TRANS } else { NO_TRANS };
+    gemm(
+        ROW_MAJOR,
+        trans(a.transposed),
+        trans(b.transposed),
+        m as i32,
+        n as i32,
+        k as i32,
+        1.0,
+        a.data.as_ptr().cast(),
+        a.ld as i32,
+        b.data.as_ptr().cast(),
+        b.ld as i32,
+        0.0,
+        c,
+        n as i32,
+    )
+}
+
+/// Elements an operand of `rows × cols` spans.
+fn extent<T>(rows: usize, cols: usize, o: Operand<T>) -> usize {
+    let (stored_rows, stored_cols) = if o.transposed {
+        (cols, rows)
+    } else {
+        (rows, cols)
+    };
+    if stored_rows == 0 {
+        0
+    } else {
+        (stored_rows - 1) * o.ld + stored_cols
+    }
+}
+
+/// The operand from its column `c` on.
+fn offset_cols<T>(o: Operand<'_, T>, c: usize) -> Operand<'_, T> {
+    let at = if o.transposed { c * o.ld } else { c };
+    Operand {
+        data: &o.data[at..],
+        ..o
+    }
+}
+
+fn enabled_here() -> bool {
+    !CANDLE_ONLY.get()
+}
+
+/// Whether bf16 products of `t` run through MKL: a bf16 CPU tensor, native bf16 here.
+pub fn handles_bf16(t: &Tensor) -> bool {
+    t.dtype() == DType::BF16
+        && matches!(t.device(), Device::Cpu)
+        && enabled_here()
+        && bf16().is_ok()
+}
+
+/// Whether f32 products of `t` with `rows` rows run through MKL.
+fn handles_f32(t: &Tensor, rows: usize) -> bool {
+    t.dtype() == DType::F32
+        && matches!(t.device(), Device::Cpu)
+        && rows > F32_MIN_ROWS
+        && enabled_here()
+        && get().is_ok()
+}
+
+/// An element type MKL multiplies here.
+trait Elem: candle_core::WithDType + Send + Sync {
+    const ZERO: Self;
+    #[allow(clippy::too_many_arguments)]
+    fn product(
+        mkl: &Mkl,
+        dims: (usize, usize, usize),
+        a: Operand<Self>,
+        b: Operand<Self>,
+        bias: Option<&[f32]>,
+        out: &mut [Self],
+    );
+    /// `self · scale` as this type's own multiplication rounds it.
+    fn scaled(self, scale: f32) -> f32;
+    fn store(v: f32) -> Self;
+}
+
+impl Elem for f32 {
+    const ZERO: Self = 0.0;
+    fn product(
+        mkl: &Mkl,
+        dims: (usize, usize, usize),
+        a: Operand<f32>,
+        b: Operand<f32>,
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        mkl.sgemm(dims, a, b, bias, out)
+    }
+    fn scaled(self, scale: f32) -> f32 {
+        self * scale
+    }
+    fn store(v: f32) -> Self {
+        v
+    }
+}
+
+impl Elem for bf16 {
+    const ZERO: Self = bf16::ZERO;
+    fn product(
+        mkl: &Mkl,
+        dims: (usize, usize, usize),
+        a: Operand<bf16>,
+        b: Operand<bf16>,
+        bias: Option<&[f32]>,
+        out: &mut [bf16],
+    ) {
+        mkl.gemm_bf16(dims, a, b, bias, out)
+    }
+    fn scaled(self, scale: f32) -> f32 {
+        bf16::from_f32(self.to_f32() * scale).to_f32()
+    }
+    fn store(v: f32) -> Self {
+        bf16::from_f32(v)
+    }
+}
+
+/// Whether MKL takes the batched product `a · b` (see [`matmul`]): `Some(bf16?)`.
+fn takes_product(a: &Tensor, b: &Tensor) -> candle_core::Result<Option<bool>> {
+    let r = a.rank();
+    let same_batch = r >= 2
+        && b.rank() == r
+        && a.dims()[..r - 2] == b.dims()[..r - 2]
+        && a.dim(D::Minus1)? == b.dim(D::Minus2)?
+        && a.dtype() == b.dtype();
+    if !same_batch {
+        return Ok(None);
+    }
+    if handles_bf16(a) {
+        return Ok(Some(true));
+    }
+    Ok(handles_f32(a, a.dims()[r - 2]).then_some(false))
+}
+
+/// The batched product's values, row-major `(…, m, n)`.
+fn batched<T: Elem>(a: &Tensor, b: &Tensor) -> candle_core::Result<Vec<T>> {
+    let mkl = get().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+    let r = a.rank();
+    let (m, k, n) = (a.dims()[r - 2], a.dims()[r - 1], b.dims()[r - 1]);
+    let batch: usize = a.dims()[..r - 2].iter().product();
+    let (a_mat, a_t) = matrix_view(a)?;
+    let (b_mat, b_t) = matrix_view(b)?;
+    let (a_ld, b_ld) = (if a_t { m } else { k }, if b_t { k } else { n });
+    let mut c = vec![T::ZERO; batch * m * n];
+    with_slice::<T, _>(&a_mat, |a_all| {
+        with_slice::<T, _>(&b_mat, |b_all| {
+            c.par_chunks_mut((m * n).max(1))
+                .enumerate()
+                .for_each(|(i, c)| {
+                    let a = Operand {
+                        data: &a_all[i * m * k..(i + 1) * m * k],
+                        transposed: a_t,
+                        ld: a_ld,
+                    };
+                    let b = Operand {
+                        data: &b_all[i * k * n..(i + 1) * k * n],
+                        transposed: b_t,
+                        ld: b_ld,
+                    };
+                    T::product(mkl, (m, n, k), a, b, None, c);
+                })
+        })
+    })??;
+    Ok(c)
+}
+
+fn product_shape(a: &Tensor, b: &Tensor) -> Vec<usize> {
+    let mut shape = a.dims().to_vec();
+    let r = shape.len();
+    shape[r - 1] = b.dims()[r - 1];
+    shape
+}
+
+/// `a (…, m, k) · b (…, k, n)`: through MKL for bf16 ([`handles_bf16`]) and for f32 with more
+/// than [`F32_MIN_ROWS`] rows when both have the same leading dimensions, else candle's
+/// `matmul`.
+pub fn matmul(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    let shape = product_shape(a, b);
+    match takes_product(a, b)? {
+        Some(true) => Tensor::from_vec(batched::<bf16>(a, b)?, shape, &Device::Cpu),
+        Some(false) => Tensor::from_vec(batched::<f32>(a, b)?, shape, &Device::Cpu),
+        None => a.matmul(b),
+    }
+}
+
+/// Whether [`attention_probs`] takes these queries `(…, rows, hd)` (so a caller prepares a
+/// mask for it only then).
+pub fn takes_attention(q: &Tensor) -> bool {
+    let rows = q.dims().iter().rev().nth(1).copied().unwrap_or(0);
+    handles_bf16(q) || handles_f32(q, rows)
+}
+
+/// Additive f32 mask rows for [`attention_probs`]: `row_of(r)` names the row of `values` (each
+/// the length of a score row) that score row `r` takes.
+#[derive(Clone, Copy)]
+pub struct RowMask<'a> {
+    pub values: &'a [f32],
+    pub row_of: &'a (dyn Fn(usize) -> usize + Sync),
+}
+
+/// `softmax(q · kᵀ · scale + mask)` over the keys, in f32, stored in `q`'s dtype: what
+/// `(q.matmul(kt) * scale).to_dtype(f32) + mask → softmax → to_dtype(q's)` computes (as
+/// transformers' eager attention does), with the softmax done in place on the product: one
+/// buffer instead of four (a full-attention vision block's scores are hundreds of MB, each
+/// page-faulted anew). `None` when MKL does not take the product ([`matmul`]).
+pub fn attention_probs(
+    q: &Tensor,
+    kt: &Tensor,
+    scale: f64,
+    mask: Option<RowMask>,
+) -> candle_core::Result<Option<Tensor>> {
+    let shape = product_shape(q, kt);
+    let cols = *shape.last().unwrap_or(&0);
+    Ok(match takes_product(q, kt)? {
+        Some(true) => {
+            let mut c = batched::<bf16>(q, kt)?;
+            softmax_rows(&mut c, cols, scale as f32, mask);
+            Some(Tensor::from_vec(c, shape, &Device::Cpu)?)
+        }
+        Some(false) => {
+            let mut c = batched::<f32>(q, kt)?;
+            softmax_rows(&mut c, cols, scale as f32, mask);
+            Some(Tensor::from_vec(c, shape, &Device::Cpu)?)
+        }
+        None => None,
+    })
+}
+
+thread_local! {
+    /// Each thread's f32 copy of the score row it is normalising.
+    static ROW: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+fn softmax_rows<T: Elem>(c: &mut [T], cols: usize, scale: f32, mask: Option<RowMask>) {
+    c.par_chunks_mut(cols.max(1))
+        .enumerate()
+        .for_each(|(r, row)| {
+            let mask = mask.map(|m| &m.values[(m.row_of)(r) * cols..][..cols]);
+            ROW.with_borrow_mut(|x| softmax_row(row, scale, mask, x))
+        });
+}
+
+fn softmax_row<T: Elem>(row: &mut [T], scale: f32, mask: Option<&[f32]>, x: &mut Vec<f32>) {
+    x.clear();
+    x.extend(row.iter().map(|&v| v.scaled(scale)));
+    if let Some(mask) = mask {
+        x.iter_mut().zip(mask).for_each(|(x, m)| *x += m);
+    }
+    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if max == f32::NEG_INFINITY {
+        // Every key masked: candle's softmax gives NaN here too; the row is never read.
+        row.iter_mut().for_each(|v| *v = T::store(f32::NAN));
+        return;
+    }
+    let mut sum = 0f32;
+    for v in x.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    for (o, v) in row.iter_mut().zip(x.iter()) {
+        *o = T::store(v / sum);
+    }
+}
+
+/// Whether [`linear`] takes `x` through MKL: bf16 ([`handles_bf16`]), or f32 with more than
+/// [`F32_MIN_ROWS`] rows.
+pub fn takes_linear(x: &Tensor, w: &Tensor) -> bool {
+    let rows = x.elem_count() / x.dim(D::Minus1).unwrap_or(1).max(1);
+    (handles_bf16(x) && w.dtype() == DType::BF16)
+        || (handles_f32(x, rows) && w.dtype() == DType::F32)
+}
+
+/// `x (…, k) · wᵀ + bias` for a weight `w (n, k)`, through MKL (see [`takes_linear`]). In bf16
+/// the bias is added in f32 before the one rounding, as PyTorch's fused `addmm` does.
+pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> candle_core::Result<Tensor> {
+    let (n, k) = w.dims2()?;
+    let mut shape = x.dims().to_vec();
+    let last = shape.len() - 1;
+    if shape[last] != k || x.dtype() != w.dtype() {
+        candle_core::bail!(
+            "linear layer of input size {k} ({:?}) got rows of {} ({:?})",
+            w.dtype(),
+            shape[last],
+            x.dtype()
+        );
+    }
+    let m = x.elem_count() / k.max(1);
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    let bias = bias
+        .map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>())
+        .transpose()?;
+    if bias.as_ref().is_some_and(|b| b.len() != n) {
+        candle_core::bail!("bias of the wrong length for {n} outputs");
+    }
+    shape[last] = n;
+    fn product<T: Elem>(
+        x: &Tensor,
+        w: &Tensor,
+        (m, n, k): (usize, usize, usize),
+        bias: Option<&[f32]>,
+        shape: Vec<usize>,
+    ) -> candle_core::Result<Tensor> {
+        let mkl = get().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let mut c = vec![T::ZERO; m * n];
+        with_slice::<T, _>(x, |xs| {
+            with_slice::<T, _>(w, |ws| {
+                let a = Operand {
+                    data: xs,
+                    transposed: false,
+                    ld: k,
+                };
+                let b = Operand {
+                    data: ws,
+                    transposed: true,
+                    ld: k,
+                };
+                T::product(mkl, (m, n, k), a, b, bias, &mut c);
+            })
+        })??;
+        Tensor::from_vec(c, shape, &Device::Cpu)
+    }
+    match x.dtype() {
+        DType::BF16 => product::<bf16>(&x, &w, (m, n, k), bias.as_deref(), shape),
+        _ => product::<f32>(&x, &w, (m, n, k), bias.as_deref(), shape),
+    }
+}
+
+/// `t` as stored matrices: itself when contiguous, its transpose (flag set) when that is
+/// contiguous (as `k.t()` of a contiguous `k`), else a contiguous copy.
+fn matrix_view(t: &Tensor) -> candle_core::Result<(Tensor, bool)> {
+    if t.is_contiguous() {
+        return Ok((t.clone(), false));
+    }
+    let swapped = t.transpose(D::Minus1, D::Minus2)?;
+    if swapped.is_contiguous() {
+        return Ok((swapped, true));
+    }
+    Ok((t.contiguous()?, false))
+}
+
+/// Runs `f` on the contiguous values of a CPU tensor, without copying them.
+fn with_slice<T: candle_core::WithDType, R>(
+    t: &Tensor,
+    f: impl FnOnce(&[T]) -> R,
+) -> candle_core::Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else {
+        candle_core::bail!("not a CPU tensor");
+    };
+    let all = cpu.as_slice::<T>()?;
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(f(&all[start..end])),
+        None => candle_core::bail!("tensor is not contiguous"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, seed: usize) -> Vec<bf16> {
+        (0..n)
+            .map(|i| bf16::from_f32(((i * 2654435761 + seed * 131) % 1000) as f32 / 500.0 - 1.0))
+            .collect()
+    }
+
+    /// Plain f32 sums of the bf16 values: MKL accumulates in f32, so only the order differs.
+    fn reference(m: usize, n: usize, k: usize, a: &[bf16], b: &[bf16], b_t: bool) -> Vec<f32> {
+        let mut c = vec![0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = (0..k)
+                    .map(|p| {
+                        let bv = if b_t { b[j * k + p] } else { b[p * n + j] };
+                        a[i * k + p].to_f32() * bv.to_f32()
+                    })
+                    .sum();
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn matches_f32_sums_in_every_split_and_layout() {
+        // Not a pass in disguise where MKL is missing: the CI fetches it (tools/fetch-mkl.sh)
+        // and sets LKALERT_REQUIRE_MKL, which fails these tests on a bf16 CPU without it.
+        if !mkl_or_skip() {
+            return;
+        }
+        let mkl = bf16().unwrap();
+        // Decoding shapes (small column tasks, n not a multiple of them), prompt shapes (one
+        // slice per thread) and an empty inner dimension.
+        for (m, n, k) in [
+            (1, 700, 96),
+            (3, 300, 130),
+            (150, 40, 64),
+            (257, 3, 17),
+            (40, 1000, 0),
+        ] {
+            let a = values(m * k, 1);
+            for b_t in [true, false] {
+                let b = values(k * n, 2);
+                let b_op = Operand {
+                    data: &b,
+                    transposed: b_t,
+                    ld: if b_t { k } else { n },
+                };
+                let a_op = Operand {
+                    data: &a,
+                    transposed: false,
+                    ld: k,
+                };
+                let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.01).collect();
+                let mut c = vec![bf16::NAN; m * n];
+                mkl.gemm_bf16((m, n, k), a_op, b_op, Some(&bias), &mut c);
+                let want = reference(m, n, k, &a, &b, b_t);
+                // Each sum rounded once to bf16: within one unit in the last place of the f32
+                // sum (the summation order differs from the reference's).
+                for (i, (got, want)) in c.iter().zip(&want).enumerate() {
+                    let want = want + bias[i % n];
+                    let ulp = bf16::from_f32(want.abs()).to_f32() / 128.0;
+                    assert!(
+                        (got.to_f32() - want).abs() <= ulp.max(1e-3),
+                        "m={m} n={n} k={k} b_t={b_t} at {i}: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// Native bf16 here; else `false` (skipped), or a failure where the CI required MKL.
+    fn mkl_or_skip() -> bool {
+        match bf16() {
+            Ok(_) => true,
+            Err(why) => {
+                assert!(
+                    std::env::var_os("LKALERT_REQUIRE_MKL").is_none() || !cpu_has_bf16(),
+                    "MKL was required: {why}"
+                );
+                eprintln!("skipped: {why}");
+                false
+            }
+        }
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a.to_dtype(DType::F32).unwrap() - b.to_dtype(DType::F32).unwrap()).unwrap();
+        d.abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
+    #[test]
+    fn f32_products_match_candle_and_can_be_left_to_it() -> candle_core::Result<()> {
+        if get().is_err() {
+            assert!(
+                std::env::var_os("LKALERT_REQUIRE_MKL").is_none(),
+                "MKL was required: {}",
+                get().err().unwrap_or_default()
+            );
+            return Ok(());
+        }
+        let dev = Device::Cpu;
+        let f = |n: usize, shape: &[usize], seed| {
+            let v: Vec<f32> = values(n, seed).iter().map(|v| v.to_f32()).collect();
+            Tensor::from_vec(v, shape, &dev)
+        };
+        let x = f(40 * 70, &[2, 20, 70], 1)?;
+        let w = f(130 * 70, &[130, 70], 2)?;
+        let bias = f(130, &[130], 3)?;
+        assert!(takes_linear(&x, &w));
+        let ours = linear(&x, &w, Some(&bias))?;
+        let theirs = x.broadcast_matmul(&w.t()?)?.broadcast_add(&bias)?;
+        assert!(
+            max_diff(&ours, &theirs) < 1e-4,
+            "{}",
+            max_diff(&ours, &theirs)
+        );
+        let q = f(3 * 20 * 16, &[3, 20, 16], 4)?;
+        let k = f(3 * 9 * 16, &[3, 9, 16], 5)?;
+        let ours = matmul(&q, &k.t()?)?;
+        let theirs = q.matmul(&k.t()?)?;
+        assert!(
+            max_diff(&ours, &theirs) < 1e-5,
+            "{}",
+            max_diff(&ours, &theirs)
+        );
+        // Few rows (decoding) and products left to candle by request do not go to MKL.
+        assert!(!takes_linear(&f(2 * 70, &[2, 70], 6)?, &w));
+        assert!(!with_candle_products(|| takes_linear(&x, &w)));
+        assert!(takes_linear(&x, &w));
+        Ok(())
+    }
+
+    /// The unfused ops of transformers' eager attention, in f32 for both dtypes.
+    fn unfused(q: &Tensor, kt: &Tensor, scale: f64, mask: Option<&Tensor>) -> Tensor {
+        let scores = (q.matmul(kt).unwrap() * scale)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+        let scores = match mask {
+            Some(m) => scores.broadcast_add(m).unwrap(),
+            None => scores,
+        };
+        candle_nn::ops::softmax_last_dim(&scores).unwrap()
+    }
+
+    #[test]
+    fn attention_probs_match_the_unfused_ops_in_both_dtypes() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let q32: Vec<f32> = values(2 * 3 * 12 * 16, 8)
+            .iter()
+            .map(|v| v.to_f32())
+            .collect();
+        let k32: Vec<f32> = values(2 * 3 * 37 * 16, 9)
+            .iter()
+            .map(|v| v.to_f32())
+            .collect();
+        let q32 = Tensor::from_vec(q32, (2, 3, 12, 16), &dev)?;
+        let k32 = Tensor::from_vec(k32, (2, 3, 37, 16), &dev)?;
+        // A mask per (batch, query row) broadcast over the heads.
+        let mask: Vec<f32> = (0..2 * 12 * 37)
+            .map(|i| if i % 5 == 0 { f32::NEG_INFINITY } else { 0.0 })
+            .collect();
+        let mask_t = Tensor::from_slice(&mask, (2, 1, 12, 37), &dev)?;
+        let row_of = |r: usize| (r / (3 * 12)) * 12 + r % 12;
+        let row_mask = RowMask {
+            values: &mask,
+            row_of: &row_of,
+        };
+        for (dtype, tolerance, available) in [
+            (DType::F32, 1e-6, get().is_ok()),
+            // A score's bf16 rounding may differ by one unit with the summation order (a few
+            // per cent of its probability), then one rounding of values below 1 (2^-9).
+            (DType::BF16, 1.0 / 128.0, bf16().is_ok()),
+        ] {
+            if !available {
+                continue;
+            }
+            let (q, k) = (q32.to_dtype(dtype)?, k32.to_dtype(dtype)?);
+            let kt = k.t()?;
+            for (ours, theirs) in [
+                (
+                    attention_probs(&q, &kt, 0.37, None)?,
+                    unfused(&q, &kt, 0.37, None),
+                ),
+                (
+                    attention_probs(&q, &kt, 0.37, Some(row_mask))?,
+                    unfused(&q, &kt, 0.37, Some(&mask_t)),
+                ),
+            ] {
+                let ours = ours.expect("MKL takes these products");
+                assert_eq!(ours.dtype(), dtype);
+                let d = max_diff(&ours, &theirs);
+                assert!(d <= tolerance, "{dtype:?}: {d}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn tensor_products_match_candle_for_plain_and_transposed_operands() -> candle_core::Result<()> {
+        if !mkl_or_skip() {
+            return Ok(());
+        }
+        let dev = Device::Cpu;
+        let t = |n: usize, shape: &[usize], seed| Tensor::from_vec(values(n, seed), shape, &dev);
+        // Attention's q · kᵀ: k stored (b, h, l, d) and transposed as a view.
+        let q = t(2 * 3 * 5 * 16, &[2, 3, 5, 16], 1)?;
+        let k = t(2 * 3 * 7 * 16, &[2, 3, 7, 16], 2)?;
+        let ours = matmul(&q, &k.t()?)?;
+        let theirs = q
+            .to_dtype(DType::F32)?
+            .matmul(&k.to_dtype(DType::F32)?.t()?)?;
+        assert_eq!(ours.dims(), &[2, 3, 5, 7]);
+        assert_eq!(ours.dtype(), DType::BF16);
+        // One bf16 rounding of the f32 result: at most half a unit in the last place.
+        assert!(
+            max_diff(&ours, &theirs) < 0.04,
+            "{}",
+            max_diff(&ours, &theirs)
+        );
+        // probs · v, both plain.
+        let v = t(2 * 3 * 7 * 16, &[2, 3, 7, 16], 3)?;
+        let ours = matmul(&ours, &v)?;
+        let theirs = theirs
+            .to_dtype(DType::BF16)?
+            .to_dtype(DType::F32)?
+            .matmul(&v.to_dtype(DType::F32)?)?;
+        assert!(
+            max_diff(&ours, &theirs) < 0.1,
+            "{}",
+            max_diff(&ours, &theirs)
+        );
+        // A linear layer: x (1, 4, k) · wᵀ.
+        let x = t(4 * 33, &[1, 4, 33], 4)?;
+        let w = t(9 * 33, &[9, 33], 5)?;
+        let bias = t(9, &[9], 6)?;
+        let ours = linear(&x, &w, Some(&bias))?;
+        let theirs = x
+            .to_dtype(DType::F32)?
+            .broadcast_matmul(&w.to_dtype(DType::F32)?.t()?)?
+            .broadcast_add(&bias.to_dtype(DType::F32)?)?;
+        assert_eq!(ours.dims(), &[1, 4, 9]);
+        assert!(
+            max_diff(&ours, &theirs) < 0.05,
+            "{}",
+            max_diff(&ours, &theirs)
+        );
+        Ok(())
+    }
+}
