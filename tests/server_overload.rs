@@ -89,6 +89,54 @@ async fn work_that_would_miss_its_deadline_is_refused_at_once() {
     assert!(!run.contains(&Some("hopeless".into())), "{run:?}");
 }
 
+/// With a latency factor, a request with all the time in the world is still refused once it
+/// would wait more than that multiple of an idle service's time; one that would not is admitted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_latency_factor_refuses_long_waits_within_the_deadline() {
+    let config = ServerConfig {
+        max_latency_factor: 1.5,
+        degraded: lkalert::server::degraded::DegradedMode::Never,
+        ..one_worker()
+    };
+    let s = std::sync::Arc::new(TestServer::start(config).await);
+    let sample = &samples(CLIP, 1)[0];
+    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(300);
+    // The engine learns a batch's cost c from this one; its round trip is at least c.
+    let started = std::time::Instant::now();
+    let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
+    assert_eq!(r.status(), 200);
+    let round_trip = started.elapsed();
+    let send = |vehicle: &str| {
+        let s = std::sync::Arc::clone(&s);
+        let mut body = json_body(sample, vehicle);
+        body["deadline_ms"] = json!(60_000);
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+
+    // One batch running (held) for longer than c, so nothing of it is expected to remain.
+    s.controls.hold();
+    let running = send("running");
+    s.controls.wait_batches_started(2).await;
+    tokio::time::sleep(round_trip * 2).await;
+    // Nothing queued: expected in c, within 1.5 c: admitted.
+    let second = send("second");
+    wait_until(|| s.server.state.engine.queue_occupancy() == 1).await;
+    // One batch ahead: expected in 2 c, over 1.5 c: refused, though its deadline is a minute.
+    let mut body = json_body(sample, "third");
+    body["deadline_ms"] = json!(60_000);
+    let r = s.post_json("/v1/predict", &body).await;
+    let problem = expect_problem(r, 503, None).await;
+    assert_eq!(problem["type"], "urn:lkalert:problem:overloaded");
+    let detail = problem["detail"].as_str().unwrap();
+    assert!(detail.contains("latency target"), "{detail}");
+
+    s.controls.release();
+    assert_eq!(running.await.unwrap(), 200);
+    assert_eq!(second.await.unwrap(), 200);
+    let run = s.controls.vehicles_run.lock().unwrap().clone();
+    assert!(!run.contains(&Some("third".into())), "{run:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cost_learnt_too_high_does_not_refuse_for_good() {
     let s = TestServer::start(one_worker()).await;

@@ -50,6 +50,11 @@ pub struct ServerConfig {
     pub unready_before_close_ms: u64,
     /// `Retry-After` sent with 503 answers, s.
     pub retry_after_s: u64,
+    /// Admit a request to the model only when it is expected to be answered within this
+    /// multiple of what it would take on an idle service; 0 turns it off (the deadline alone
+    /// decides). Keeps latency short under overload, at the price of refusing (or answering
+    /// degraded) some requests in bursts below capacity.
+    pub max_latency_factor: f64,
     /// When a request that does not say may be answered by the CAN rule instead of the model.
     pub degraded: crate::server::degraded::DegradedMode,
     /// A vehicle's answers are averaged over this many ms of its frames (unless the pack says).
@@ -88,6 +93,7 @@ impl Default for ServerConfig {
             grace_period_s: 30,
             unready_before_close_ms: 2000,
             retry_after_s: 1,
+            max_latency_factor: 0.0,
             degraded: Default::default(),
             smoothing_window_ms: (crate::model::smoothing::DEFAULT_WINDOW_S * 1000.0) as u64,
             alert_off_margin: crate::model::smoothing::DEFAULT_OFF_MARGIN,
@@ -159,6 +165,12 @@ impl ServerConfig {
         }
         if self.vehicle_idle_s == 0 {
             bail!("config `vehicle_idle_s` must be at least 1");
+        }
+        let f = self.max_latency_factor;
+        if !f.is_finite() || !(f == 0.0 || f >= 1.0) {
+            bail!(
+                "config `max_latency_factor` = {f} must be 0 (off) or at least 1: no request is answered faster than on an idle service"
+            );
         }
         if self.unready_before_close_ms.saturating_mul(4) > self.grace_period_s.saturating_mul(1000)
         {
@@ -266,6 +278,10 @@ pub struct ConfigArgs {
     /// Retry-After of 503 answers, s.
     #[arg(long, env = "LKALERT_RETRY_AFTER_S")]
     pub retry_after_s: Option<u64>,
+    /// Admit to the model only requests expected within this multiple of an idle service's
+    /// latency; the rest get the CAN rule's answer or 503 (0: off, the deadline alone decides).
+    #[arg(long, env = "LKALERT_MAX_LATENCY_FACTOR")]
+    pub max_latency_factor: Option<f64>,
     /// When requests that do not say may get a degraded answer from the CAN rule.
     #[arg(long, env = "LKALERT_DEGRADED", value_enum)]
     pub degraded: Option<crate::server::degraded::DegradedMode>,
@@ -321,6 +337,7 @@ impl ConfigArgs {
             grace_period_s,
             unready_before_close_ms,
             retry_after_s,
+            max_latency_factor,
             degraded,
             smoothing_window_ms,
             alert_off_margin,
@@ -383,5 +400,24 @@ mod tests {
             ..ServerConfig::default()
         };
         assert!(cfg.validate().unwrap_err().to_string().contains("api_keys"));
+        for (factor, ok) in [
+            (0.0, true),
+            (1.0, true),
+            (2.5, true),
+            (0.5, false),
+            (f64::NAN, false),
+        ] {
+            let cfg = ServerConfig {
+                max_latency_factor: factor,
+                ..ServerConfig::default()
+            };
+            match cfg.validate() {
+                Ok(()) => assert!(ok, "{factor} accepted"),
+                Err(e) => {
+                    assert!(!ok, "{factor} refused: {e}");
+                    assert!(e.to_string().contains("max_latency_factor"));
+                }
+            }
+        }
     }
 }

@@ -68,6 +68,10 @@ impl AppState {
             config.workers,
             config.queue_capacity,
             policy,
+            engine::AdmissionPolicy {
+                latency_factor: (config.max_latency_factor > 0.0)
+                    .then_some(config.max_latency_factor),
+            },
             Arc::clone(&metrics),
         )
         .context("starting the model workers")?;

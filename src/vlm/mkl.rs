@@ -123,10 +123,20 @@ thread_local! {
 /// Runs `f` with every product on this thread left to candle, as where MKL is missing (the
 /// tests check both paths in one process).
 pub fn with_candle_products<R>(f: impl FnOnce() -> R) -> R {
-    let before = CANDLE_ONLY.replace(true);
-    let out = f();
-    CANDLE_ONLY.set(before);
-    out
+    /// Puts the thread's setting back however `f` ends (a failed test's panic included).
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            CANDLE_ONLY.set(self.0);
+        }
+    }
+    let _restore = Restore(CANDLE_ONLY.replace(true));
+    f()
+}
+
+/// A dimension as MKL's 32-bit (LP64) interface takes it.
+fn int(x: usize) -> i32 {
+    i32::try_from(x).expect("matrix dimension beyond MKL's 32-bit interface")
 }
 
 /// Whether the CPU has bf16 dot-product instructions (AVX512_BF16; AMX-BF16 machines have it
@@ -267,17 +277,17 @@ impl Mkl {
                         ROW_MAJOR,
                         trans(a.transposed),
                         trans(b.transposed),
-                        m as i32,
-                        cols as i32,
-                        k as i32,
+                        int(m),
+                        int(cols),
+                        int(k),
                         1.0,
                         a.data.as_ptr(),
-                        a.ld as i32,
+                        int(a.ld),
                         b.data.as_ptr(),
-                        b.ld as i32,
+                        int(b.ld),
                         0.0,
                         dst.at(c0),
-                        n as i32,
+                        int(n),
                     )
                 }
             }
@@ -370,17 +380,17 @@ unsafe fn call_bf16(
         ROW_MAJOR,
         trans(a.transposed),
         trans(b.transposed),
-        m as i32,
-        n as i32,
-        k as i32,
+        int(m),
+        int(n),
+        int(k),
         1.0,
         a.data.as_ptr().cast(),
-        a.ld as i32,
+        int(a.ld),
         b.data.as_ptr().cast(),
-        b.ld as i32,
+        int(b.ld),
         0.0,
         c,
-        n as i32,
+        int(n),
     )
 }
 

@@ -55,7 +55,16 @@ pub(super) fn reserve(state: &AppState, slots: usize, deadline: Instant) -> Resu
         Refused::WouldMiss(miss) => ApiError::Overloaded {
             retry_after_s: secs(miss.retry_after),
             expected_ms: ms(miss.expected),
-            budget_ms: ms(deadline.saturating_duration_since(Instant::now())),
+            limit_ms: ms(if miss.latency_target {
+                miss.limit
+            } else {
+                deadline.saturating_duration_since(Instant::now())
+            }),
+            limit: if miss.latency_target {
+                "the service's latency target"
+            } else {
+                "the deadline"
+            },
         },
     })
 }

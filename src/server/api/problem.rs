@@ -73,11 +73,13 @@ pub enum ApiError {
     QueueFull { retry_after_s: u64 },
     #[error("the service is shutting down")]
     ShuttingDown { retry_after_s: u64 },
-    #[error("the answer is expected in {expected_ms} ms, after the deadline in {budget_ms} ms: refused now rather than answered late")]
+    #[error("the answer is expected in {expected_ms} ms, past {limit} ({limit_ms} ms): refused now rather than answered late")]
     Overloaded {
         retry_after_s: u64,
         expected_ms: u64,
-        budget_ms: u64,
+        limit_ms: u64,
+        /// "the deadline" or "the service's latency target".
+        limit: &'static str,
     },
     #[error("no model worker is alive")]
     NoWorkers { retry_after_s: u64 },
@@ -190,7 +192,7 @@ impl ApiError {
             ApiError::MethodNotAllowed => ("method-not-allowed", "Method not allowed"),
             ApiError::QueueFull { .. } => ("queue-full", "The queue is full"),
             ApiError::ShuttingDown { .. } => ("shutting-down", "The service is shutting down"),
-            ApiError::Overloaded { .. } => ("overloaded", "The answer would miss the deadline"),
+            ApiError::Overloaded { .. } => ("overloaded", "The answer would come too late"),
             ApiError::NoWorkers { .. } => ("no-workers", "No model worker is alive"),
             ApiError::BodyBudget { .. } => ("body-budget", "Too many bodies in flight"),
             ApiError::DeadlineExceeded => ("deadline-exceeded", "Deadline exceeded"),

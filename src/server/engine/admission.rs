@@ -2,6 +2,12 @@
 //! refused at once (503 with a `Retry-After` from the backlog), before its frame is decoded,
 //! instead of waiting in the queue for a 504 while it delays the work behind it.
 //!
+//! A second, optional limit keeps latency short under sustained overload: with a latency factor
+//! `f`, a request is admitted only when it is expected to be answered within `f` times what it
+//! would take on an idle engine ([`AdmissionPolicy`]); without it, the queue may grow up to
+//! what still finishes by each deadline, and under overload every accepted answer then comes
+//! close to its deadline.
+//!
 //! The estimate places a request behind everything queued now. The queue is earliest deadline
 //! first, so later arrivals with nearer deadlines can still pass a request that had slack; if
 //! that makes it late, the batcher answers it 504 without running it. The estimate is a mean,
@@ -15,6 +21,13 @@ use super::cost::CostModel;
 /// admitting right up to the deadline would turn every slower-than-average batch into 504s
 /// for the requests admitted last.
 pub const BUDGET_SHARE: f64 = 0.8;
+
+/// Limits on admission besides the deadline.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AdmissionPolicy {
+    /// Admit only what is expected within this multiple of an idle engine's time for it.
+    pub latency_factor: Option<f64>,
+}
 
 /// What is ahead of a new request.
 #[derive(Debug, Clone, Default)]
@@ -32,6 +45,10 @@ pub struct Backlog {
 pub struct WouldMiss {
     /// When the request's last item would be answered.
     pub expected: Duration,
+    /// The limit it would pass: the deadline's share, or the latency target.
+    pub limit: Duration,
+    /// Whether that limit is the latency target (else the deadline).
+    pub latency_target: bool,
     /// When the backlog ahead of it should have cleared.
     pub retry_after: Duration,
 }
@@ -67,11 +84,30 @@ impl Backlog {
         self.wait_before(self.queued, cost).0
     }
 
+    /// The expected time of `slots` items on an idle engine: their own batches, spread over
+    /// the workers.
+    pub fn idle_latency(&self, slots: usize, cost: &CostModel) -> Duration {
+        let max = self.max_batch_size.max(1);
+        let slots = slots.max(1);
+        if slots <= max {
+            return cost.batch_cost(slots).unwrap_or_default();
+        }
+        let rounds = slots.div_ceil(max).div_ceil(self.workers.max(1));
+        cost.batch_cost(max).unwrap_or_default() * rounds as u32
+    }
+
     /// Admits `slots` items that must be answered within `budget` (expected to finish within
-    /// [`BUDGET_SHARE`] of it), or says when they would be. An idle engine always admits: its estimate may be stale, and only running work can
+    /// [`BUDGET_SHARE`] of it, and within the policy's latency target), or says when they would
+    /// be. An idle engine always admits: its estimate may be stale, and only running work can
     /// correct it (so a cost once learnt too high cannot refuse everything for good). Before
     /// any batch has run there is no estimate, and everything is admitted.
-    pub fn admit(&self, slots: usize, budget: Duration, cost: &CostModel) -> Result<(), WouldMiss> {
+    pub fn admit(
+        &self,
+        slots: usize,
+        budget: Duration,
+        policy: AdmissionPolicy,
+        cost: &CostModel,
+    ) -> Result<(), WouldMiss> {
         let idle = self.queued == 0 && self.running.is_empty();
         if idle || cost.batch_cost(1).is_none() {
             return Ok(());
@@ -79,11 +115,21 @@ impl Backlog {
         let last = self.queued + slots.max(1) - 1;
         let (wait, own_batch) = self.wait_before(last, cost);
         let expected = wait + cost.batch_cost_f(own_batch).unwrap_or_default();
-        if expected <= budget.mul_f64(BUDGET_SHARE) {
+        let by_deadline = budget.mul_f64(BUDGET_SHARE);
+        let target = policy
+            .latency_factor
+            .map(|f| self.idle_latency(slots, cost).mul_f64(f));
+        let (limit, latency_target) = match target {
+            Some(target) if target < by_deadline => (target, true),
+            _ => (by_deadline, false),
+        };
+        if expected <= limit {
             return Ok(());
         }
         Err(WouldMiss {
             expected,
+            limit,
+            latency_target,
             retry_after: self.retry_after(cost),
         })
     }
@@ -114,19 +160,25 @@ mod tests {
         }
     }
 
+    const NONE: AdmissionPolicy = AdmissionPolicy {
+        latency_factor: None,
+    };
+
     fn close(a: Duration, b_s: f64) -> bool {
         (a.as_secs_f64() - b_s).abs() < 1e-6
     }
 
     #[test]
     fn an_idle_engine_admits_even_a_hopeless_budget() {
-        assert!(backlog(0, vec![]).admit(1, Duration::ZERO, &cost()).is_ok());
+        assert!(backlog(0, vec![])
+            .admit(1, Duration::ZERO, NONE, &cost())
+            .is_ok());
     }
 
     #[test]
     fn nothing_learnt_admits_everything() {
         let b = backlog(60, vec![(4, Duration::ZERO)]);
-        assert!(b.admit(1, Duration::ZERO, &CostModel::new()).is_ok());
+        assert!(b.admit(1, Duration::ZERO, NONE, &CostModel::new()).is_ok());
     }
 
     #[test]
@@ -136,15 +188,15 @@ mod tests {
         // of 4 (3 s) ahead, then our batch, which later arrivals fill to the usual 4 (3 s):
         // done in 8 s.
         let b = backlog(5, vec![(4, Duration::from_secs(1))]);
-        let err = b.admit(1, Duration::from_secs(2), &c).unwrap_err();
+        let err = b.admit(1, Duration::from_secs(2), NONE, &c).unwrap_err();
         assert!(close(err.expected, 8.0), "{err:?}");
         // The backlog (2 s running + 5 queued: one full batch, 3 s) clears in 5 s.
         assert!(close(err.retry_after, 5.0), "{err:?}");
         // Admitted once the expected finish fits the budget's share.
         assert!(b
-            .admit(1, Duration::from_secs_f64(8.0 / BUDGET_SHARE), &c)
+            .admit(1, Duration::from_secs_f64(8.0 / BUDGET_SHARE), NONE, &c)
             .is_ok());
-        assert!(b.admit(1, Duration::from_secs(8), &c).is_err());
+        assert!(b.admit(1, Duration::from_secs(8), NONE, &c).is_err());
     }
 
     #[test]
@@ -153,7 +205,7 @@ mod tests {
         let b = backlog(0, vec![(1, Duration::ZERO)]);
         // 1.5 s running, then 4 of our 6 items (3 s), then the other 2 in a batch that fills
         // to the usual 4 (3 s).
-        let err = b.admit(6, Duration::from_secs(5), &c).unwrap_err();
+        let err = b.admit(6, Duration::from_secs(5), NONE, &c).unwrap_err();
         assert!(close(err.expected, 7.5), "{err:?}");
     }
 
@@ -165,7 +217,7 @@ mod tests {
             m.observe(1, Duration::from_secs_f64(1.5));
         }
         let err = backlog(5, vec![])
-            .admit(1, Duration::from_secs(1), &m)
+            .admit(1, Duration::from_secs(1), NONE, &m)
             .unwrap_err();
         assert!(close(err.expected, 5.0 * 1.5 + 1.5), "{err:?}");
     }
@@ -176,7 +228,47 @@ mod tests {
         let mut b = backlog(8, vec![]);
         b.workers = 2;
         // Two full batches (6 s of work) over two workers, then our batch (3 s).
-        let err = b.admit(1, Duration::from_secs(1), &c).unwrap_err();
+        let err = b.admit(1, Duration::from_secs(1), NONE, &c).unwrap_err();
         assert!(close(err.expected, 6.0), "{err:?}");
+    }
+
+    #[test]
+    fn a_latency_factor_refuses_long_waits_well_before_the_deadline() {
+        let c = cost(); // batches of 4 take 3 s: an idle engine answers one request in 1.5 s
+        let policy = AdmissionPolicy {
+            latency_factor: Some(2.0),
+        };
+        let minute = Duration::from_secs(60);
+        // Behind a batch of 4 with 1 s to go: 1 s + our batch (3 s at the usual size of 4)
+        // = 4 s > 2 × 1.5 s.
+        let b = backlog(0, vec![(4, Duration::from_secs(2))]);
+        let err = b.admit(1, minute, policy, &c).unwrap_err();
+        assert!(err.latency_target, "{err:?}");
+        assert!(close(err.limit, 3.0) && close(err.expected, 4.0), "{err:?}");
+        // Without the factor the deadline alone decides, and a minute is plenty.
+        assert!(b.admit(1, minute, NONE, &c).is_ok());
+        // A looser factor admits it; an idle engine admits whatever the factor.
+        let loose = AdmissionPolicy {
+            latency_factor: Some(3.0),
+        };
+        assert!(b.admit(1, minute, loose, &c).is_ok());
+        assert!(backlog(0, vec![]).admit(1, minute, policy, &c).is_ok());
+        // When the deadline is the tighter limit, it is the one named.
+        let err = b.admit(1, Duration::from_secs(2), policy, &c).unwrap_err();
+        assert!(
+            !err.latency_target && close(err.limit, 2.0 * BUDGET_SHARE),
+            "{err:?}"
+        );
+    }
+
+    #[test]
+    fn an_idle_engine_runs_a_large_request_in_rounds_of_full_batches() {
+        let c = cost();
+        let mut b = backlog(0, vec![]);
+        assert!(close(b.idle_latency(3, &c), 2.5));
+        // 10 items: three batches of up to 4 (3 s each) on one worker, two rounds on two.
+        assert!(close(b.idle_latency(10, &c), 9.0));
+        b.workers = 2;
+        assert!(close(b.idle_latency(10, &c), 6.0));
     }
 }

@@ -1,7 +1,7 @@
 //! The engine: a bounded queue in front of a pool of model workers, with a dynamic batcher.
 //!
 //! request → [`Engine::reserve`] (503 when full, when no worker is alive, or when the expected
-//! wait would miss the deadline; before any frame decoding) → decode/validate →
+//! wait would miss the deadline or the latency target; before any frame decoding) → decode/validate →
 //! [`Engine::submit`] → a worker pops the earliest-deadline jobs, up to `max_batch_size` or
 //! until the gather window closes → expired jobs are answered 504, abandoned ones dropped →
 //! the pipeline runs the batch (a failed batch again item by item).
@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
-pub use admission::{Backlog, WouldMiss};
+pub use admission::{AdmissionPolicy, Backlog, WouldMiss};
 pub use cost::CostModel;
 pub use job::{JobError, JobOutput, JobResult, Settle};
 pub use queue::Reservation;
@@ -46,6 +46,7 @@ use worker::WorkerPool;
 pub struct Engine {
     queue: Arc<JobQueue<Job>>,
     pool: Arc<WorkerPool>,
+    admission: AdmissionPolicy,
 }
 
 /// A place in the queue held by a request that is still being decoded.
@@ -57,6 +58,7 @@ impl Engine {
         workers: usize,
         queue_capacity: usize,
         policy: BatchPolicy,
+        admission: AdmissionPolicy,
         metrics: Arc<Metrics>,
     ) -> anyhow::Result<Self> {
         let queue = JobQueue::with_gauge(queue_capacity, Some(metrics.queue_depth.clone()));
@@ -67,7 +69,11 @@ impl Engine {
             Arc::clone(&metrics),
             policy,
         )?;
-        Ok(Engine { queue, pool })
+        Ok(Engine {
+            queue,
+            pool,
+            admission,
+        })
     }
 
     /// Reserves `slots` places for items that must be answered by `deadline`.
@@ -81,7 +87,7 @@ impl Engine {
         let backlog = self.pool.backlog(self.queue.occupancy());
         let budget = deadline.saturating_duration_since(Instant::now());
         backlog
-            .admit(slots, budget, self.pool.cost())
+            .admit(slots, budget, self.admission, self.pool.cost())
             .map_err(Refused::WouldMiss)?;
         let slot = self.queue.try_reserve(slots).map_err(|e| match e {
             queue::Refused::Closed => Refused::Closed,
