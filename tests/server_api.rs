@@ -441,6 +441,12 @@ async fn bad_input_gets_a_problem_naming_the_field() {
         .post_json("/v1/predict/batch", &json!({"items": [zero]}))
         .await;
     expect_problem(r, 422, Some("items[0].options.max_new_tokens")).await;
+    let mut empty = good.clone();
+    empty["frame"] = json!("");
+    let r = s
+        .post_json("/v1/predict/batch", &json!({"items": [good.clone(), empty]}))
+        .await;
+    expect_problem(r, 422, Some("items[1].frame")).await;
 
     // Unknown route and method.
     expect_problem(

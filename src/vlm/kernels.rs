@@ -10,17 +10,25 @@ use rayon::prelude::*;
 /// Output rows per parallel task: enough work to amortise the task, small enough to balance.
 const ROWS_PER_TASK: usize = 64;
 
-/// Runs `f` on the contiguous f32 values of a CPU tensor, without copying them.
-pub fn with_cpu_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+/// Runs `f` on the contiguous values of a CPU tensor, without copying them.
+pub fn with_cpu_slice<T: candle_core::WithDType, R>(
+    t: &Tensor,
+    f: impl FnOnce(&[T]) -> R,
+) -> candle_core::Result<R> {
     let (storage, layout) = t.storage_and_layout();
     let Storage::Cpu(cpu) = &*storage else {
-        anyhow::bail!("not a CPU tensor");
+        candle_core::bail!("not a CPU tensor");
     };
-    let all = cpu.as_slice::<f32>()?;
+    let all = cpu.as_slice::<T>()?;
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(f(&all[start..end])),
-        None => anyhow::bail!("weight is not contiguous"),
+        None => candle_core::bail!("tensor is not contiguous"),
     }
+}
+
+/// [`with_cpu_slice`] for f32.
+pub fn with_cpu_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    Ok(with_cpu_slice(t, f)?)
 }
 
 /// `y (m, n) = x (m, k) · wᵀ` for a row-major `w (n, k)`, each weight row read once.

@@ -18,9 +18,11 @@
 
 use std::sync::OnceLock;
 
-use candle_core::{DType, Device, Storage, Tensor, D};
+use candle_core::{DType, Device, Tensor, D};
 use half::bf16;
 use rayon::prelude::*;
+
+use super::kernels::with_cpu_slice as with_slice;
 
 const ROW_MAJOR: i32 = 101;
 const NO_TRANS: i32 = 111;
@@ -717,22 +719,6 @@ fn matrix_view(t: &Tensor) -> candle_core::Result<(Tensor, bool)> {
         return Ok((swapped, true));
     }
     Ok((t.contiguous()?, false))
-}
-
-/// Runs `f` on the contiguous values of a CPU tensor, without copying them.
-fn with_slice<T: candle_core::WithDType, R>(
-    t: &Tensor,
-    f: impl FnOnce(&[T]) -> R,
-) -> candle_core::Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let Storage::Cpu(cpu) = &*storage else {
-        candle_core::bail!("not a CPU tensor");
-    };
-    let all = cpu.as_slice::<T>()?;
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(f(&all[start..end])),
-        None => candle_core::bail!("tensor is not contiguous"),
-    }
 }
 
 #[cfg(test)]
