@@ -447,6 +447,12 @@ async fn bad_input_gets_a_problem_naming_the_field() {
         .post_json("/v1/predict/batch", &json!({"items": [good.clone(), empty]}))
         .await;
     expect_problem(r, 422, Some("items[1].frame")).await;
+    let mut huge = good.clone();
+    huge["deadline_ms"] = json!(1u64 << 63);
+    let r = s
+        .post_json("/v1/predict/batch", &json!({"items": [huge]}))
+        .await;
+    expect_problem(r, 422, Some("items[0].deadline_ms")).await;
 
     // Unknown route and method.
     expect_problem(

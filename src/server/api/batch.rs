@@ -35,7 +35,7 @@ type AppStateRef = State<Arc<AppState>>;
         (status = 401, description = "Missing or unknown API key", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "The body is over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Neither JSON nor multipart", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "No items, too many items, or an item that is not an object of the right shape (a field of the wrong type, a bound the schema states: an empty `frame`, `vehicle_id` over 128 characters, `deadline_ms` or `options.max_new_tokens` of 0)", body = Problem, content_type = "application/problem+json",
+        (status = 422, description = "No items, too many items, or an item that is not an object of the right shape (a field of the wrong type, a bound the schema states: an empty `frame`, `vehicle_id` over 128 characters, `deadline_ms` or `options.max_new_tokens` of 0, `deadline_ms` beyond int64)", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:invalid-field", "title": "A field is invalid", "status": 422, "detail": "40 items; at most 32 per call", "field": "items", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
         (status = 503, description = "The queue cannot take all items, or the service is shutting down", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
@@ -54,7 +54,7 @@ pub async fn predict_batch(
 }
 
 /// The bounds the OpenAPI schema itself states for an item (a non-empty `frame`, `vehicle_id`
-/// ≤ 128 characters, `deadline_ms` and `options.max_new_tokens` ≥ 1): an item outside them is a
+/// ≤ 128 characters, `deadline_ms` from 1 to the int64 maximum, `options.max_new_tokens` ≥ 1): an item outside them is a
 /// malformed call, refused whole like any other shape error. Bounds the schema cannot state
 /// (the server's limits, decodable frames) are the item's own 422 inside the answer.
 fn schema_bounds(
@@ -67,8 +67,16 @@ fn schema_bounds(
         return Err(ApiError::invalid("frame", "the frame is empty"));
     }
     check_vehicle_id(vehicle_id)?;
-    if deadline_ms == Some(0) {
-        return Err(ApiError::invalid("deadline_ms", "must be at least 1"));
+    match deadline_ms {
+        Some(0) => return Err(ApiError::invalid("deadline_ms", "must be at least 1")),
+        // The schema's `int64`.
+        Some(ms) if ms > i64::MAX as u64 => {
+            return Err(ApiError::invalid(
+                "deadline_ms",
+                format!("must be at most {} (int64)", i64::MAX),
+            ))
+        }
+        _ => {}
     }
     if options.as_ref().and_then(|o| o.max_new_tokens) == Some(0) {
         return Err(ApiError::invalid(
