@@ -444,7 +444,10 @@ async fn bad_input_gets_a_problem_naming_the_field() {
     let mut empty = good.clone();
     empty["frame"] = json!("");
     let r = s
-        .post_json("/v1/predict/batch", &json!({"items": [good.clone(), empty]}))
+        .post_json(
+            "/v1/predict/batch",
+            &json!({"items": [good.clone(), empty]}),
+        )
         .await;
     expect_problem(r, 422, Some("items[1].frame")).await;
     let mut huge = good.clone();

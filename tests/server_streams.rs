@@ -45,7 +45,7 @@ async fn the_newest_frame_of_a_vehicle_wins() {
     let blocker = send(frame(sample, "other", 1.0));
     s.controls.wait_batches_started(1).await;
     let old = send(frame(sample, "v", 1.0));
-    wait_until(|| s.server.state.engine.queue_occupancy() == 1).await;
+    wait_until(|| s.server.state.engine.queue_depth() == 1).await;
     // A newer frame of "v": the queued one is answered at once, never computed.
     let new = send(frame(sample, "v", 1.5));
     let (status, problem) = old.await.unwrap();
@@ -158,13 +158,13 @@ async fn a_replacing_frame_keeps_its_vehicles_place_in_line() {
     let blocker = send(frame(sample, "blocker", 1.0));
     s.controls.wait_batches_started(1).await;
     let first = send(frame(sample, "v", 1.0));
-    wait_until(|| s.server.state.engine.queue_occupancy() == 1).await;
+    wait_until(|| s.server.state.engine.queue_depth() == 1).await;
     let other = send(frame(sample, "w", 1.0));
-    wait_until(|| s.server.state.engine.queue_occupancy() == 2).await;
+    wait_until(|| s.server.state.engine.queue_depth() == 2).await;
     // v's newer frame replaces its first one, and with it its place ahead of w.
     let newer = send(frame(sample, "v", 1.5));
     assert_eq!(first.await.unwrap(), 409);
-    wait_until(|| s.server.state.engine.queue_occupancy() == 2).await;
+    wait_until(|| s.server.state.engine.queue_depth() == 2).await;
     s.controls.release();
     for h in [blocker, newer, other] {
         assert_eq!(h.await.unwrap(), 200);

@@ -167,9 +167,9 @@ impl ServerConfig {
             bail!("config `vehicle_idle_s` must be at least 1");
         }
         let f = self.max_latency_factor;
-        if !f.is_finite() || !(f == 0.0 || f >= 1.0) {
+        if !f.is_finite() || !(f == 0.0 || (1.0..=1000.0).contains(&f)) {
             bail!(
-                "config `max_latency_factor` = {f} must be 0 (off) or at least 1: no request is answered faster than on an idle service"
+                "config `max_latency_factor` = {f} must be 0 (off) or from 1 to 1000: no request is answered faster than on an idle service"
             );
         }
         if self.unready_before_close_ms.saturating_mul(4) > self.grace_period_s.saturating_mul(1000)
@@ -406,6 +406,7 @@ mod tests {
             (2.5, true),
             (0.5, false),
             (f64::NAN, false),
+            (1e20, false),
         ] {
             let cfg = ServerConfig {
                 max_latency_factor: factor,

@@ -7,9 +7,10 @@
 //! weight is read twice and written once per step. [`Linear`] keeps candle's GEMM for prompts
 //! (many rows) and, on the CPU in f32, streams each weight row once through dot products against
 //! all activation rows instead. Where MKL is loaded ([`super::mkl`]), prompts go to its GEMM
-//! instead of candle's, and bf16 (on a CPU with bf16 instructions) to its bf16 GEMM at every size.
+//! instead of candle's, and bf16 (on a CPU with bf16 instructions) to its bf16 GEMM at every size
+//! (whose rows may differ in the last bit with the batch).
 //!
-//! Row `i` of the output depends only on row `i` of the input (the same dot products in the same
+//! In f32, row `i` of the output depends only on row `i` of the input (the same dot products in the same
 //! order whatever the batch), so a prompt decoded in a batch of up to [`GEMV_MAX_ROWS`] gets
 //! bit-for-bit the tokens it gets alone (larger decoding batches start on the GEMM path).
 

@@ -28,6 +28,7 @@ const ROW_MAJOR: i32 = 101;
 const NO_TRANS: i32 = 111;
 const TRANS: i32 = 112;
 const MKL_THREADING_SEQUENTIAL: i32 = 1;
+const MKL_INTERFACE_LP64: i32 = 0;
 
 /// Products with more rows than this go to MKL in f32; fewer stay on candle (attention of short
 /// prompts) or the decoding kernels.
@@ -38,6 +39,8 @@ pub const F32_MIN_ROWS: usize = 8;
 const COLS_PER_SMALL_TASK: usize = 256;
 /// Up to this many rows an output counts as few.
 const FEW_ROWS: usize = 16;
+/// Rows of a bf16 product's f32 accumulator tile per MKL call.
+const TILE_ROWS: usize = 512;
 
 type GemmBf16 = unsafe extern "C" fn(
     layout: i32,
@@ -180,12 +183,25 @@ fn load() -> Result<Mkl, String> {
 
 fn bind(lib: libloading::Library, name: &str) -> Result<Mkl, String> {
     // SAFETY: the symbols have these C signatures in every MKL that exports them (mkl_cblas.h,
-    // mkl_service.h; LP64 interface, the default of the runtime library).
+    // mkl_service.h; the LP64 interface, set below).
     unsafe {
-        let set_layer = lib
-            .get::<unsafe extern "C" fn(i32) -> i32>(b"MKL_Set_Threading_Layer\0")
-            .map_err(|e| format!("{name}: {e}"))?;
-        set_layer(MKL_THREADING_SEQUENTIAL);
+        let layer = |symbol: &[u8], value: i32| -> Result<(), String> {
+            let set = lib
+                .get::<unsafe extern "C" fn(i32) -> i32>(symbol)
+                .map_err(|e| format!("{name}: {e}"))?;
+            // Both return the layer in force; an environment variable (MKL_INTERFACE_LAYER,
+            // MKL_THREADING_LAYER) set before may win, and then MKL is not used.
+            match set(value) {
+                v if v == value => Ok(()),
+                v => Err(format!(
+                    "{name}: {} is {v}, not {value}",
+                    String::from_utf8_lossy(&symbol[..symbol.len() - 1])
+                )),
+            }
+        };
+        // 32-bit integers (the signatures below), and no threads of MKL's own.
+        layer(b"MKL_Set_Interface_Layer\0", MKL_INTERFACE_LP64)?;
+        layer(b"MKL_Set_Threading_Layer\0", MKL_THREADING_SEQUENTIAL)?;
         let sgemm = *lib
             .get::<Sgemm>(b"cblas_sgemm\0")
             .map_err(|e| format!("{name}: {e}"))?;
@@ -193,6 +209,15 @@ fn bind(lib: libloading::Library, name: &str) -> Result<Mkl, String> {
             .get::<GemmBf16>(b"cblas_gemm_bf16bf16f32\0")
             .ok()
             .map(|f| *f);
+        // MKL loads its core and kernel libraries on the first product, and exits the
+        // process if one is missing: make that first product now, at load, not mid-request.
+        let (x, mut y) = (1f32, 0f32);
+        sgemm(
+            ROW_MAJOR, NO_TRANS, NO_TRANS, 1, 1, 1, 1.0, &x, 1, &x, 1, 0.0, &mut y, 1,
+        );
+        if y != 1.0 {
+            return Err(format!("{name}: a 1×1 product gave {y}"));
+        }
         Ok(Mkl {
             gemm_bf16,
             sgemm,
@@ -211,8 +236,8 @@ impl<T> Clone for OutPtr<T> {
 }
 impl<T> Copy for OutPtr<T> {}
 // SAFETY: every task writes only its own columns (see `Mkl::gemm_bf16`, `Mkl::sgemm`).
-unsafe impl<T> Send for OutPtr<T> {}
-unsafe impl<T> Sync for OutPtr<T> {}
+unsafe impl<T: Send> Send for OutPtr<T> {}
+unsafe impl<T: Send> Sync for OutPtr<T> {}
 
 impl<T> OutPtr<T> {
     /// The output from element `i` on (a method, so closures capture the whole wrapper).
@@ -253,7 +278,7 @@ impl Mkl {
         out: &mut [f32],
     ) {
         assert!(out.len() >= m * n, "output too small");
-        assert!(a.data.len() >= extent(m, k, a) && b.data.len() >= extent(k, n, b));
+        assert!(fits(m, k, a) && fits(k, n, b), "operand out of bounds");
         assert!(
             bias.is_none_or(|bias| bias.len() == n),
             "bias of the wrong length"
@@ -270,8 +295,8 @@ impl Mkl {
             let c0 = t * per_task;
             let cols = per_task.min(n - c0);
             let trans = |transposed| if transposed { TRANS } else { NO_TRANS };
-            let b = offset_cols(b, c0);
             if k > 0 {
+                let b = offset_cols(b, c0);
                 // SAFETY: MKL writes rows 0..m, columns c0..c0+cols of `out` (ldc = n), this
                 // task's alone; `a` and `b` are in bounds (checked above).
                 unsafe {
@@ -316,7 +341,7 @@ impl Mkl {
     ) {
         let gemm = self.gemm_bf16.expect("MKL without a bf16 GEMM");
         assert!(out.len() >= m * n, "output too small");
-        assert!(a.data.len() >= extent(m, k, a) && b.data.len() >= extent(k, n, b));
+        assert!(fits(m, k, a) && fits(k, n, b), "operand out of bounds");
         assert!(
             bias.is_none_or(|bias| bias.len() == n),
             "bias of the wrong length"
@@ -324,40 +349,44 @@ impl Mkl {
         if m == 0 || n == 0 {
             return;
         }
-        let per_task = if m <= FEW_ROWS {
-            COLS_PER_SMALL_TASK
-        } else {
-            n.div_ceil(rayon::current_num_threads().max(1))
-                .next_multiple_of(64)
-        };
+        let per_task = cols_per_task(m, n);
         let dst = OutPtr(out.as_mut_ptr());
         (0..n.div_ceil(per_task)).into_par_iter().for_each(|t| {
             let c0 = t * per_task;
             let cols = per_task.min(n - c0);
             SCRATCH.with_borrow_mut(|tile| {
-                // Grown, never cleared: with beta = 0 MKL writes every element without reading.
-                if tile.len() < m * cols {
-                    tile.resize(m * cols, 0.0);
-                }
-                let tile = &mut tile[..m * cols];
-                if k > 0 {
-                    // SAFETY: `tile` holds m × cols; `b` from column c0 stays in bounds.
-                    unsafe { call_bf16(gemm, m, cols, k, a, offset_cols(b, c0), tile.as_mut_ptr()) }
-                } else {
-                    tile.fill(0.0);
-                }
-                for (i, row) in tile.chunks(cols).enumerate() {
-                    // SAFETY: row i, columns c0..c0+cols of `out` belong to this task alone.
-                    let dst = unsafe { std::slice::from_raw_parts_mut(dst.at(i * n + c0), cols) };
-                    match bias {
-                        Some(bias) => {
-                            for ((d, &v), &b) in dst.iter_mut().zip(row).zip(&bias[c0..]) {
-                                *d = bf16::from_f32(v + b);
+                // Row blocks bound the tile (and the memory each thread keeps) to
+                // TILE_ROWS × cols; each block packs its slice of `b` again, a few per cent.
+                for r0 in (0..m).step_by(TILE_ROWS) {
+                    let rows = TILE_ROWS.min(m - r0);
+                    // Grown, never cleared: with beta = 0 MKL writes every element unread.
+                    if tile.len() < rows * cols {
+                        tile.resize(rows * cols, 0.0);
+                    }
+                    let tile = &mut tile[..rows * cols];
+                    if k > 0 {
+                        let (a, b) = (offset_rows(a, r0), offset_cols(b, c0));
+                        // SAFETY: `tile` holds rows × cols; `a` from row r0 and `b` from
+                        // column c0 stay in bounds (checked above).
+                        unsafe { call_bf16(gemm, rows, cols, k, a, b, tile.as_mut_ptr()) }
+                    } else {
+                        tile.fill(0.0);
+                    }
+                    for (i, row) in tile.chunks(cols).enumerate() {
+                        // SAFETY: row r0 + i, columns c0..c0+cols of `out` are this task's.
+                        let dst = unsafe {
+                            std::slice::from_raw_parts_mut(dst.at((r0 + i) * n + c0), cols)
+                        };
+                        match bias {
+                            Some(bias) => {
+                                for ((d, &v), &b) in dst.iter_mut().zip(row).zip(&bias[c0..]) {
+                                    *d = bf16::from_f32(v + b);
+                                }
                             }
-                        }
-                        None => {
-                            for (d, &v) in dst.iter_mut().zip(row) {
-                                *d = bf16::from_f32(v);
+                            None => {
+                                for (d, &v) in dst.iter_mut().zip(row) {
+                                    *d = bf16::from_f32(v);
+                                }
                             }
                         }
                     }
@@ -397,6 +426,16 @@ unsafe fn call_bf16(
 }
 
 /// Elements an operand of `rows × cols` spans.
+/// Whether an operand of `rows × cols` is laid out as MKL requires: rows at least as long as
+/// what they store, and its elements within the slice.
+fn fits<T>(rows: usize, cols: usize, o: Operand<T>) -> bool {
+    if rows == 0 || cols == 0 {
+        return true; // nothing is read (no MKL call is made)
+    }
+    let stored_cols = if o.transposed { rows } else { cols };
+    o.ld >= stored_cols && o.data.len() >= extent(rows, cols, o)
+}
+
 fn extent<T>(rows: usize, cols: usize, o: Operand<T>) -> usize {
     let (stored_rows, stored_cols) = if o.transposed {
         (cols, rows)
@@ -407,6 +446,15 @@ fn extent<T>(rows: usize, cols: usize, o: Operand<T>) -> usize {
         0
     } else {
         (stored_rows - 1) * o.ld + stored_cols
+    }
+}
+
+/// The operand from its row `r` on.
+fn offset_rows<T>(o: Operand<'_, T>, r: usize) -> Operand<'_, T> {
+    let at = if o.transposed { r } else { r * o.ld };
+    Operand {
+        data: &o.data[at..],
+        ..o
     }
 }
 
@@ -452,7 +500,8 @@ trait Elem: candle_core::WithDType + Send + Sync {
         bias: Option<&[f32]>,
         out: &mut [Self],
     );
-    /// `self · scale` as this type's own multiplication rounds it.
+    /// `self · scale` rounded to this type, as PyTorch multiplies a tensor by a Python float
+    /// (in f32, one rounding; candle would round the scale to bf16 first).
     fn scaled(self, scale: f32) -> f32;
     fn store(v: f32) -> Self;
 }
@@ -557,10 +606,9 @@ fn product_shape(a: &Tensor, b: &Tensor) -> Vec<usize> {
 /// than [`F32_MIN_ROWS`] rows when both have the same leading dimensions, else candle's
 /// `matmul`.
 pub fn matmul(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    let shape = product_shape(a, b);
     match takes_product(a, b)? {
-        Some(true) => Tensor::from_vec(batched::<bf16>(a, b)?, shape, &Device::Cpu),
-        Some(false) => Tensor::from_vec(batched::<f32>(a, b)?, shape, &Device::Cpu),
+        Some(true) => Tensor::from_vec(batched::<bf16>(a, b)?, product_shape(a, b), &Device::Cpu),
+        Some(false) => Tensor::from_vec(batched::<f32>(a, b)?, product_shape(a, b), &Device::Cpu),
         None => a.matmul(b),
     }
 }
@@ -580,9 +628,9 @@ pub struct RowMask<'a> {
     pub row_of: &'a (dyn Fn(usize) -> usize + Sync),
 }
 
-/// `softmax(q · kᵀ · scale + mask)` over the keys, in f32, stored in `q`'s dtype: what
-/// `(q.matmul(kt) * scale).to_dtype(f32) + mask → softmax → to_dtype(q's)` computes (as
-/// transformers' eager attention does), with the softmax done in place on the product: one
+/// `softmax(q · kᵀ · scale + mask)` over the keys, in f32, stored in `q`'s dtype, as
+/// transformers' eager attention computes it (scores in `q`'s dtype, scaled, softmax in f32,
+/// cast back), with the softmax done in place on the product: one
 /// buffer instead of four (a full-attention vision block's scores are hundreds of MB, each
 /// page-faulted anew). `None` when MKL does not take the product ([`matmul`]).
 pub fn attention_probs(
@@ -591,9 +639,12 @@ pub fn attention_probs(
     scale: f64,
     mask: Option<RowMask>,
 ) -> candle_core::Result<Option<Tensor>> {
+    let Some(bf16_path) = takes_product(q, kt)? else {
+        return Ok(None);
+    };
     let shape = product_shape(q, kt);
     let cols = *shape.last().unwrap_or(&0);
-    Ok(match takes_product(q, kt)? {
+    Ok(match Some(bf16_path) {
         Some(true) => {
             let mut c = batched::<bf16>(q, kt)?;
             softmax_rows(&mut c, cols, scale as f32, mask);
@@ -762,6 +813,7 @@ mod tests {
             (3, 300, 130),
             (150, 40, 64),
             (257, 3, 17),
+            (600, 70, 24),
             (40, 1000, 0),
         ] {
             let a = values(m * k, 1);
@@ -857,6 +909,20 @@ mod tests {
             "{}",
             max_diff(&ours, &theirs)
         );
+        // An empty inner dimension: zeros plus the bias, in every column task.
+        let mkl = get().unwrap();
+        let (m, n) = (40, 1000);
+        let no_values: [f32; 0] = [];
+        let empty = Operand {
+            data: &no_values,
+            transposed: false,
+            ld: 1,
+        };
+        let b_empty = Operand { ld: n, ..empty };
+        let bias: Vec<f32> = (0..n).map(|j| j as f32).collect();
+        let mut out = vec![f32::NAN; m * n];
+        mkl.sgemm((m, n, 0), empty, b_empty, Some(&bias), &mut out);
+        assert!(out.chunks(n).all(|row| row == bias.as_slice()));
         // Few rows (decoding) and products left to candle by request do not go to MKL.
         assert!(!takes_linear(&f(2 * 70, &[2, 70], 6)?, &w));
         assert!(!with_candle_products(|| takes_linear(&x, &w)));

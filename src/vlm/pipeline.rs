@@ -93,9 +93,17 @@ impl Vlm {
                 "{reason}"
             );
         }
-        if plan.computes == DType::BF16 && matches!(device, Device::Cpu) {
-            if let Ok(mkl) = super::mkl::bf16() {
-                tracing::info!(library = %mkl.source, "bf16 matrix products on the CPU through MKL");
+        if matches!(device, Device::Cpu) {
+            match super::mkl::get() {
+                Ok(mkl) => tracing::info!(
+                    library = %mkl.source,
+                    native_bf16 = super::mkl::bf16().is_ok(),
+                    "matrix products on the CPU through MKL"
+                ),
+                Err(why) if std::env::var_os("LKALERT_MKL").is_some() => {
+                    tracing::warn!("LKALERT_MKL is set but MKL is not used: {why}")
+                }
+                Err(why) => tracing::info!("matrix products on the CPU by candle: {why}"),
             }
         }
         let model = Qwen2Vl::load(model_dir, adapter, plan.computes, device)?;

@@ -129,8 +129,13 @@ async fn predict_many(
             // What the schema itself bounds refuses the call, like any other shape error.
             for (i, item) in batch.items.iter().enumerate() {
                 let frame = item.frame.len();
-                schema_bounds(frame, item.vehicle_id.as_deref(), item.deadline_ms, &item.options)
-                    .map_err(|e| e.in_item(i))?;
+                schema_bounds(
+                    frame,
+                    item.vehicle_id.as_deref(),
+                    item.deadline_ms,
+                    &item.options,
+                )
+                .map_err(|e| e.in_item(i))?;
             }
             let deadline = latest(&mut batch.items.iter().map(|i| i.deadline_ms))?;
             let slot = reserve(state, batch.items.len(), deadline)?;
@@ -156,8 +161,13 @@ async fn predict_many(
             check_count(items.len())?;
             for (i, item) in items.iter().enumerate() {
                 let frame = item.frame.len();
-                schema_bounds(frame, item.vehicle_id.as_deref(), item.deadline_ms, &item.options)
-                    .map_err(|e| e.in_item(i))?;
+                schema_bounds(
+                    frame,
+                    item.vehicle_id.as_deref(),
+                    item.deadline_ms,
+                    &item.options,
+                )
+                .map_err(|e| e.in_item(i))?;
             }
             let deadline = latest(&mut items.iter().map(|i| i.deadline_ms))?;
             (

@@ -55,15 +55,11 @@ pub(super) fn reserve(state: &AppState, slots: usize, deadline: Instant) -> Resu
         Refused::WouldMiss(miss) => ApiError::Overloaded {
             retry_after_s: secs(miss.retry_after),
             expected_ms: ms(miss.expected),
-            limit_ms: ms(if miss.latency_target {
-                miss.limit
-            } else {
-                deadline.saturating_duration_since(Instant::now())
-            }),
+            limit_ms: ms(miss.limit),
             limit: if miss.latency_target {
                 "the service's latency target"
             } else {
-                "the deadline"
+                "the share of the deadline an estimate may use"
             },
         },
     })
@@ -97,7 +93,7 @@ pub(super) fn reserve(state: &AppState, slots: usize, deadline: Instant) -> Resu
             example = json!({"type": "urn:lkalert:problem:invalid-field", "title": "A field is invalid", "status": 422, "detail": "CAN field `op_lane_left_prob`: 1.5 is outside the valid range 0 to 1", "field": "can.op_lane_left_prob", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
         (status = 500, description = "The model failed on this request, run alone (with `degraded: never`; otherwise the CAN rule answers)", body = Problem, content_type = "application/problem+json",
             example = json!({"type": "urn:lkalert:problem:model-panic", "title": "The model failed", "status": 500, "detail": "the model failed on this request's batch", "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11", "batch_request_ids": ["7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11", "0b3c3c7e-5f0e-4b8e-9a7e-2f7c9d8e1a22"]})),
-        (status = 503, description = "Refused: the service is shutting down, too many bodies are in flight, or (with `degraded: never`) the queue is full, the expected wait would miss the deadline, or no worker is alive", body = Problem, content_type = "application/problem+json",
+        (status = 503, description = "Refused: the service is shutting down, too many bodies are in flight, or (with `degraded: never`) the queue is full, the expected wait would miss the deadline or the latency target (`--max-latency-factor`), or no worker is alive", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait before retrying")),
             example = json!({"type": "urn:lkalert:problem:queue-full", "title": "The queue is full", "status": 503, "detail": "the queue is full", "retry_after_s": 1, "request_id": "7f8c1e52-8a55-4c59-9d2b-3f1d8f0e9a11"})),
         (status = 504, description = "The deadline passed before the answer was ready (with `degraded: never`; otherwise the CAN rule answers just before it); work not started by then is never started", body = Problem, content_type = "application/problem+json",

@@ -33,7 +33,7 @@ pub enum Refused {
     Closed,
     #[error("no model worker is alive")]
     NoWorkers,
-    #[error("the expected wait would miss the deadline")]
+    #[error("the expected wait would miss the deadline or the latency target")]
     WouldMiss(WouldMiss),
 }
 
@@ -135,8 +135,14 @@ impl Engine {
         Some(place)
     }
 
+    /// Items queued or reserved (by requests still decoding).
     pub fn queue_occupancy(&self) -> usize {
         self.queue.occupancy()
+    }
+
+    /// Items queued for a worker (reservations not counted).
+    pub fn queue_depth(&self) -> usize {
+        self.queue.depth()
     }
 
     pub fn queue_capacity(&self) -> usize {

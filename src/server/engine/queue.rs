@@ -86,7 +86,6 @@ impl<T> JobQueue<T> {
     }
 
     /// Items waiting for a worker.
-    #[cfg(test)]
     pub fn depth(&self) -> usize {
         self.lock().items.len()
     }
