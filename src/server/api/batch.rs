@@ -87,6 +87,24 @@ fn schema_bounds(
     Ok(())
 }
 
+/// [`schema_bounds`] of every item `(frame length, vehicle_id, deadline_ms, options)`; the
+/// first outside them refuses the call, named by its index.
+fn each_in_schema_bounds<'a>(
+    items: impl Iterator<
+        Item = (
+            usize,
+            Option<&'a str>,
+            Option<u64>,
+            &'a Option<PredictOptions>,
+        ),
+    >,
+) -> Result<(), ApiError> {
+    for (i, (frame, vehicle_id, deadline_ms, options)) in items.enumerate() {
+        schema_bounds(frame, vehicle_id, deadline_ms, options).map_err(|e| e.in_item(i))?;
+    }
+    Ok(())
+}
+
 async fn predict_many(
     state: &Arc<AppState>,
     id: RequestId,
@@ -127,16 +145,10 @@ async fn predict_many(
             let batch: BatchRequest = parse_json(&bytes)?;
             check_count(batch.items.len())?;
             // What the schema itself bounds refuses the call, like any other shape error.
-            for (i, item) in batch.items.iter().enumerate() {
-                let frame = item.frame.len();
-                schema_bounds(
-                    frame,
-                    item.vehicle_id.as_deref(),
-                    item.deadline_ms,
-                    &item.options,
-                )
-                .map_err(|e| e.in_item(i))?;
-            }
+            each_in_schema_bounds(batch.items.iter().map(|item| {
+                let id = item.vehicle_id.as_deref();
+                (item.frame.len(), id, item.deadline_ms, &item.options)
+            }))?;
             let deadline = latest(&mut batch.items.iter().map(|i| i.deadline_ms))?;
             let slot = reserve(state, batch.items.len(), deadline)?;
             let raws = batch
@@ -159,16 +171,10 @@ async fn predict_many(
             };
             let items = within_body_timeout(state, received, read).await?;
             check_count(items.len())?;
-            for (i, item) in items.iter().enumerate() {
-                let frame = item.frame.len();
-                schema_bounds(
-                    frame,
-                    item.vehicle_id.as_deref(),
-                    item.deadline_ms,
-                    &item.options,
-                )
-                .map_err(|e| e.in_item(i))?;
-            }
+            each_in_schema_bounds(items.iter().map(|item| {
+                let id = item.vehicle_id.as_deref();
+                (item.frame.len(), id, item.deadline_ms, &item.options)
+            }))?;
             let deadline = latest(&mut items.iter().map(|i| i.deadline_ms))?;
             (
                 reserve(state, items.len(), deadline)?,
