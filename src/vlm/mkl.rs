@@ -546,8 +546,15 @@ impl Elem for bf16 {
     }
 }
 
-/// Whether MKL takes the batched product `a · b` (see [`matmul`]): `Some(bf16?)`.
-fn takes_product(a: &Tensor, b: &Tensor) -> candle_core::Result<Option<bool>> {
+/// The element type MKL multiplies a product in.
+#[derive(Clone, Copy)]
+enum Precision {
+    Bf16,
+    F32,
+}
+
+/// Whether MKL takes the batched product `a · b` (see [`matmul`]), and in which precision.
+fn takes_product(a: &Tensor, b: &Tensor) -> candle_core::Result<Option<Precision>> {
     let r = a.rank();
     let same_batch = r >= 2
         && b.rank() == r
@@ -558,9 +565,9 @@ fn takes_product(a: &Tensor, b: &Tensor) -> candle_core::Result<Option<bool>> {
         return Ok(None);
     }
     if handles_bf16(a) {
-        return Ok(Some(true));
+        return Ok(Some(Precision::Bf16));
     }
-    Ok(handles_f32(a, a.dims()[r - 2]).then_some(false))
+    Ok(handles_f32(a, a.dims()[r - 2]).then_some(Precision::F32))
 }
 
 /// The batched product's values, row-major `(…, m, n)`.
@@ -606,55 +613,56 @@ fn product_shape(a: &Tensor, b: &Tensor) -> Vec<usize> {
 /// than [`F32_MIN_ROWS`] rows when both have the same leading dimensions, else candle's
 /// `matmul`.
 pub fn matmul(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    fn product<T: Elem>(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+        Tensor::from_vec(batched::<T>(a, b)?, product_shape(a, b), &Device::Cpu)
+    }
     match takes_product(a, b)? {
-        Some(true) => Tensor::from_vec(batched::<bf16>(a, b)?, product_shape(a, b), &Device::Cpu),
-        Some(false) => Tensor::from_vec(batched::<f32>(a, b)?, product_shape(a, b), &Device::Cpu),
+        Some(Precision::Bf16) => product::<bf16>(a, b),
+        Some(Precision::F32) => product::<f32>(a, b),
         None => a.matmul(b),
     }
 }
 
-/// Whether [`attention_probs`] takes these queries `(…, rows, hd)` (so a caller prepares a
-/// mask for it only then).
-pub fn takes_attention(q: &Tensor) -> bool {
-    let rows = q.dims().iter().rev().nth(1).copied().unwrap_or(0);
-    handles_bf16(q) || handles_f32(q, rows)
-}
-
-/// Additive f32 mask rows for [`attention_probs`]: `row_of(r)` names the row of `values` (each
-/// the length of a score row) that score row `r` takes.
+/// An additive f32 mask for [`attention_probs`]: rows of the score rows' length, `row_of(r)`
+/// naming the row of `values` that score row `r` takes.
 #[derive(Clone, Copy)]
 pub struct RowMask<'a> {
-    pub values: &'a [f32],
+    pub values: &'a Tensor,
     pub row_of: &'a (dyn Fn(usize) -> usize + Sync),
 }
 
 /// `softmax(q · kᵀ · scale + mask)` over the keys, in f32, stored in `q`'s dtype, as
 /// transformers' eager attention computes it (scores in `q`'s dtype, scaled, softmax in f32,
-/// cast back), with the softmax done in place on the product: one
-/// buffer instead of four (a full-attention vision block's scores are hundreds of MB, each
-/// page-faulted anew). `None` when MKL does not take the product ([`matmul`]).
+/// cast back), with the softmax done in place on the product: one buffer instead of four (a
+/// full-attention vision block's scores are hundreds of MB, each page-faulted anew). `None`
+/// when MKL does not take the product ([`matmul`]); the caller then computes it with candle.
 pub fn attention_probs(
     q: &Tensor,
     kt: &Tensor,
     scale: f64,
     mask: Option<RowMask>,
 ) -> candle_core::Result<Option<Tensor>> {
-    let Some(bf16_path) = takes_product(q, kt)? else {
-        return Ok(None);
-    };
-    let shape = product_shape(q, kt);
-    let cols = *shape.last().unwrap_or(&0);
-    Ok(match Some(bf16_path) {
-        Some(true) => {
-            let mut c = batched::<bf16>(q, kt)?;
-            softmax_rows(&mut c, cols, scale as f32, mask);
-            Some(Tensor::from_vec(c, shape, &Device::Cpu)?)
+    fn probs<T: Elem>(
+        q: &Tensor,
+        kt: &Tensor,
+        scale: f32,
+        mask: Option<RowMask>,
+    ) -> candle_core::Result<Tensor> {
+        let shape = product_shape(q, kt);
+        let cols = *shape.last().unwrap_or(&0);
+        let mut c = batched::<T>(q, kt)?;
+        match mask {
+            Some(m) => with_slice::<f32, _>(&m.values.contiguous()?, |values| {
+                softmax_rows(&mut c, cols, scale, Some((values, m.row_of)))
+            })?,
+            None => softmax_rows(&mut c, cols, scale, None),
         }
-        Some(false) => {
-            let mut c = batched::<f32>(q, kt)?;
-            softmax_rows(&mut c, cols, scale as f32, mask);
-            Some(Tensor::from_vec(c, shape, &Device::Cpu)?)
-        }
+        Tensor::from_vec(c, shape, &Device::Cpu)
+    }
+    let scale = scale as f32;
+    Ok(match takes_product(q, kt)? {
+        Some(Precision::Bf16) => Some(probs::<bf16>(q, kt, scale, mask)?),
+        Some(Precision::F32) => Some(probs::<f32>(q, kt, scale, mask)?),
         None => None,
     })
 }
@@ -664,11 +672,14 @@ thread_local! {
     static ROW: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-fn softmax_rows<T: Elem>(c: &mut [T], cols: usize, scale: f32, mask: Option<RowMask>) {
+/// Mask rows and the mapping from score rows to them (see [`RowMask`]).
+type MaskRows<'a> = (&'a [f32], &'a (dyn Fn(usize) -> usize + Sync));
+
+fn softmax_rows<T: Elem>(c: &mut [T], cols: usize, scale: f32, mask: Option<MaskRows>) {
     c.par_chunks_mut(cols.max(1))
         .enumerate()
         .for_each(|(r, row)| {
-            let mask = mask.map(|m| &m.values[(m.row_of)(r) * cols..][..cols]);
+            let mask = mask.map(|(values, row_of)| &values[row_of(r) * cols..][..cols]);
             ROW.with_borrow_mut(|x| softmax_row(row, scale, mask, x))
         });
 }
@@ -963,7 +974,7 @@ mod tests {
         let mask_t = Tensor::from_slice(&mask, (2, 1, 12, 37), &dev)?;
         let row_of = |r: usize| (r / (3 * 12)) * 12 + r % 12;
         let row_mask = RowMask {
-            values: &mask,
+            values: &mask_t,
             row_of: &row_of,
         };
         for (dtype, tolerance, available) in [

@@ -161,12 +161,8 @@ impl Attention {
         let q = q.reshape((b, nkv, n_rep * l, hd))?;
         let kt = k.t()?;
         // Score row r is query position r % l of batch row r / (nkv · n_rep · l).
-        let mask_values = match mask {
-            Some(m) if mkl::takes_attention(&q) => Some(m.flatten_all()?.to_vec1::<f32>()?),
-            _ => None,
-        };
         let row = |r: usize| (r / (nkv * n_rep * l)) * l + r % l;
-        let row_mask = mask_values.as_deref().map(|values| mkl::RowMask {
+        let row_mask = mask.map(|values| mkl::RowMask {
             values,
             row_of: &row,
         });
