@@ -549,6 +549,20 @@ async fn metrics_count_what_was_sent() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_default_admission_is_reported() {
+    let s = TestServer::start(lkalert::server::config::ServerConfig {
+        bind: "127.0.0.1:0".parse().unwrap(),
+        threads_per_worker: 1,
+        ..lkalert::server::config::ServerConfig::default()
+    })
+    .await;
+    let body: Value = s.get_json("/v1/model").await;
+    // A latency target of twice the idle time, and the CAN rule for what it turns away.
+    assert_eq!(body["limits"]["max_latency_factor"], 2.0);
+    assert_eq!(body["limits"]["degraded"], "when_needed");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn model_health_and_readiness() {
     let s = TestServer::start(test_config()).await;
     let body: Value = s.get_json("/v1/model").await;
@@ -556,6 +570,9 @@ async fn model_health_and_readiness() {
     assert_eq!(body["model"]["untrained"], true);
     assert_eq!(body["limits"]["max_batch_size"], 8);
     assert_eq!(body["limits"]["workers"], 2);
+    // The test settings turn the latency target off and refuse rather than degrade.
+    assert_eq!(body["limits"]["max_latency_factor"], Value::Null);
+    assert_eq!(body["limits"]["degraded"], "never");
     let r = s.client.get(s.url("/healthz")).send().await.unwrap();
     assert_eq!(r.status(), 200);
     let r = s.client.get(s.url("/readyz")).send().await.unwrap();

@@ -53,7 +53,9 @@ pub struct ServerConfig {
     /// Admit a request to the model only when it is expected to be answered within this
     /// multiple of what it would take on an idle service; 0 turns it off (the deadline alone
     /// decides). Keeps latency short under overload, at the price of refusing (or answering
-    /// degraded) some requests in bursts below capacity.
+    /// degraded) some requests in bursts below capacity. On by default (2): an alert is worth
+    /// something only inside the 1–3 s before the failure, so the CAN rule's answer now beats
+    /// the model's a second later.
     pub max_latency_factor: f64,
     /// When a request that does not say may be answered by the CAN rule instead of the model.
     pub degraded: crate::server::degraded::DegradedMode,
@@ -67,6 +69,10 @@ pub struct ServerConfig {
     pub vehicle_idle_s: u64,
     pub log_json: bool,
 }
+
+/// The default latency factor: accepted answers within about twice an idle service's time
+/// under any load (BENCHMARKS.md, "Overload").
+pub const DEFAULT_MAX_LATENCY_FACTOR: f64 = 2.0;
 
 impl Default for ServerConfig {
     fn default() -> Self {
@@ -93,7 +99,7 @@ impl Default for ServerConfig {
             grace_period_s: 30,
             unready_before_close_ms: 2000,
             retry_after_s: 1,
-            max_latency_factor: 0.0,
+            max_latency_factor: DEFAULT_MAX_LATENCY_FACTOR,
             degraded: Default::default(),
             smoothing_window_ms: (crate::model::smoothing::DEFAULT_WINDOW_S * 1000.0) as u64,
             alert_off_margin: crate::model::smoothing::DEFAULT_OFF_MARGIN,
@@ -279,7 +285,8 @@ pub struct ConfigArgs {
     #[arg(long, env = "LKALERT_RETRY_AFTER_S")]
     pub retry_after_s: Option<u64>,
     /// Admit to the model only requests expected within this multiple of an idle service's
-    /// latency; the rest get the CAN rule's answer or 503 (0: off, the deadline alone decides).
+    /// latency; the rest get the CAN rule's answer or 503 (0: off, the deadline alone decides;
+    /// default 2).
     #[arg(long, env = "LKALERT_MAX_LATENCY_FACTOR")]
     pub max_latency_factor: Option<f64>,
     /// When requests that do not say may get a degraded answer from the CAN rule.

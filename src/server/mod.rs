@@ -68,10 +68,7 @@ impl AppState {
             config.workers,
             config.queue_capacity,
             policy,
-            engine::AdmissionPolicy {
-                latency_factor: (config.max_latency_factor > 0.0)
-                    .then_some(config.max_latency_factor),
-            },
+            admission_policy(&config),
             Arc::clone(&metrics),
         )
         .context("starting the model workers")?;
@@ -154,6 +151,8 @@ impl AppState {
             max_image_pixels: c.max_image_pixels,
             max_batch_items: c.max_batch_items,
             default_max_new_tokens: self.validator.default_max_new_tokens,
+            max_latency_factor: admission_policy(c).latency_factor,
+            degraded: c.degraded,
         }
     }
 
@@ -177,6 +176,13 @@ impl AppState {
 }
 
 /// A server running on a tokio runtime.
+/// Admission's limits besides the deadline, from the settings (a factor of 0 is off).
+fn admission_policy(config: &ServerConfig) -> engine::AdmissionPolicy {
+    engine::AdmissionPolicy {
+        latency_factor: (config.max_latency_factor > 0.0).then_some(config.max_latency_factor),
+    }
+}
+
 pub struct RunningServer {
     pub addr: SocketAddr,
     pub state: Arc<AppState>,

@@ -287,6 +287,10 @@ pub fn test_config() -> ServerConfig {
         // Refusals, timeouts and failures as such; `server_degraded.rs` tests the degraded
         // answers that stand in for them by default.
         degraded: lkalert::server::degraded::DegradedMode::Never,
+        // The deadline alone decides admission: a latency target compares waits with the
+        // learnt batch cost, which a busy test machine makes uneven; `server_overload.rs`
+        // sets one where it tests it.
+        max_latency_factor: 0.0,
         ..ServerConfig::default()
     }
 }

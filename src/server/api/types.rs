@@ -267,6 +267,10 @@ pub struct Limits {
     pub max_image_pixels: u64,
     pub max_batch_items: usize,
     pub default_max_new_tokens: usize,
+    /// Admission's latency target as a multiple of an idle service's time; null: off.
+    pub max_latency_factor: Option<f64>,
+    /// When a request that does not say may get the CAN rule's answer.
+    pub degraded: crate::server::degraded::DegradedMode,
 }
 
 /// What is loaded and the limits it is served with.
@@ -281,7 +285,8 @@ pub struct Limits {
     "limits": {"workers": 1, "max_batch_size": 8, "max_wait_ms": 5, "queue_capacity": 64,
                "default_deadline_ms": 2000, "max_deadline_ms": 30000, "max_body_bytes": 16777216,
                "max_image_bytes": 8388608, "max_image_width": 4096, "max_image_height": 4096,
-               "max_image_pixels": 8847360, "max_batch_items": 32, "default_max_new_tokens": 48},
+               "max_image_pixels": 8847360, "max_batch_items": 32, "default_max_new_tokens": 48,
+               "max_latency_factor": 2.0, "degraded": "when_needed"},
     "streams": {"smoothing_window_s": 1.5, "alert_on": 0.5, "alert_off": 0.4,
                 "max_vehicles": 100000, "vehicle_idle_s": 300}
 }))]
