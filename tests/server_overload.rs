@@ -137,6 +137,62 @@ async fn a_latency_factor_refuses_long_waits_within_the_deadline() {
     assert!(!run.contains(&Some("third".into())), "{run:?}");
 }
 
+/// Where a batch costs the sum of its items, a request that would join a queued one's batch
+/// is refused when that would delay the queued one past the answer time it was promised.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn joining_a_batch_may_not_break_what_was_promised_to_it() {
+    let config = ServerConfig {
+        max_batch_size: 4,
+        ..one_worker()
+    };
+    let s = std::sync::Arc::new(TestServer::start(config).await);
+    let sample = &samples(CLIP, 1)[0];
+    // Each item takes c ≥ 500 ms, a batch of n about n·c; the engine learns c from this one.
+    *s.controls.item_delay.lock().unwrap() = Duration::from_millis(500);
+    let started = std::time::Instant::now();
+    let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
+    assert_eq!(r.status(), 200);
+    let round_trip = started.elapsed();
+    let send = |vehicle: &str, deadline_ms: u64| {
+        let s = std::sync::Arc::clone(&s);
+        let mut body = json_body(sample, vehicle);
+        body["deadline_ms"] = json!(deadline_ms);
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+
+    for (round, first_deadline_ms, joins) in [(0, 1_100, false), (1, 60_000, true)] {
+        // One batch running (held) for longer than c, so nothing of it is expected to remain.
+        s.controls.hold();
+        let running = send(&format!("running-{round}"), 60_000);
+        s.controls.wait_batches_started(2 + 2 * round).await;
+        tokio::time::sleep(round_trip * 2).await;
+        // Expected in c; promised 80% of its deadline: 880 ms in round 0.
+        let first = send(&format!("first-{round}"), first_deadline_ms);
+        wait_until(|| s.server.state.engine.queue_depth() == 1).await;
+        // Joining its batch makes it finish in 2c ≥ 1 s, after those 880 ms: refused, though
+        // its own deadline is a minute. With a minute promised to the first, it joins.
+        if joins {
+            let second = send(&format!("second-{round}"), 60_000);
+            wait_until(|| s.server.state.engine.queue_depth() == 2).await;
+            s.controls.release();
+            assert_eq!(second.await.unwrap(), 200);
+        } else {
+            let mut body = json_body(sample, &format!("second-{round}"));
+            body["deadline_ms"] = json!(60_000);
+            let problem = expect_problem(s.post_json("/v1/predict", &body).await, 503, None).await;
+            assert_eq!(problem["type"], "urn:lkalert:problem:overloaded");
+            let detail = problem["detail"].as_str().unwrap();
+            assert!(detail.contains("promised to queued requests"), "{detail}");
+            s.controls.release();
+        }
+        assert_eq!(running.await.unwrap(), 200);
+        assert_eq!(first.await.unwrap(), 200);
+    }
+    // Round 1's two ran together; round 0's first ran alone.
+    let sizes = s.controls.batch_sizes.lock().unwrap().clone();
+    assert_eq!(sizes, [1, 1, 1, 1, 2], "{sizes:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cost_learnt_too_high_does_not_refuse_for_good() {
     let s = TestServer::start(one_worker()).await;

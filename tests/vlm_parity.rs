@@ -1,6 +1,10 @@
 //! Parity of the candle Qwen2-VL / Qwen2.5-VL with transformers (+ peft), on the tiny random
 //! checkpoints and expected outputs in `tests/fixtures/vlm/` (made by
 //! `tools/make_vlm_fixtures.py`; see its README for the layout).
+//!
+//! The models run on the CPU, or where `LKALERT_TEST_DEVICE` says (`cuda`, `cuda:N`; a binary
+//! built with `--features cuda`): `tools/gpu-check.sh` runs these same checks on a GPU.
+//! `LKALERT_REPO_ROOT` points a test binary carried to another machine at the fixtures.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -14,7 +18,18 @@ const KINDS: [&str; 2] = ["qwen2_5_vl_tiny", "qwen2_vl_tiny"];
 const CASES: [&str; 3] = ["a_lkalert", "b_single", "c_batch"];
 
 fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/vlm")
+    let root = std::env::var_os("LKALERT_REPO_ROOT")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from);
+    root.join("tests/fixtures/vlm")
+}
+
+/// Where the models under test run.
+fn device() -> Device {
+    let choice: lkalert::cli::device::DeviceChoice = std::env::var("LKALERT_TEST_DEVICE")
+        .unwrap_or_else(|_| "cpu".into())
+        .parse()
+        .expect("LKALERT_TEST_DEVICE");
+    choice.open().expect("opening LKALERT_TEST_DEVICE")
 }
 
 fn manifest() -> Value {
@@ -38,7 +53,7 @@ fn decode_tokens() -> DecodeTokens {
 fn load(kind: &str, lora: bool, dtype: DType) -> Qwen2Vl {
     let adapter =
         lora.then(|| LoraAdapter::from_dir(&fixtures().join(format!("{kind}_lora"))).unwrap());
-    Qwen2Vl::load(&fixtures().join(kind), adapter, dtype, &Device::Cpu).unwrap()
+    Qwen2Vl::load(&fixtures().join(kind), adapter, dtype, &device()).unwrap()
 }
 
 /// One expected case: its tensors and its JSON summary.

@@ -139,6 +139,9 @@ impl Qwen2Vl {
         }
         let started = std::time::Instant::now();
         let image_embeds = self.batch_image_embeddings(prompts)?;
+        // A GPU runs the kernels after they are queued: wait for them, so the vision time is
+        // the vision encoder's and not the time to queue it (a no-op on the CPU).
+        self.device.synchronize()?;
         let vision_time = started.elapsed();
 
         let batch = prompts.len();

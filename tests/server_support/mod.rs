@@ -38,6 +38,8 @@ pub struct Controls {
     pub items_dropped: AtomicUsize,
     /// Extra time each batch takes.
     pub batch_delay: Mutex<Duration>,
+    /// Extra time each item of a batch takes (a batch of n: n times this).
+    pub item_delay: Mutex<Duration>,
     pub batches_started: AtomicUsize,
     /// Pipelines built: one per worker, plus one per rebuild after a panic.
     pub pipelines_built: AtomicUsize,
@@ -174,7 +176,9 @@ impl Pipeline for TestPipeline {
                 })
                 .collect();
         }
-        std::thread::sleep(*c.batch_delay.lock().unwrap());
+        std::thread::sleep(
+            *c.batch_delay.lock().unwrap() + *c.item_delay.lock().unwrap() * batch.len() as u32,
+        );
         if batch
             .iter()
             .any(|i| i.vehicle_id.as_deref() == Some(PANIC_VEHICLE))

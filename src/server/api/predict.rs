@@ -21,7 +21,7 @@ use super::types::*;
 use crate::can::risk::Assessment;
 use crate::can::CanSnapshot;
 use crate::server::degraded::{DegradedMode, DegradedReason};
-use crate::server::engine::{ms_between, JobOutput, JobResult, Refused, Slot};
+use crate::server::engine::{ms_between, JobOutput, JobResult, Limit, Refused, Slot};
 use crate::server::streams::StreamFrame;
 use crate::server::validation::{parse_json, raw_from_json, raw_from_multipart, Prepared, RawItem};
 use crate::server::AppState;
@@ -56,10 +56,12 @@ pub(super) fn reserve(state: &AppState, slots: usize, deadline: Instant) -> Resu
             retry_after_s: secs(miss.retry_after),
             expected_ms: ms(miss.expected),
             limit_ms: ms(miss.limit),
-            limit: if miss.latency_target {
-                "the service's latency target"
-            } else {
-                "the share of the deadline an estimate may use"
+            limit: match miss.kind {
+                Limit::LatencyTarget => "the service's latency target",
+                Limit::Deadline => "the share of the deadline an estimate may use",
+                Limit::QueuedAhead => {
+                    "the answer time promised to queued requests whose batch it would join"
+                }
             },
         },
     })

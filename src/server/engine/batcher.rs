@@ -67,6 +67,7 @@ mod tests {
             deadline,
             place: deadline,
             enqueued: Instant::now(),
+            promised: None,
             reply,
         };
         (job, rx)

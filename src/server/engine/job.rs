@@ -55,6 +55,8 @@ pub struct Job {
     /// Its place in the queue (≤ `deadline`; earlier when it took over a replaced job's).
     pub place: Instant,
     pub enqueued: Instant,
+    /// When admission expects it answered at the latest (see `admission`).
+    pub promised: Option<Instant>,
     pub reply: oneshot::Sender<JobResult>,
 }
 
@@ -67,6 +69,9 @@ impl super::queue::Queued for Job {
     }
     fn enqueued(&self) -> Instant {
         self.enqueued
+    }
+    fn promised(&self) -> Option<Instant> {
+        self.promised
     }
 }
 

@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
-pub use admission::{AdmissionPolicy, Backlog, WouldMiss};
+pub use admission::{AdmissionPolicy, Backlog, Limit, WouldMiss};
 pub use cost::CostModel;
 pub use job::{JobError, JobOutput, JobResult, Settle};
 pub use queue::Reservation;
@@ -84,17 +84,22 @@ impl Engine {
         if self.pool.alive() == 0 {
             return Err(Refused::NoWorkers);
         }
-        let backlog = self.pool.backlog(self.queue.occupancy());
-        let budget = deadline.saturating_duration_since(Instant::now());
-        backlog
+        let now = Instant::now();
+        let mut backlog = self.pool.backlog(self.queue.occupancy());
+        backlog.promised = (self.queue.promised().into_iter())
+            .map(|p| p.map_or(Duration::MAX, |p| p.saturating_duration_since(now)))
+            .collect();
+        let budget = deadline.saturating_duration_since(now);
+        let promised = backlog
             .admit(slots, budget, self.admission, self.pool.cost())
             .map_err(Refused::WouldMiss)?;
-        let slot = self.queue.try_reserve(slots).map_err(|e| match e {
+        let mut slot = self.queue.try_reserve(slots).map_err(|e| match e {
             queue::Refused::Closed => Refused::Closed,
             queue::Refused::Full => Refused::Full {
                 retry_after: backlog.retry_after(self.pool.cost()),
             },
         })?;
+        slot.promised = now.checked_add(promised);
         Ok(slot)
     }
 
@@ -120,6 +125,7 @@ impl Engine {
             deadline,
             place: place.map_or(deadline, |p| p.min(deadline)),
             enqueued: Instant::now(),
+            promised: slot.promised,
             reply,
         });
         (answer, settle)

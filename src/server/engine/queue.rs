@@ -23,6 +23,11 @@ pub trait Queued {
     }
     /// When it entered the queue: the batch gather window starts at the oldest item's.
     fn enqueued(&self) -> Instant;
+    /// When admission expects it answered at the latest: a later request may join its batch
+    /// only if that batch still finishes by then.
+    fn promised(&self) -> Option<Instant> {
+        None
+    }
 }
 
 /// Why a reservation was refused.
@@ -110,6 +115,7 @@ impl<T> JobQueue<T> {
         Ok(Reservation {
             queue: Arc::clone(self),
             slots,
+            promised: None,
         })
     }
 
@@ -155,6 +161,11 @@ impl<T> JobQueue<T> {
 }
 
 impl<T: Queued> JobQueue<T> {
+    /// What was promised to each queued item, in the order workers take them.
+    pub fn promised(&self) -> Vec<Option<Instant>> {
+        self.lock().items.iter().map(T::promised).collect()
+    }
+
     /// Waits for the next batch: blocks until an item arrives, then gathers more until
     /// `max_items` are there or the gather window closes: `max_wait` after the oldest item
     /// arrived, and never later than the earliest deadline minus `cost(n)`, the time a batch of
@@ -230,6 +241,8 @@ impl<T: Queued> JobQueue<T> {
 pub struct Reservation<T> {
     queue: Arc<JobQueue<T>>,
     slots: usize,
+    /// When admission expects the reserved items answered at the latest.
+    pub promised: Option<Instant>,
 }
 
 impl<T: Queued> Reservation<T> {
