@@ -9,11 +9,16 @@ shape: a 526x330 frame and two 640x480 masks (grids 24x38, 34x46, 34x46: 1010 im
 plus 174 text tokens, 1190 prompt tokens.
 
 Reported per dtype and batch size, from one generate call each: vision seconds, prefill seconds
-(vision + decoder over the prompt, logits at the last position only, as generate computes them)
-and decode seconds per step (the mean over the following steps).
+(vision + decoder over the prompt, logits at the last position only, as generate computes them),
+decode seconds per step (the mean over the following steps), and samples/s: the batch over
+prefill + `--steps` decode steps, one LKAlert answer per prompt.
 
     python tools/bench_vlm_transformers.py --checkpoint CHECKPOINT_DIR \
-        --candle-bin target/debug/bench_vlm
+        --candle-bin target/release/bench_vlm
+
+On a GPU (`--device cuda`) both run there, each timing point after the GPU's queued work is
+done; transformers uses its default attention there (SDPA) unless `--attn` says otherwise.
+`--tiny` writes a checkpoint of the same layout with small widths, to check the script itself.
 """
 
 from __future__ import annotations
@@ -33,19 +38,28 @@ PREFIX_TEXT_TOKENS = 20
 SUFFIX_TEXT_TOKENS = 154
 
 
-def build_checkpoint(path: Path) -> None:
+def build_checkpoint(path: Path, tiny: bool = False) -> None:
     if (path / "config.json").exists():
         return
     torch.manual_seed(0)
+    # 3B widths, or small ones with the same layout (head_dim 32: mrope sections sum to 16).
+    text = dict(hidden_size=2048, intermediate_size=11008, num_attention_heads=16,
+                mrope_section=[16, 24, 24])
+    vision = dict(hidden_size=1280, intermediate_size=3420, num_heads=16)
+    if tiny:
+        text = dict(hidden_size=128, intermediate_size=256, num_attention_heads=4,
+                    mrope_section=[4, 6, 6])
+        vision = dict(hidden_size=64, intermediate_size=128, num_heads=4)
     cfg = Qwen2_5_VLConfig(
-        vocab_size=151936, hidden_size=2048, intermediate_size=11008, num_hidden_layers=4,
-        num_attention_heads=16, num_key_value_heads=2, rms_norm_eps=1e-6, rope_theta=1e6,
-        max_position_embeddings=128000, tie_word_embeddings=True, hidden_act="silu",
-        rope_scaling={"type": "mrope", "mrope_section": [16, 24, 24]},
-        vision_config=dict(depth=4, hidden_size=1280, intermediate_size=3420, num_heads=16,
-                           out_hidden_size=2048, patch_size=14, spatial_merge_size=2,
-                           temporal_patch_size=2, window_size=112, fullatt_block_indexes=[3],
-                           hidden_act="silu", in_channels=3, tokens_per_second=2),
+        vocab_size=151936, hidden_size=text["hidden_size"],
+        intermediate_size=text["intermediate_size"], num_hidden_layers=4,
+        num_attention_heads=text["num_attention_heads"], num_key_value_heads=2, rms_norm_eps=1e-6,
+        rope_theta=1e6, max_position_embeddings=128000, tie_word_embeddings=True,
+        hidden_act="silu", rope_scaling={"type": "mrope", "mrope_section": text["mrope_section"]},
+        vision_config=dict(depth=4, out_hidden_size=text["hidden_size"], patch_size=14,
+                           spatial_merge_size=2, temporal_patch_size=2, window_size=112,
+                           fullatt_block_indexes=[3], hidden_act="silu", in_channels=3,
+                           tokens_per_second=2, **vision),
         attn_implementation="eager",
     )
     model = Qwen2_5_VLForConditionalGeneration(cfg).eval().float()
@@ -75,49 +89,61 @@ def lkalert_inputs(cfg, batch: int, grids=None) -> dict:
     )
 
 
+def now(device: torch.device) -> float:
+    """The time once the work queued so far is done (a GPU runs it after it is queued)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter()
+
+
 class StepClock(LogitsProcessor):
     """Called once per generated token: the gaps between calls are the decode steps."""
 
-    def __init__(self):
+    def __init__(self, device: torch.device):
         self.times = []
+        self.device = device
 
     def __call__(self, input_ids, scores):
-        self.times.append(time.perf_counter())
+        self.times.append(now(self.device))
         return scores
 
 
-def bench_transformers(path: Path, dtype: str, batches: list[int], steps: int, repeats: int) -> list[dict]:
+def on(inputs: dict, device: torch.device, dtype: torch.dtype) -> dict:
+    inputs["pixel_values"] = inputs["pixel_values"].to(dtype)
+    return {k: v.to(device) for k, v in inputs.items()}
+
+
+def bench_transformers(path: Path, dtype: str, batches: list[int], steps: int, repeats: int,
+                       device: torch.device, attn: str) -> list[dict]:
     torch_dtype = {"f32": torch.float32, "bf16": torch.bfloat16}[dtype]
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        str(path), dtype=torch_dtype, attn_implementation="eager").eval()
+        str(path), dtype=torch_dtype, attn_implementation=attn).eval().to(device)
     inner = model.model
     vision_times = []
     vision_start = []
-    inner.visual.register_forward_pre_hook(lambda *_: vision_start.append(time.perf_counter()))
-    inner.visual.register_forward_hook(lambda *_: vision_times.append(time.perf_counter() - vision_start[-1]))
+    inner.visual.register_forward_pre_hook(lambda *_: vision_start.append(now(device)))
+    inner.visual.register_forward_hook(lambda *_: vision_times.append(now(device) - vision_start[-1]))
     rows = []
     with torch.inference_mode():
         # Warm-up on a small input that still touches every weight.
-        warm = lkalert_inputs(model.config, 1, [[1, 4, 4]])
-        warm["pixel_values"] = warm["pixel_values"].to(torch_dtype)
+        warm = on(lkalert_inputs(model.config, 1, [[1, 4, 4]]), device, torch_dtype)
         model.generate(**warm, do_sample=False, max_new_tokens=2, min_new_tokens=2)
         for batch in batches:
-            inputs = lkalert_inputs(model.config, batch)
-            inputs["pixel_values"] = inputs["pixel_values"].to(torch_dtype)
+            inputs = on(lkalert_inputs(model.config, batch), device, torch_dtype)
             best = None
             for _ in range(repeats):
                 # One generate call: prompt forward (vision + decoder, last-position logits),
                 # then `steps` decode steps, each timed by the logits-processor clock.
                 inner.rope_deltas = None
-                clock = StepClock()
-                start = time.perf_counter()
+                clock = StepClock(device)
+                start = now(device)
                 model.generate(**inputs, do_sample=False, max_new_tokens=1 + steps, min_new_tokens=1 + steps,
                                logits_processor=LogitsProcessorList([clock]))
                 t = clock.times
                 run = dict(vision_s=vision_times[-1], prefill_s=t[0] - start,
                            decode_s_per_step=(t[-1] - t[0]) / (len(t) - 1))
                 best = run if best is None else {k: min(best[k], run[k]) for k in run}
-            rows.append(dict(impl="transformers", dtype=dtype, batch=batch,
+            rows.append(dict(impl="transformers", dtype=dtype, batch=batch, attn=attn,
                              prompt_tokens=int(inputs["input_ids"].shape[1]), **best))
             print(json.dumps(rows[-1]), flush=True)
     return rows
@@ -132,24 +158,33 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (both implementations)")
+    ap.add_argument("--attn", help="transformers' attention: eager (the CPU default) or sdpa")
+    ap.add_argument("--tiny", action="store_true", help="small widths, to check the script")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    attn = args.attn or ("eager" if device.type == "cpu" else "sdpa")
     dtypes = args.dtype or ["f32", "bf16"]
     batches = args.batch or [1, 4]
-    build_checkpoint(args.checkpoint)
+    build_checkpoint(args.checkpoint, args.tiny)
     rows = []
     for dtype in dtypes:
         for b in batches:
             # Interleaved per setting, so both see the same machine load.
-            rows += bench_transformers(args.checkpoint, dtype, [b], args.steps, args.repeats)
+            rows += bench_transformers(args.checkpoint, dtype, [b], args.steps, args.repeats,
+                                       device, attn)
+            if device.type == "cuda":
+                torch.cuda.empty_cache()  # the GPU's memory back for the candle run
             if args.candle_bin:
                 cmd = [str(args.candle_bin), "--model", str(args.checkpoint), "--dtype", dtype,
-                       "--batch", str(b), "--steps", str(args.steps), "--repeats", str(args.repeats)]
+                       "--batch", str(b), "--steps", str(args.steps), "--repeats", str(args.repeats),
+                       "--device", args.device]
                 out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
                 for line in out.splitlines():
                     rows.append(json.loads(line))
                     print(line, flush=True)
-    print("\n| dtype | batch | stage | transformers (s) | candle (s) | candle / transformers |")
+    print("\n| dtype | batch | stage | transformers | candle | candle / transformers, in time |")
     print("|---|---|---|---|---|---|")
     for dtype in dtypes:
         for b in batches:
@@ -160,6 +195,9 @@ def main() -> None:
             for key, label in [("vision_s", "vision"), ("prefill_s", "prefill (incl. vision)"),
                                ("decode_s_per_step", "decode / step")]:
                 print(f"| {dtype} | {b} | {label} | {ref[key]:.3f} | {ours[key]:.3f} | {ours[key] / ref[key]:.2f}x |")
+            # One answer per prompt: the prompt pass, then `steps` decode steps.
+            rate = [b / (r["prefill_s"] + args.steps * r["decode_s_per_step"]) for r in (ref, ours)]
+            print(f"| {dtype} | {b} | samples/s ({args.steps} new tokens) | {rate[0]:.2f} | {rate[1]:.2f} | {rate[0] / rate[1]:.2f}x |")
 
 
 if __name__ == "__main__":
