@@ -9,6 +9,8 @@
 //! 2. VLM: one user turn per item — the frame, then (guided) the binary and instance images,
 //!    then the CAN text — answered greedily in one batched forward.
 
+pub mod priority;
+
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -95,10 +97,12 @@ impl PipelineFactory for ModelFactory {
 
     fn build(&self, worker: usize) -> Result<Box<dyn Pipeline>> {
         // Each worker computes on its own pool, so two workers' batches do not compete for one
-        // global pool and `threads_per_worker` means what it says.
+        // global pool and `threads_per_worker` means what it says; its threads yield the CPU
+        // to request handling (`priority`).
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(self.threads_per_worker)
             .thread_name(move |i| format!("lkalert-w{worker}-{i}"))
+            .start_handler(|_| priority::lower_this_thread())
             .build()
             .context("starting a worker's compute threads")?;
         Ok(Box::new(ModelWorker {
