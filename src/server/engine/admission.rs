@@ -2,11 +2,12 @@
 //! refused at once (503 with a `Retry-After` from the backlog), before its frame is decoded,
 //! instead of waiting in the queue for a 504 while it delays the work behind it.
 //!
-//! A second, optional limit keeps latency short under sustained overload: with a latency factor
-//! `f`, a request is admitted only when it is expected to be answered within `f` times what it
-//! would take on an idle engine ([`AdmissionPolicy`]); without it, the queue may grow up to
-//! what still finishes by each deadline, and under overload every accepted answer then comes
-//! close to its deadline.
+//! A second limit keeps latency short under sustained overload: with a latency factor `f`, a
+//! request that would wait behind queued work is admitted only when it is expected to be
+//! answered within `f` times what it would take on an idle engine ([`AdmissionPolicy`]); one
+//! with nothing queued ahead waits only for the running batches and is admitted by its
+//! deadline. Without a factor, the queue may grow up to what still finishes by each deadline,
+//! and under overload every accepted answer then comes close to its deadline.
 //!
 //! Each admitted request is promised its limit: it is expected to be answered within it. A
 //! later request joins the batch of what is queued before it (a worker pops all it can), and
@@ -156,7 +157,7 @@ impl Backlog {
             .latency_factor
             .map(|f| self.idle_latency(slots, cost).mul_f64(f))
             .filter(|_| cost.batch_cost(1).is_some());
-        let (limit, kind) = match target {
+        let (mut limit, kind) = match target {
             Some(target) if target < by_deadline => (target, Limit::LatencyTarget),
             _ => (by_deadline, Limit::Deadline),
         };
@@ -174,7 +175,16 @@ impl Backlog {
         let (wait, own_batch) = self.wait_before(last, cost);
         let expected = wait + cost.batch_cost_f(own_batch).unwrap_or_default();
         if expected > limit {
-            return Err(miss(expected, limit, kind));
+            // The latency target bounds queueing: a request with nothing queued ahead of it
+            // waits only for the batches already running, and is admitted while its deadline
+            // allows (else a request arriving just after another, on a nearly idle service,
+            // would be turned away). It is promised what it is expected to take.
+            let next_in_line = self.queued == 0;
+            if kind == Limit::LatencyTarget && next_in_line && expected <= by_deadline {
+                limit = expected;
+            } else {
+                return Err(miss(expected, limit, kind));
+            }
         }
         match self.joined_batch(slots, cost) {
             Some((finish, promised)) if finish > promised => {
@@ -290,12 +300,20 @@ mod tests {
             latency_factor: Some(2.0),
         };
         let minute = Duration::from_secs(60);
-        // Behind a batch of 4 with 1 s to go: 1 s + our batch (3 s at the usual size of 4)
-        // = 4 s > 2 × 1.5 s.
-        let b = backlog(0, vec![(4, Duration::from_secs(2))]);
+        // Behind a batch of 4 with 1 s to go and one item queued: 1 s + the queued item's
+        // batch and ours (3 s each at the usual size of 4, one batch here) = 4 s > 2 × 1.5 s.
+        let b = backlog(1, vec![(4, Duration::from_secs(2))]);
         let err = b.admit(1, minute, policy, &c).unwrap_err();
         assert_eq!(err.kind, Limit::LatencyTarget, "{err:?}");
         assert!(close(err.limit, 3.0) && close(err.expected, 4.0), "{err:?}");
+        // With nothing queued it waits only for the running batch: admitted by its deadline
+        // (4 s ≤ 80% of a minute), and promised those 4 s; not when the deadline is nearer.
+        let next = backlog(0, vec![(4, Duration::from_secs(2))]);
+        assert!(close(next.admit(1, minute, policy, &c).unwrap(), 4.0));
+        let err = next
+            .admit(1, Duration::from_secs(4), policy, &c)
+            .unwrap_err();
+        assert_eq!(err.kind, Limit::LatencyTarget, "{err:?}");
         // Without the factor the deadline alone decides, and a minute is plenty.
         assert!(b.admit(1, minute, NONE, &c).is_ok());
         // A looser factor admits it; an idle engine admits whatever the factor.
