@@ -3,11 +3,11 @@
 //! instead of waiting in the queue for a 504 while it delays the work behind it.
 //!
 //! A second limit keeps latency short under sustained overload: with a latency factor `f`, a
-//! request that would wait behind queued work is admitted only when it is expected to be
-//! answered within `f` times what it would take on an idle engine ([`AdmissionPolicy`]); one
-//! with nothing queued ahead waits only for the running batches and is admitted by its
-//! deadline. Without a factor, the queue may grow up to what still finishes by each deadline,
-//! and under overload every accepted answer then comes close to its deadline.
+//! request is admitted only when it is expected to be answered within `f` times what it would
+//! take on an idle engine ([`AdmissionPolicy`]), or when no more than `f - 1` batches per
+//! worker are ahead of it (the wait that target stands for, counted rather than estimated).
+//! Without a factor, the queue may grow up to what still finishes by each deadline, and under
+//! overload every accepted answer then comes close to its deadline.
 //!
 //! Each admitted request is promised its limit: it is expected to be answered within it. A
 //! later request joins the batch of what is queued before it (a worker pops all it can), and
@@ -175,12 +175,16 @@ impl Backlog {
         let (wait, own_batch) = self.wait_before(last, cost);
         let expected = wait + cost.batch_cost_f(own_batch).unwrap_or_default();
         if expected > limit {
-            // The latency target bounds queueing: a request with nothing queued ahead of it
-            // waits only for the batches already running, and is admitted while its deadline
-            // allows (else a request arriving just after another, on a nearly idle service,
-            // would be turned away). It is promised what it is expected to take.
-            let next_in_line = self.queued == 0;
-            if kind == Limit::LatencyTarget && next_in_line && expected <= by_deadline {
+            // A target of f times the idle time means waiting for about f - 1 requests: one
+            // with no more than that many batches ahead of it (running or queued, per worker)
+            // is admitted while its deadline allows, whatever the estimate's noise says (else a
+            // request arriving just after another, on a nearly idle service, is turned away
+            // about as often as not). It is promised what it is expected to take.
+            let ahead = self.queued + self.running.len();
+            let allowed = policy.latency_factor.map_or(0, |f| {
+                (f.floor() as usize).saturating_sub(1) * self.workers.max(1)
+            });
+            if kind == Limit::LatencyTarget && ahead <= allowed && expected <= by_deadline {
                 limit = expected;
             } else {
                 return Err(miss(expected, limit, kind));
@@ -306,14 +310,32 @@ mod tests {
         let err = b.admit(1, minute, policy, &c).unwrap_err();
         assert_eq!(err.kind, Limit::LatencyTarget, "{err:?}");
         assert!(close(err.limit, 3.0) && close(err.expected, 4.0), "{err:?}");
-        // With nothing queued it waits only for the running batch: admitted by its deadline
-        // (4 s ≤ 80% of a minute), and promised those 4 s; not when the deadline is nearer.
+        // With one batch ahead (the running one) it waits for about one request's worth, what
+        // a factor of 2 stands for: admitted by its deadline (4 s ≤ 80% of a minute), and
+        // promised those 4 s; not when the deadline is nearer.
         let next = backlog(0, vec![(4, Duration::from_secs(2))]);
         assert!(close(next.admit(1, minute, policy, &c).unwrap(), 4.0));
         let err = next
             .admit(1, Duration::from_secs(4), policy, &c)
             .unwrap_err();
         assert_eq!(err.kind, Limit::LatencyTarget, "{err:?}");
+        // A factor of 3 allows two batches ahead, whatever the estimate: one running (3 s
+        // left) and one queued gives 6 s > 4.5 s, admitted; a third batch ahead is refused.
+        let three = AdmissionPolicy {
+            latency_factor: Some(3.0),
+        };
+        let two_ahead = backlog(1, vec![(4, Duration::ZERO)]);
+        assert!(close(two_ahead.admit(1, minute, three, &c).unwrap(), 6.0));
+        let err = backlog(2, vec![(4, Duration::ZERO)])
+            .admit(1, minute, three, &c)
+            .unwrap_err();
+        assert_eq!(err.kind, Limit::LatencyTarget, "{err:?}");
+        // Two workers: twice the batches.
+        let mut shared = backlog(2, vec![(4, Duration::ZERO), (4, Duration::ZERO)]);
+        shared.workers = 2;
+        assert!(shared.admit(1, minute, policy, &c).is_err());
+        shared.queued = 0;
+        assert!(shared.admit(1, minute, policy, &c).is_ok());
         // Without the factor the deadline alone decides, and a minute is plenty.
         assert!(b.admit(1, minute, NONE, &c).is_ok());
         // A looser factor admits it; an idle engine admits whatever the factor.
