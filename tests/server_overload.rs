@@ -137,10 +137,11 @@ async fn a_latency_factor_refuses_long_waits_within_the_deadline() {
     assert!(!run.contains(&Some("third".into())), "{run:?}");
 }
 
-/// Where a batch costs the sum of its items, a request that would join a queued one's batch
-/// is refused when that would delay the queued one past the answer time it was promised.
+/// Where a batch costs the sum of its items, a queued request is not put in the batch of one
+/// queued before it when that would delay the earlier one past the answer time it was
+/// promised: it runs in the next batch.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn joining_a_batch_may_not_break_what_was_promised_to_it() {
+async fn a_batch_takes_in_only_what_keeps_its_promises() {
     let config = ServerConfig {
         max_batch_size: 4,
         ..one_worker()
@@ -160,37 +161,31 @@ async fn joining_a_batch_may_not_break_what_was_promised_to_it() {
         tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
     };
 
-    for (round, first_deadline_ms, joins) in [(0, 1_100, false), (1, 60_000, true)] {
+    // (round, batches started before it, the first request's deadline)
+    for (round, before, first_deadline_ms) in [(0, 1, 1_100), (1, 4, 60_000)] {
+        *s.controls.item_delay.lock().unwrap() = Duration::from_millis(500);
         // One batch running (held) for longer than c, so nothing of it is expected to remain.
         s.controls.hold();
         let running = send(&format!("running-{round}"), 60_000);
-        s.controls.wait_batches_started(2 + 2 * round).await;
+        s.controls.wait_batches_started(before + 1).await;
         tokio::time::sleep(round_trip * 2).await;
-        // Expected in c; promised 80% of its deadline: 880 ms in round 0.
+        // Expected in c; promised 80% of its deadline: 880 ms in round 0, 48 s in round 1.
         let first = send(&format!("first-{round}"), first_deadline_ms);
         wait_until(|| s.server.state.engine.queue_depth() == 1).await;
-        // Joining its batch makes it finish in 2c ≥ 1 s, after those 880 ms: refused, though
-        // its own deadline is a minute. With a minute promised to the first, it joins.
-        if joins {
-            let second = send(&format!("second-{round}"), 60_000);
-            wait_until(|| s.server.state.engine.queue_depth() == 2).await;
-            s.controls.release();
-            assert_eq!(second.await.unwrap(), 200);
-        } else {
-            let mut body = json_body(sample, &format!("second-{round}"));
-            body["deadline_ms"] = json!(60_000);
-            let problem = expect_problem(s.post_json("/v1/predict", &body).await, 503, None).await;
-            assert_eq!(problem["type"], "urn:lkalert:problem:overloaded");
-            let detail = problem["detail"].as_str().unwrap();
-            assert!(detail.contains("promised to queued requests"), "{detail}");
-            s.controls.release();
+        let second = send(&format!("second-{round}"), 60_000);
+        wait_until(|| s.server.state.engine.queue_depth() == 2).await;
+        // From here the model is instant, so no answer nears its deadline; the batcher still
+        // goes by the cost it learnt (c, and more from the held batch).
+        *s.controls.item_delay.lock().unwrap() = Duration::ZERO;
+        s.controls.release();
+        for answer in [running, first, second] {
+            assert_eq!(answer.await.unwrap(), 200);
         }
-        assert_eq!(running.await.unwrap(), 200);
-        assert_eq!(first.await.unwrap(), 200);
     }
-    // Round 1's two ran together; round 0's first ran alone.
+    // Together the two would take 2c ≥ 1 s, past the first's 880 ms in round 0: they ran one
+    // after the other. In round 1 they ran together.
     let sizes = s.controls.batch_sizes.lock().unwrap().clone();
-    assert_eq!(sizes, [1, 1, 1, 1, 2], "{sizes:?}");
+    assert_eq!(sizes, [1, 1, 1, 1, 1, 2], "{sizes:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

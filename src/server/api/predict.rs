@@ -59,9 +59,6 @@ pub(super) fn reserve(state: &AppState, slots: usize, deadline: Instant) -> Resu
             limit: match miss.kind {
                 Limit::LatencyTarget => "the service's latency target",
                 Limit::Deadline => "the share of the deadline an estimate may use",
-                Limit::QueuedAhead => {
-                    "the answer time promised to queued requests whose batch it would join"
-                }
             },
         },
     })

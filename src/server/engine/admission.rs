@@ -9,11 +9,10 @@
 //! Without a factor, the queue may grow up to what still finishes by each deadline, and under
 //! overload every accepted answer then comes close to its deadline.
 //!
-//! Each admitted request is promised its limit: it is expected to be answered within it. A
-//! later request joins the batch of what is queued before it (a worker pops all it can), and
-//! where a batch costs more per item than it saves (a + b·n with a small a, as on a CPU), joining
-//! delays everyone in it: a request is admitted only if the batch it joins still finishes
-//! within what was promised to the requests already in it.
+//! Each admitted request is promised its limit: it is expected to be answered within it. The
+//! batcher keeps that promise: a later item joins a batch only if the batch still finishes by
+//! what was promised to the items in it (where a batch costs the sum of its items, as on a CPU,
+//! joining would only delay them), else it runs in the next one ([`super::queue`]).
 //!
 //! The estimate places a request behind everything queued now. The queue is earliest deadline
 //! first, so later arrivals with nearer deadlines can still pass a request that had slack; if
@@ -45,9 +44,6 @@ pub struct Backlog {
     pub running: Vec<(usize, Duration)>,
     pub workers: usize,
     pub max_batch_size: usize,
-    /// For the queued items, in the order workers take them: the time left until the answer
-    /// admission promised each (`Duration::MAX`: none). Reserved places have none yet.
-    pub promised: Vec<Duration>,
 }
 
 /// The limit a refused request would have passed.
@@ -57,15 +53,12 @@ pub enum Limit {
     Deadline,
     /// The policy's latency target.
     LatencyTarget,
-    /// What was promised to a queued request whose batch it would join and delay.
-    QueuedAhead,
 }
 
 /// Why admission said no.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WouldMiss {
-    /// When the request's last item would be answered (for [`Limit::QueuedAhead`]: when the
-    /// batch it would join would finish).
+    /// When the request's last item would be answered.
     pub expected: Duration,
     /// The limit it would pass, from now.
     pub limit: Duration,
@@ -117,32 +110,10 @@ impl Backlog {
         cost.batch_cost(max).unwrap_or_default() * rounds as u32
     }
 
-    /// The batch the first of `slots` new items would join, taken as workers take batches (all
-    /// that is queued, up to a full batch): when that batch would finish with the new items in
-    /// it, and the least time left to what was promised to the queued items already in it.
-    /// `None` when it would join no queued item with a promise.
-    fn joined_batch(&self, slots: usize, cost: &CostModel) -> Option<(Duration, Duration)> {
-        let max = self.max_batch_size.max(1);
-        let full_batches = self.queued / max;
-        let start = full_batches * max;
-        let known = self.promised.len().min(self.queued);
-        let least = *self.promised.get(start..known)?.iter().min()?;
-        let cost_of = |n| cost.batch_cost(n).unwrap_or_default();
-        let running: Duration = self
-            .running
-            .iter()
-            .map(|&(n, elapsed)| cost_of(n).saturating_sub(elapsed))
-            .sum();
-        let ahead = (running + cost_of(max) * full_batches as u32) / self.workers.max(1) as u32;
-        let size = (self.queued - start + slots.max(1)).min(max);
-        Some((ahead + cost_of(size), least))
-    }
-
     /// Admits `slots` items that must be answered within `budget` (expected to finish within
     /// [`BUDGET_SHARE`] of it, and within the policy's latency target) and returns the limit
-    /// they are promised, from now; or says when they would be answered. They are refused, too,
-    /// when the batch they would join would then finish after what was promised to the queued
-    /// requests in it. An idle engine always admits: its estimate may be stale, and only
+    /// they are promised, from now; or says when they would be answered. An idle engine always
+    /// admits: its estimate may be stale, and only
     /// running work can correct it (so a cost once learnt too high cannot refuse everything for
     /// good). Before any batch has run there is no estimate, and everything is admitted.
     pub fn admit(
@@ -190,12 +161,7 @@ impl Backlog {
                 return Err(miss(expected, limit, kind));
             }
         }
-        match self.joined_batch(slots, cost) {
-            Some((finish, promised)) if finish > promised => {
-                Err(miss(finish, promised, Limit::QueuedAhead))
-            }
-            _ => Ok(limit),
-        }
+        Ok(limit)
     }
 }
 
@@ -221,7 +187,6 @@ mod tests {
             running,
             workers: 1,
             max_batch_size: 4,
-            promised: Vec::new(),
         }
     }
 
@@ -379,53 +344,6 @@ mod tests {
                 .unwrap(),
             10.0 * BUDGET_SHARE
         ));
-    }
-
-    #[test]
-    fn a_request_may_not_delay_the_batch_it_joins_past_its_promise() {
-        // Batches of one recently (1.5 s), so the request's own estimate is small, but the
-        // worker will take it together with the one queued item: a batch of 2 takes 2 s.
-        let m = CostModel::new();
-        for _ in 0..10 {
-            m.observe(1, Duration::from_secs_f64(1.5));
-            m.observe(2, Duration::from_secs_f64(2.0));
-            m.observe(1, Duration::from_secs_f64(1.5));
-        }
-        let c = &m;
-        let minute = Duration::from_secs(60);
-        let secs = Duration::from_secs_f64;
-        // A batch of one running with 1 s left, one item queued that was promised 3.5 s: the
-        // joined batch would finish in 1 s + 2 s.
-        let mut b = Backlog {
-            promised: vec![secs(3.5)],
-            ..backlog(1, vec![(1, secs(0.5))])
-        };
-        assert!(b.admit(1, minute, NONE, c).is_ok());
-        // Promised less than that: refused, naming the promise.
-        b.promised = vec![secs(2.5)];
-        let err = b.admit(1, minute, NONE, c).unwrap_err();
-        assert_eq!(err.kind, Limit::QueuedAhead, "{err:?}");
-        assert!(close(err.expected, 3.0) && close(err.limit, 2.5), "{err:?}");
-        // Items without a promise, or places still being decoded, constrain nothing.
-        b.promised = vec![Duration::MAX];
-        assert!(b.admit(1, minute, NONE, c).is_ok());
-        b.promised = vec![];
-        assert!(b.admit(1, minute, NONE, c).is_ok());
-        // A full batch queued: the new item starts the next one and delays none of them.
-        let full = Backlog {
-            promised: vec![secs(0.1); 4],
-            ..backlog(4, vec![])
-        };
-        let err = full.admit(1, secs(1.0), NONE, c).unwrap_err();
-        assert_eq!(err.kind, Limit::Deadline, "{err:?}");
-        assert!(full.admit(1, minute, NONE, c).is_ok());
-        // In the second batch, the promises of the items in it decide.
-        let second = Backlog {
-            promised: vec![minute, minute, minute, minute, secs(0.1)],
-            ..backlog(5, vec![])
-        };
-        let err = second.admit(1, minute, NONE, c).unwrap_err();
-        assert_eq!(err.kind, Limit::QueuedAhead, "{err:?}");
     }
 
     #[test]

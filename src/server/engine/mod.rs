@@ -85,10 +85,7 @@ impl Engine {
             return Err(Refused::NoWorkers);
         }
         let now = Instant::now();
-        let mut backlog = self.pool.backlog(self.queue.occupancy());
-        backlog.promised = (self.queue.promised().into_iter())
-            .map(|p| p.map_or(Duration::MAX, |p| p.saturating_duration_since(now)))
-            .collect();
+        let backlog = self.pool.backlog(self.queue.occupancy());
         let budget = deadline.saturating_duration_since(now);
         let promised = backlog
             .admit(slots, budget, self.admission, self.pool.cost())

@@ -161,17 +161,13 @@ impl<T> JobQueue<T> {
 }
 
 impl<T: Queued> JobQueue<T> {
-    /// What was promised to each queued item, in the order workers take them.
-    pub fn promised(&self) -> Vec<Option<Instant>> {
-        self.lock().items.iter().map(T::promised).collect()
-    }
-
     /// Waits for the next batch: blocks until an item arrives, then gathers more until
     /// `max_items` are there or the gather window closes: `max_wait` after the oldest item
-    /// arrived, and never later than the earliest deadline minus `cost(n)`, the time a batch of
-    /// `n` is expected to take (so waiting for company cannot make an item late). Returns the
-    /// items with the earliest deadlines, or `None` once the queue is closed and drained, which
-    /// tells a worker to exit.
+    /// arrived, and never later than the earliest deadline (or answer time admission promised)
+    /// minus `cost(n)`, the time a batch of `n` is expected to take (so waiting for company
+    /// cannot make an item late). Returns the items with the earliest deadlines, as many as
+    /// finish by what was promised to them (at least one), or `None` once the queue is closed
+    /// and drained, which tells a worker to exit.
     ///
     /// (Items leave in place order: their deadline, or the earlier place they took over.)
     pub fn pop_batch(
@@ -194,7 +190,7 @@ impl<T: Queued> JobQueue<T> {
             }
             let oldest = s.items.iter().map(Queued::enqueued).min();
             let until = oldest.map(|oldest| {
-                let earliest = s.items.iter().map(Queued::deadline).min();
+                let earliest = s.items.iter().map(due).min();
                 let budget = earliest.and_then(|d| d.checked_sub(cost(s.items.len() + 1)));
                 (oldest + max_wait).min(budget.unwrap_or(oldest))
             });
@@ -211,7 +207,11 @@ impl<T: Queued> JobQueue<T> {
                 _ => break,
             }
         }
-        let n = s.items.len().min(max_items);
+        let n = within_promises(
+            &s.items[..s.items.len().min(max_items)],
+            &cost,
+            Instant::now(),
+        );
         let batch: Vec<T> = s.items.drain(..n).collect();
         self.publish(&s);
         if !s.items.is_empty() {
@@ -235,6 +235,34 @@ impl<T: Queued> JobQueue<T> {
         drop(s);
         self.changed.notify_all();
     }
+}
+
+/// When an item must be answered by: its deadline, or earlier what admission promised it.
+fn due<T: Queued>(item: &T) -> Instant {
+    item.promised()
+        .map_or(item.deadline(), |p| p.min(item.deadline()))
+}
+
+/// How many of `items` (in queue order) to run together: the first, then each next one while
+/// the batch with it still finishes (at `cost` of the batch) by what was promised to the items
+/// already in it. Where a batch costs the sum of its items, putting a later item in only
+/// delays the ones before it; it runs in the next batch instead.
+fn within_promises<T: Queued>(
+    items: &[T],
+    cost: impl Fn(usize) -> Duration,
+    now: Instant,
+) -> usize {
+    let mut promised: Option<Instant> = None;
+    for (n, item) in items.iter().enumerate() {
+        if n > 0 && promised.is_some_and(|by| now + cost(n + 1) > by) {
+            return n;
+        }
+        promised = match (promised, item.promised()) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+    }
+    items.len()
 }
 
 /// Places held in the queue; unfilled places are released on drop.
@@ -280,6 +308,64 @@ mod tests {
         fn enqueued(&self) -> Instant {
             self.2
         }
+    }
+
+    /// An item admission promised an answer by some time.
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    struct Promised(u32, Instant, Option<Instant>);
+
+    impl Queued for Promised {
+        fn deadline(&self) -> Instant {
+            self.1
+        }
+        fn enqueued(&self) -> Instant {
+            self.1 - Duration::from_secs(60)
+        }
+        fn promised(&self) -> Option<Instant> {
+            self.2
+        }
+    }
+
+    #[test]
+    fn a_batch_takes_in_only_what_keeps_the_promises_in_it() {
+        let now = Instant::now();
+        let ms = Duration::from_millis;
+        let per_item = |n: usize| ms(100) * n as u32;
+        let q = JobQueue::new(8);
+        let mut r = q.try_reserve(4).unwrap();
+        // Deadlines a minute out; 1 was promised an answer in 250 ms, 3 in 10 s.
+        let due = now + Duration::from_secs(60);
+        r.push(Promised(1, due, Some(now + ms(250))));
+        r.push(Promised(2, due + ms(1), None));
+        r.push(Promised(
+            3,
+            due + ms(2),
+            Some(now + Duration::from_secs(10)),
+        ));
+        r.push(Promised(4, due + ms(3), None));
+        let numbers = |b: Vec<Promised>| b.into_iter().map(|p| p.0).collect::<Vec<_>>();
+        // A batch of 2 (200 ms) still answers 1 in time, a batch of 3 (300 ms) would not.
+        assert_eq!(
+            numbers(q.pop_batch(8, Duration::ZERO, per_item).unwrap()),
+            [1, 2]
+        );
+        // The rest keep within 3's 10 s.
+        assert_eq!(
+            numbers(q.pop_batch(8, Duration::ZERO, per_item).unwrap()),
+            [3, 4]
+        );
+        // An item past its promise still runs, alone if need be.
+        let mut r = q.try_reserve(2).unwrap();
+        r.push(Promised(5, due, Some(now)));
+        r.push(Promised(6, due + ms(1), None));
+        assert_eq!(
+            numbers(q.pop_batch(8, Duration::ZERO, per_item).unwrap()),
+            [5]
+        );
+        assert_eq!(
+            numbers(q.pop_batch(8, Duration::ZERO, per_item).unwrap()),
+            [6]
+        );
     }
 
     /// Item `n`, due in `due_s` seconds, arriving now.

@@ -100,7 +100,6 @@ impl WorkerPool {
             running,
             workers: self.alive().max(1),
             max_batch_size: self.policy.max_batch_size,
-            promised: Vec::new(),
         }
     }
 
