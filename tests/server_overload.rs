@@ -89,6 +89,15 @@ async fn work_that_would_miss_its_deadline_is_refused_at_once() {
     assert!(!run.contains(&Some("hopeless".into())), "{run:?}");
 }
 
+/// One request alone, from which the engine learns a batch's cost c; returns its round trip,
+/// which is at least c.
+async fn teach_cost(s: &TestServer, sample: &Sample) -> Duration {
+    let started = std::time::Instant::now();
+    let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
+    assert_eq!(r.status(), 200);
+    started.elapsed()
+}
+
 /// With a latency factor, a request with all the time in the world is still refused once it
 /// would wait more than that multiple of an idle service's time; one that would not is admitted.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -101,11 +110,7 @@ async fn a_latency_factor_refuses_long_waits_within_the_deadline() {
     let s = std::sync::Arc::new(TestServer::start(config).await);
     let sample = &samples(CLIP, 1)[0];
     *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(300);
-    // The engine learns a batch's cost c from this one; its round trip is at least c.
-    let started = std::time::Instant::now();
-    let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
-    assert_eq!(r.status(), 200);
-    let round_trip = started.elapsed();
+    let round_trip = teach_cost(&s, sample).await;
     let send = |vehicle: &str| {
         let s = std::sync::Arc::clone(&s);
         let mut body = json_body(sample, vehicle);
@@ -148,12 +153,9 @@ async fn a_batch_takes_in_only_what_keeps_its_promises() {
     };
     let s = std::sync::Arc::new(TestServer::start(config).await);
     let sample = &samples(CLIP, 1)[0];
-    // Each item takes c ≥ 500 ms, a batch of n about n·c; the engine learns c from this one.
+    // Each item takes c ≥ 500 ms, a batch of n about n·c.
     *s.controls.item_delay.lock().unwrap() = Duration::from_millis(500);
-    let started = std::time::Instant::now();
-    let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
-    assert_eq!(r.status(), 200);
-    let round_trip = started.elapsed();
+    let round_trip = teach_cost(&s, sample).await;
     let send = |vehicle: &str, deadline_ms: u64| {
         let s = std::sync::Arc::clone(&s);
         let mut body = json_body(sample, vehicle);
