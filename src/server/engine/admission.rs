@@ -147,8 +147,9 @@ impl Backlog {
         let expected = wait + cost.batch_cost_f(own_batch).unwrap_or_default();
         if expected > limit {
             // A target of f times the idle time means waiting for about f - 1 requests: one
-            // with no more than that many batches ahead of it (running or queued, per worker)
-            // is admitted while its deadline allows, whatever the estimate's noise says (else a
+            // with no more than that many ahead of it per worker (queued items and running
+            // batches, counted alike: strict where queued items would share a batch) is
+            // admitted while its deadline allows, whatever the estimate's noise says (else a
             // request arriving just after another, on a nearly idle service, is turned away
             // about as often as not). It is promised what it is expected to take.
             let ahead = self.queued + self.running.len();
