@@ -243,12 +243,12 @@ fn due<T: Queued>(item: &T) -> Instant {
         .map_or(item.deadline(), |p| p.min(item.deadline()))
 }
 
-/// How many of `items` (in queue order) to run together: the first, then each next one unless
-/// it would make the batch miss a promise made to the items already in it that the batch
-/// without it still keeps (at `cost` of the batch). Where a batch costs the sum of its items,
-/// putting a later item in only delays the ones before it; it runs in the next batch instead.
-/// A promise already out of reach decides nothing, and the items of one request (one promise,
-/// next to each other in the queue) stay together: it is answered when its last item is.
+/// How many of `items` (in queue order) to run together: the first, then each next one while
+/// the batch with it still finishes (at `cost` of the batch) by what was promised to the items
+/// already in it. Where a batch costs the sum of its items, putting a later item in only
+/// delays the ones before it (even one already late: more so); it runs in the next batch
+/// instead. The items of one request (one promise, next to each other in the queue) stay
+/// together: it is answered when its last item is.
 fn within_promises<T: Queued>(
     items: &[T],
     cost: impl Fn(usize) -> Duration,
@@ -260,9 +260,7 @@ fn within_promises<T: Queued>(
     for (n, item) in items.iter().enumerate() {
         let same_request = n > 0 && item.promised().is_some() && item.promised() == previous;
         if let (true, false, Some(by)) = (n > 0, same_request, promised) {
-            let kept_without = finish(n).is_some_and(|t| t <= by);
-            let kept_with = finish(n + 1).is_some_and(|t| t <= by);
-            if kept_without && !kept_with {
+            if !finish(n + 1).is_some_and(|t| t <= by) {
                 return n;
             }
         }
@@ -364,15 +362,16 @@ mod tests {
             numbers(q.pop_batch(8, Duration::ZERO, per_item).unwrap()),
             [3, 4]
         );
-        // A promise already out of reach decides nothing: running alone would not keep it.
+        // An item past its promise still runs, alone: a later one would only make it later.
         let mut r = q.try_reserve(2).unwrap();
         r.push(Promised(5, due, Some(now)));
         r.push(Promised(6, due + ms(1), None));
         let pop = || numbers(q.pop_batch(8, Duration::ZERO, per_item).unwrap());
-        assert_eq!(pop(), [5, 6]);
+        assert_eq!(pop(), [5]);
+        assert_eq!(pop(), [6]);
         // The items of one request (one promise) stay together even where the promise only
-        // covers the first (150 ms); another request's item joins only if the promise is
-        // still kept without it and not with it (350 ms: three items keep it, four do not).
+        // covers the first (150 ms); another request's item joins only while the promise is
+        // kept (350 ms: three items keep it, four do not).
         for (promise_ms, four) in [(150, false), (350, true)] {
             let mut r = q.try_reserve(4).unwrap();
             let promise = Some(now + ms(promise_ms));
