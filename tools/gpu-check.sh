@@ -28,12 +28,17 @@ cd "$(dirname "$0")/.."
 pack=gpu-check
 python="${PYTHON:-python3}"
 
+# The newest vlm_parity test binary cargo built under a target's release folder.
+parity_binary() {
+  ls -t "$1"/deps/vlm_parity-* | grep -v '\.d$' | head -1
+}
+
 prepare() {
   export LKALERT_CUDA_VERSION="${LKALERT_CUDA_VERSION:-13.0}"
   tools/build-cuda.sh --bin bench_vlm --test vlm_parity
   local target="${LKALERT_CUDA_TARGET:-target/cuda-$LKALERT_CUDA_VERSION}/release"
   local parity
-  parity="$(ls -t "$target"/deps/vlm_parity-* | grep -v '\.d$' | head -1)"
+  parity="$(parity_binary "$target")"
   rm -rf "$pack" && mkdir -p "$pack"
   # Stripped, about 48 MB each (candle's kernels as PTX text); xz makes them about 6 MB to
   # carry.
@@ -89,7 +94,7 @@ run() {
     cargo build --release --locked --bin bench_vlm
     cargo test --release --locked --test vlm_parity --no-run
     bin_bench=target/release/bench_vlm
-    bin_parity="$(ls -t target/release/deps/vlm_parity-* | grep -v '\.d$' | head -1)"
+    bin_parity="$(parity_binary target/release)"
     checkpoint=/tmp/lkalert-gpu-check/tiny
     bench_args=(--dtype f32 --batch 1 --steps 1 --tiny)
   else

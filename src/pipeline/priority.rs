@@ -15,9 +15,9 @@ pub const COMPUTE_NICE_INCREMENT: i32 = 10;
 /// niceness needs no privilege; where the system refuses anyway, the thread keeps its priority.
 pub fn lower_this_thread() {
     #[cfg(target_os = "linux")]
-    // SAFETY: plain system calls on the calling thread's own id, no memory passed.
+    // SAFETY: plain system calls on the calling thread's own id, and its own errno.
     unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        let tid = thread_id();
         // getpriority may return -1 as a value: errno tells an error apart.
         *libc::__errno_location() = 0;
         let now = libc::getpriority(libc::PRIO_PROCESS, tid);
@@ -29,14 +29,18 @@ pub fn lower_this_thread() {
     }
 }
 
+/// The calling thread's id, which Linux's priority calls take for one thread.
+#[cfg(target_os = "linux")]
+fn thread_id() -> libc::id_t {
+    // SAFETY: gettid takes no arguments and cannot fail.
+    unsafe { libc::syscall(libc::SYS_gettid) as libc::id_t }
+}
+
 /// The calling thread's nice value (Linux), for checks.
 #[cfg(target_os = "linux")]
 pub fn this_thread_nice() -> i32 {
-    // SAFETY: as above.
-    unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::getpriority(libc::PRIO_PROCESS, tid)
-    }
+    // SAFETY: a plain system call on the calling thread's own id.
+    unsafe { libc::getpriority(libc::PRIO_PROCESS, thread_id()) }
 }
 
 #[cfg(all(test, target_os = "linux"))]

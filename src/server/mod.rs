@@ -175,7 +175,6 @@ impl AppState {
     }
 }
 
-/// A server running on a tokio runtime.
 /// Admission's limits besides the deadline, from the settings (a factor of 0 is off).
 fn admission_policy(config: &ServerConfig) -> engine::AdmissionPolicy {
     engine::AdmissionPolicy {
@@ -183,6 +182,7 @@ fn admission_policy(config: &ServerConfig) -> engine::AdmissionPolicy {
     }
 }
 
+/// A server running on a tokio runtime.
 pub struct RunningServer {
     pub addr: SocketAddr,
     pub state: Arc<AppState>,

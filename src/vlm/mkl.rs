@@ -425,7 +425,6 @@ unsafe fn call_bf16(
     )
 }
 
-/// Elements an operand of `rows × cols` spans.
 /// Whether an operand of `rows × cols` is laid out as MKL requires: rows at least as long as
 /// what they store, and its elements within the slice.
 fn fits<T>(rows: usize, cols: usize, o: Operand<T>) -> bool {
@@ -436,6 +435,7 @@ fn fits<T>(rows: usize, cols: usize, o: Operand<T>) -> bool {
     o.ld >= stored_cols && o.data.len() >= extent(rows, cols, o)
 }
 
+/// Elements an operand of `rows × cols` spans.
 fn extent<T>(rows: usize, cols: usize, o: Operand<T>) -> usize {
     let (stored_rows, stored_cols) = if o.transposed {
         (cols, rows)

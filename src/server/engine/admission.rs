@@ -113,9 +113,9 @@ impl Backlog {
     /// Admits `slots` items that must be answered within `budget` (expected to finish within
     /// [`BUDGET_SHARE`] of it, and within the policy's latency target) and returns the limit
     /// they are promised, from now; or says when they would be answered. An idle engine always
-    /// admits: its estimate may be stale, and only
-    /// running work can correct it (so a cost once learnt too high cannot refuse everything for
-    /// good). Before any batch has run there is no estimate, and everything is admitted.
+    /// admits: its estimate may be stale, and only running work can correct it (so a cost once
+    /// learnt too high cannot refuse everything for good). Before any batch has run there is no
+    /// estimate, and everything is admitted.
     pub fn admit(
         &self,
         slots: usize,
@@ -123,46 +123,43 @@ impl Backlog {
         policy: AdmissionPolicy,
         cost: &CostModel,
     ) -> Result<Duration, WouldMiss> {
+        let learnt = cost.batch_cost(1).is_some();
         let by_deadline = budget.mul_f64(BUDGET_SHARE);
-        let target = policy
-            .latency_factor
-            .map(|f| self.idle_latency(slots, cost).mul_f64(f))
-            .filter(|_| cost.batch_cost(1).is_some());
-        let (mut limit, kind) = match target {
+        let target = (policy.latency_factor.filter(|_| learnt))
+            .map(|f| self.idle_latency(slots, cost).mul_f64(f));
+        let (limit, kind) = match target {
             Some(target) if target < by_deadline => (target, Limit::LatencyTarget),
             _ => (by_deadline, Limit::Deadline),
         };
         let idle = self.queued == 0 && self.running.is_empty();
-        if idle || cost.batch_cost(1).is_none() {
+        if idle || !learnt {
             return Ok(limit);
         }
-        let miss = |expected, limit, kind| WouldMiss {
+        let last = self.queued + slots.max(1) - 1;
+        let (wait, own_batch) = self.wait_before(last, cost);
+        let expected = wait + cost.batch_cost_f(own_batch).unwrap_or_default();
+        if expected <= limit {
+            return Ok(limit);
+        }
+        // A target of f times the idle time means waiting for about f - 1 requests: one with
+        // no more than that many ahead of it per worker (queued items and running batches,
+        // counted alike: strict where queued items would share a batch) is admitted while its
+        // deadline allows, whatever the estimate's noise says (else a request arriving just
+        // after another, on a nearly idle service, is turned away about as often as not). It
+        // is promised what it is expected to take.
+        let ahead = self.queued + self.running.len();
+        let allowed = policy.latency_factor.map_or(0, |f| {
+            (f.floor() as usize).saturating_sub(1) * self.workers.max(1)
+        });
+        if kind == Limit::LatencyTarget && ahead <= allowed && expected <= by_deadline {
+            return Ok(expected);
+        }
+        Err(WouldMiss {
             expected,
             limit,
             kind,
             retry_after: self.retry_after(cost),
-        };
-        let last = self.queued + slots.max(1) - 1;
-        let (wait, own_batch) = self.wait_before(last, cost);
-        let expected = wait + cost.batch_cost_f(own_batch).unwrap_or_default();
-        if expected > limit {
-            // A target of f times the idle time means waiting for about f - 1 requests: one
-            // with no more than that many ahead of it per worker (queued items and running
-            // batches, counted alike: strict where queued items would share a batch) is
-            // admitted while its deadline allows, whatever the estimate's noise says (else a
-            // request arriving just after another, on a nearly idle service, is turned away
-            // about as often as not). It is promised what it is expected to take.
-            let ahead = self.queued + self.running.len();
-            let allowed = policy.latency_factor.map_or(0, |f| {
-                (f.floor() as usize).saturating_sub(1) * self.workers.max(1)
-            });
-            if kind == Limit::LatencyTarget && ahead <= allowed && expected <= by_deadline {
-                limit = expected;
-            } else {
-                return Err(miss(expected, limit, kind));
-            }
-        }
-        Ok(limit)
+        })
     }
 }
 

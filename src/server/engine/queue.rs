@@ -254,21 +254,19 @@ fn within_promises<T: Queued>(
     cost: impl Fn(usize) -> Duration,
     now: Instant,
 ) -> usize {
-    let finish = |n: usize| now.checked_add(cost(n));
-    let mut promised: Option<Instant> = None;
+    // The earliest promise among the items taken so far, and the last one's own.
+    let mut earliest: Option<Instant> = None;
     let mut previous: Option<Instant> = None;
     for (n, item) in items.iter().enumerate() {
-        let same_request = n > 0 && item.promised().is_some() && item.promised() == previous;
-        if let (true, false, Some(by)) = (n > 0, same_request, promised) {
-            if !finish(n + 1).is_some_and(|t| t <= by) {
+        let own = item.promised();
+        let same_request = own.is_some() && own == previous;
+        if let Some(by) = earliest.filter(|_| !same_request) {
+            if now.checked_add(cost(n + 1)).is_none_or(|t| t > by) {
                 return n;
             }
         }
-        previous = item.promised();
-        promised = match (promised, previous) {
-            (Some(a), Some(b)) => Some(a.min(b)),
-            (a, b) => a.or(b),
-        };
+        earliest = earliest.into_iter().chain(own).min();
+        previous = own;
     }
     items.len()
 }
