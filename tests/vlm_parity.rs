@@ -347,6 +347,59 @@ fn half_precision_is_close_to_f32() {
     }
 }
 
+/// bf16 weights packed for MKL (as the real checkpoints' large ones are; the tiny ones only on
+/// request) give the tokens and logits of the plain bf16 weights, and a prompt decoded in a
+/// batch gets its logits alone.
+#[test]
+fn packed_bf16_weights_match_the_plain_ones() {
+    match lkalert::vlm::mkl::bf16() {
+        Ok(mkl) if mkl.has_packed_bf16() => {}
+        other => {
+            let why = other.err().unwrap_or("this MKL has no packed bf16 GEMM");
+            assert!(
+                std::env::var_os("LKALERT_REQUIRE_MKL").is_none()
+                    || !lkalert::vlm::mkl::cpu_has_bf16(),
+                "MKL was required: {why}"
+            );
+            eprintln!("skipped: {why}");
+            return;
+        }
+    }
+    let tokens = decode_tokens();
+    let kind = "qwen2_5_vl_tiny";
+    let plain = load(kind, true, DType::BF16);
+    let packed = lkalert::vlm::packed::with_every_weight_packed(|| load(kind, true, DType::BF16));
+    let case = Case::read(kind, "lora", "c_batch");
+    let prompts: Vec<PromptInput> = (0..case.rows()).map(|r| case.prompt(r)).collect();
+    let budgets = [6, 6];
+    let (batched, _) = greedy_batch(&packed, &prompts, &budgets, &tokens).unwrap();
+    for row in 0..case.rows() {
+        let one = &prompts[row..=row];
+        let (alone, _) = greedy_batch(&packed, one, &budgets[..1], &tokens).unwrap();
+        let (unpacked, _) = greedy_batch(&plain, one, &budgets[..1], &tokens).unwrap();
+        let reference = case.f32s(&format!("{row}.last_logits"));
+        let spread = reference.iter().cloned().fold(f32::MIN, f32::max)
+            - reference.iter().cloned().fold(f32::MAX, f32::min);
+        let (ours, theirs) = (&alone[0].first_logits, &unpacked[0].first_logits);
+        assert!(
+            max_abs_diff(ours, &reference) < 0.05 * spread,
+            "row {row}: packed logits off the f32 ones"
+        );
+        // The same bf16 products, only summed in another order (a 1 % error is 2 % of the spread).
+        assert!(
+            max_abs_diff(ours, theirs) < 0.01 * spread,
+            "row {row}: packed and plain bf16 logits differ by {}",
+            max_abs_diff(ours, theirs)
+        );
+        assert_eq!(alone[0].token_ids, unpacked[0].token_ids, "row {row}");
+        assert_eq!(batched[row].token_ids, alone[0].token_ids, "row {row}");
+        assert!(
+            max_abs_diff(&batched[row].first_logits, ours) < 1e-3 * spread,
+            "row {row}: batched logits off the alone ones"
+        );
+    }
+}
+
 // ------------------------------------------------------------------------------------------------
 // Bad input gives an error that says what is wrong, never a panic.
 

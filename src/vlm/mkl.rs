@@ -27,6 +27,10 @@ use super::kernels::with_cpu_slice as with_slice;
 const ROW_MAJOR: i32 = 101;
 const NO_TRANS: i32 = 111;
 const TRANS: i32 = 112;
+/// `CblasPacked`: the operand was packed by `cblas_gemm_bf16bf16f32_pack`.
+pub(super) const PACKED: i32 = 151;
+/// `CblasBMatrix`: the operand packed is the right-hand one.
+pub(super) const B_MATRIX: i32 = 162;
 const MKL_THREADING_SEQUENTIAL: i32 = 1;
 const MKL_INTERFACE_LP64: i32 = 0;
 
@@ -40,9 +44,9 @@ const COLS_PER_SMALL_TASK: usize = 256;
 /// Up to this many rows an output counts as few.
 const FEW_ROWS: usize = 16;
 /// Rows of a bf16 product's f32 accumulator tile per MKL call.
-const TILE_ROWS: usize = 512;
+pub(super) const TILE_ROWS: usize = 512;
 
-type GemmBf16 = unsafe extern "C" fn(
+pub(super) type GemmBf16 = unsafe extern "C" fn(
     layout: i32,
     trans_a: i32,
     trans_b: i32,
@@ -58,6 +62,31 @@ type GemmBf16 = unsafe extern "C" fn(
     c: *mut f32,
     ldc: i32,
 );
+
+/// `cblas_gemm_bf16bf16f32_pack_get_size`: bytes to hold a packed operand.
+type PackSizeBf16 = unsafe extern "C" fn(identifier: i32, m: i32, n: i32, k: i32) -> usize;
+
+/// `cblas_gemm_bf16bf16f32_pack`: an operand copied into MKL's own layout.
+type PackBf16 = unsafe extern "C" fn(
+    layout: i32,
+    identifier: i32,
+    trans: i32,
+    m: i32,
+    n: i32,
+    k: i32,
+    src: *const u16,
+    ld: i32,
+    dest: *mut u16,
+);
+
+/// MKL's bf16 GEMM on a right-hand side packed once (MKL 2021 or later).
+#[derive(Clone, Copy)]
+pub(super) struct PackedApi {
+    pub(super) size: PackSizeBf16,
+    pub(super) pack: PackBf16,
+    /// `cblas_gemm_bf16bf16f32_compute`: the GEMM's signature, `trans_b` = [`PACKED`].
+    pub(super) compute: GemmBf16,
+}
 
 type Sgemm = unsafe extern "C" fn(
     layout: i32,
@@ -80,6 +109,8 @@ type Sgemm = unsafe extern "C" fn(
 pub struct Mkl {
     /// `None` in an MKL too old to have it.
     gemm_bf16: Option<GemmBf16>,
+    /// The bf16 GEMM on packed weights ([`super::packed`]); `None` in an MKL too old to have it.
+    pub(super) packed_bf16: Option<PackedApi>,
     sgemm: Sgemm,
     /// Where it was loaded from, for the log.
     pub source: String,
@@ -102,6 +133,13 @@ impl<T> Clone for Operand<'_, T> {
     }
 }
 impl<T> Copy for Operand<'_, T> {}
+
+impl Mkl {
+    /// Whether this MKL multiplies bf16 weights packed once ([`super::packed`]).
+    pub fn has_packed_bf16(&self) -> bool {
+        self.packed_bf16.is_some()
+    }
+}
 
 /// The loaded library, or why there is none (the first call decides).
 pub fn get() -> Result<&'static Mkl, &'static str> {
@@ -209,6 +247,17 @@ fn bind(lib: libloading::Library, name: &str) -> Result<Mkl, String> {
             .get::<GemmBf16>(b"cblas_gemm_bf16bf16f32\0")
             .ok()
             .map(|f| *f);
+        let packed_bf16 = (|| {
+            Some(PackedApi {
+                size: *lib
+                    .get::<PackSizeBf16>(b"cblas_gemm_bf16bf16f32_pack_get_size\0")
+                    .ok()?,
+                pack: *lib.get::<PackBf16>(b"cblas_gemm_bf16bf16f32_pack\0").ok()?,
+                compute: *lib
+                    .get::<GemmBf16>(b"cblas_gemm_bf16bf16f32_compute\0")
+                    .ok()?,
+            })
+        })();
         // MKL loads its core and kernel libraries on the first product, and exits the
         // process if one is missing: make that first product now, at load, not mid-request.
         let (x, mut y) = (1f32, 0f32);
@@ -220,6 +269,7 @@ fn bind(lib: libloading::Library, name: &str) -> Result<Mkl, String> {
         }
         Ok(Mkl {
             gemm_bf16,
+            packed_bf16,
             sgemm,
             source: name.to_string(),
             _lib: lib,
@@ -350,13 +400,44 @@ impl Mkl {
             return;
         }
         let per_task = cols_per_task(m, n);
-        let dst = OutPtr(out.as_mut_ptr());
-        (0..n.div_ceil(per_task)).into_par_iter().for_each(|t| {
-            let c0 = t * per_task;
-            let cols = per_task.min(n - c0);
+        let tasks: Vec<(usize, usize)> = (0..n)
+            .step_by(per_task)
+            .map(|c0| (c0, per_task.min(n - c0)))
+            .collect();
+        bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
+            let (c0, cols) = tasks[task];
+            let (a, b) = (offset_rows(a, r0), offset_cols(b, c0));
+            // SAFETY: `tile` holds rows × cols; `a` from row r0 and `b` from column c0 stay
+            // in bounds (checked above).
+            unsafe { call_bf16(gemm, rows, cols, k, a, b, tile.as_mut_ptr()) }
+        });
+    }
+}
+
+/// A bf16 product `out (m, n)` made in column tasks (`tasks`: first column, columns) over the
+/// current rayon pool, each task in row blocks of at most [`TILE_ROWS`]: `call(task, r0, rows,
+/// tile)` fills the f32 tile (rows × the task's columns) for rows `r0..r0 + rows`, which is then
+/// rounded once to bf16 into `out`, with the bias added in f32 first. `k` = 0 gives zeros.
+pub(super) fn bf16_tiles(
+    (m, n, k): (usize, usize, usize),
+    tasks: &[(usize, usize)],
+    bias: Option<&[f32]>,
+    out: &mut [bf16],
+    call: impl Fn(usize, usize, usize, &mut [f32]) + Sync,
+) {
+    assert!(out.len() >= m * n, "output too small");
+    assert!(
+        tasks.iter().all(|&(c0, cols)| c0 + cols <= n),
+        "column task out of bounds"
+    );
+    let dst = OutPtr(out.as_mut_ptr());
+    tasks
+        .par_iter()
+        .enumerate()
+        .for_each(|(task, &(c0, cols))| {
             SCRATCH.with_borrow_mut(|tile| {
                 // Row blocks bound the tile (and the memory each thread keeps) to
-                // TILE_ROWS × cols; each block packs its slice of `b` again, a few per cent.
+                // TILE_ROWS × cols; an unpacked `b` is packed again by each block, a few per cent.
                 for r0 in (0..m).step_by(TILE_ROWS) {
                     let rows = TILE_ROWS.min(m - r0);
                     // Grown, never cleared: with beta = 0 MKL writes every element unread.
@@ -365,15 +446,13 @@ impl Mkl {
                     }
                     let tile = &mut tile[..rows * cols];
                     if k > 0 {
-                        let (a, b) = (offset_rows(a, r0), offset_cols(b, c0));
-                        // SAFETY: `tile` holds rows × cols; `a` from row r0 and `b` from
-                        // column c0 stay in bounds (checked above).
-                        unsafe { call_bf16(gemm, rows, cols, k, a, b, tile.as_mut_ptr()) }
+                        call(task, r0, rows, tile);
                     } else {
                         tile.fill(0.0);
                     }
                     for (i, row) in tile.chunks(cols).enumerate() {
-                        // SAFETY: row r0 + i, columns c0..c0+cols of `out` are this task's.
+                        // SAFETY: row r0 + i, columns c0..c0+cols of `out` are this task's
+                        // (the tasks' columns do not overlap).
                         let dst = unsafe {
                             std::slice::from_raw_parts_mut(dst.at((r0 + i) * n + c0), cols)
                         };
@@ -393,7 +472,6 @@ impl Mkl {
                 }
             })
         });
-    }
 }
 
 /// One bf16 MKL call on raw parts, into a tile of `n` columns.
@@ -467,7 +545,7 @@ fn offset_cols<T>(o: Operand<'_, T>, c: usize) -> Operand<'_, T> {
     }
 }
 
-fn enabled_here() -> bool {
+pub(super) fn enabled_here() -> bool {
     !CANDLE_ONLY.get()
 }
 

@@ -3,6 +3,7 @@
 //! - [`config`]: `config.json` in both layouts.
 //! - [`dtype`]: the dtype computed in on each device.
 //! - [`mkl`]: matrix products on the CPU through MKL (f32 prompts, native bf16), loaded at run time.
+//! - [`packed`]: bf16 weights packed once at load for MKL's bf16 GEMM.
 //! - [`weights`]: memory-mapped safetensors, both tensor-name conventions, shape checks.
 //! - [`lora`]: PEFT LoRA adapters merged into the decoder at load.
 //! - [`image_processor`]: transformers' Qwen2-VL image processor (smart_resize, patchify).
@@ -25,6 +26,7 @@ pub mod linear;
 pub mod lora;
 pub mod mkl;
 pub mod model;
+pub mod packed;
 pub mod pipeline;
 pub mod prompt;
 pub mod rope_index;
