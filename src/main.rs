@@ -1,5 +1,9 @@
 use clap::Parser;
 
+#[global_allocator]
+static ALLOCATOR: lkalert::cli::allocator::TensorAllocator =
+    lkalert::cli::allocator::TensorAllocator;
+
 fn main() -> std::process::ExitCode {
     lkalert::cli::allocator::tune_for_tensors();
     let cli = lkalert::cli::Cli::parse();

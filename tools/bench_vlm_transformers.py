@@ -11,7 +11,9 @@ plus 174 text tokens, 1190 prompt tokens.
 Reported per dtype and batch size, from one generate call each: vision seconds, prefill seconds
 (vision + decoder over the prompt, logits at the last position only, as generate computes them),
 decode seconds per step (the mean over the following steps), and samples/s: the batch over
-prefill + `--steps` decode steps, one LKAlert answer per prompt.
+prefill + `--steps` decode steps, one LKAlert answer per prompt. The machines here are noisy:
+`--rounds R` measures each setting R times, the two implementations side by side in alternating
+order, and reports medians with the range of the per-round ratios.
 
     python tools/bench_vlm_transformers.py --checkpoint CHECKPOINT_DIR \
         --candle-bin target/release/bench_vlm
@@ -156,7 +158,9 @@ def main() -> None:
     ap.add_argument("--dtype", action="append", choices=["f32", "bf16"])
     ap.add_argument("--batch", action="append", type=int)
     ap.add_argument("--steps", type=int, default=8)
-    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=1, help="runs per process, the fastest kept")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="interleaved transformers/candle rounds per setting, medians reported")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (both implementations)")
     ap.add_argument("--attn", help="transformers' attention: eager (the CPU default) or sdpa")
@@ -171,34 +175,54 @@ def main() -> None:
     rows = []
     for dtype in dtypes:
         for b in batches:
-            # Interleaved per setting, so both see the same machine load.
-            rows += bench_transformers(args.checkpoint, dtype, [b], args.steps, args.repeats,
-                                       device, attn)
-            if device.type == "cuda":
-                torch.cuda.empty_cache()  # the GPU's memory back for the candle run
-            if args.candle_bin:
-                cmd = [str(args.candle_bin), "--model", str(args.checkpoint), "--dtype", dtype,
-                       "--batch", str(b), "--steps", str(args.steps), "--repeats", str(args.repeats),
-                       "--device", args.device]
-                out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-                for line in out.splitlines():
-                    rows.append(json.loads(line))
-                    print(line, flush=True)
-    print("\n| dtype | batch | stage | transformers | candle | candle / transformers, in time |")
+            # Interleaved per setting, so both see the same machine load; with several rounds
+            # the order alternates, so a drift of the machine's speed favours neither.
+            for r in range(args.rounds):
+                order = ["transformers", "candle"] if r % 2 == 0 else ["candle", "transformers"]
+                for impl in order:
+                    if impl == "transformers":
+                        run = bench_transformers(args.checkpoint, dtype, [b], args.steps, args.repeats,
+                                                 device, attn)
+                        if device.type == "cuda":
+                            torch.cuda.empty_cache()  # the GPU's memory back for the candle run
+                    elif args.candle_bin:
+                        cmd = [str(args.candle_bin), "--model", str(args.checkpoint), "--dtype", dtype,
+                               "--batch", str(b), "--steps", str(args.steps), "--repeats", str(args.repeats),
+                               "--device", args.device]
+                        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+                        run = [json.loads(line) for line in out.splitlines()]
+                        for line in out.splitlines():
+                            print(line, flush=True)
+                    else:
+                        run = []
+                    rows += [dict(row, round=r) for row in run]
+    rounds = f", median of {args.rounds} rounds (per-round ratios: min-max)" if args.rounds > 1 else ""
+    print(f"\n| dtype | batch | stage | transformers | candle | candle / transformers, in time{rounds} |")
     print("|---|---|---|---|---|---|")
+    stages = [("vision_s", "vision"), ("prefill_s", "prefill (incl. vision)"),
+              ("decode_s_per_step", "decode / step")]
     for dtype in dtypes:
         for b in batches:
-            ref = next((r for r in rows if r["impl"] == "transformers" and r["dtype"] == dtype and r["batch"] == b), None)
-            ours = next((r for r in rows if r["impl"] == "candle" and r["dtype"] == dtype and r["batch"] == b), None)
-            if not ref or not ours:
+            # Per round, the pair measured side by side; medians over the rounds.
+            pairs = []
+            for r in range(args.rounds):
+                pick = lambda impl: next((x for x in rows if x["impl"] == impl and x["dtype"] == dtype
+                                          and x["batch"] == b and x["round"] == r), None)
+                ref, ours = pick("transformers"), pick("candle")
+                if ref and ours:
+                    rate = [b / (x["prefill_s"] + args.steps * x["decode_s_per_step"]) for x in (ref, ours)]
+                    pairs.append((dict(ref, rate=rate[0]), dict(ours, rate=rate[1])))
+            if not pairs:
                 continue
-            for key, label in [("vision_s", "vision"), ("prefill_s", "prefill (incl. vision)"),
-                               ("decode_s_per_step", "decode / step")]:
-                print(f"| {dtype} | {b} | {label} | {ref[key]:.3f} | {ours[key]:.3f} | {ours[key] / ref[key]:.2f}x |")
-            # One answer per prompt: the prompt pass, then `steps` decode steps.
-            rate = [b / (r["prefill_s"] + args.steps * r["decode_s_per_step"]) for r in (ref, ours)]
-            print(f"| {dtype} | {b} | samples/s ({args.steps} new tokens) | {rate[0]:.2f} | {rate[1]:.2f} | {rate[0] / rate[1]:.2f}x |")
-
+            med = lambda xs: float(np.median(xs))
+            for key, label in stages + [("rate", f"samples/s ({args.steps} new tokens)")]:
+                ref = med([p[0][key] for p in pairs])
+                ours = med([p[1][key] for p in pairs])
+                # In time: candle's over transformers'; for samples/s, transformers' over candle's.
+                ratios = [p[1][key] / p[0][key] if key != "rate" else p[0][key] / p[1][key] for p in pairs]
+                ratio = ours / ref if key != "rate" else ref / ours
+                spread = f" ({min(ratios):.2f}-{max(ratios):.2f})" if len(pairs) > 1 else ""
+                print(f"| {dtype} | {b} | {label} | {ref:.3f} | {ours:.3f} | {ratio:.2f}x{spread} |")
 
 if __name__ == "__main__":
     main()

@@ -16,6 +16,11 @@ use anyhow::{bail, Context, Result};
 use candle_core::DType;
 use lkalert::vlm::{greedy_batch, DecodeTokens, PromptInput, Qwen2Vl};
 
+/// The service's allocator, so that the benchmark measures what it runs.
+#[global_allocator]
+static ALLOCATOR: lkalert::cli::allocator::TensorAllocator =
+    lkalert::cli::allocator::TensorAllocator;
+
 /// Patch grids of the three LKAlert images after smart_resize (max_pixels 12845056).
 const GRIDS: [[usize; 3]; 3] = [[1, 24, 38], [1, 34, 46], [1, 34, 46]];
 const PREFIX_TEXT_TOKENS: usize = 20;

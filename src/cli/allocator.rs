@@ -6,6 +6,13 @@
 //! so each such buffer is page-faulted and zeroed by the kernel anew: about a sixth of the
 //! prompt's time on the 3B-shaped benchmark. Raising the threshold to its maximum and keeping
 //! freed memory in the process lets those buffers be reused from the heap.
+//!
+//! Decoding streams every weight from memory once per step, and on 4 KiB pages the CPU's
+//! prefetchers stop at each page's end. [`TensorAllocator`], the binaries' global allocator,
+//! asks for transparent huge pages (`madvise(MADV_HUGEPAGE)`, which the kernel's default
+//! `madvise` mode honours) on the blocks that glibc maps afresh: those above the mmap threshold,
+//! such as the large weight matrices. Measured on the f32 LM head (151936 × 2048, two threads):
+//! 12.6–13.6 GB/s on 4 KiB pages, 16.4–17.5 GB/s on huge pages.
 
 /// glibc's largest accepted mmap threshold on 64-bit targets (`HEAP_MAX_SIZE / 2`).
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -24,4 +31,70 @@ pub fn tune_for_tensors() {
         libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
         libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
     }
+}
+
+/// Blocks at least this large are mapped afresh by glibc (the threshold set above), so their
+/// pages are not yet touched when the advice is given.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const ADVISED_MIN: usize = MMAP_THRESHOLD as usize;
+
+/// A transparent huge page on x86-64 and on aarch64 with 4 KiB base pages.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const HUGE_PAGE: usize = 2 << 20;
+
+/// The system allocator, asking for transparent huge pages on large blocks (see the module
+/// text). Installed by the binaries, which call [`tune_for_tensors`] too.
+pub struct TensorAllocator;
+
+// SAFETY: every call is forwarded to the system allocator unchanged; the advice only changes
+// how the kernel backs pages of a block the caller now owns.
+unsafe impl std::alloc::GlobalAlloc for TensorAllocator {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        let block = std::alloc::System.alloc(layout);
+        advise_huge_pages(block, layout.size());
+        block
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        let block = std::alloc::System.alloc_zeroed(layout);
+        advise_huge_pages(block, layout.size());
+        block
+    }
+
+    unsafe fn dealloc(&self, block: *mut u8, layout: std::alloc::Layout) {
+        std::alloc::System.dealloc(block, layout)
+    }
+
+    unsafe fn realloc(
+        &self,
+        block: *mut u8,
+        layout: std::alloc::Layout,
+        new_size: usize,
+    ) -> *mut u8 {
+        let block = std::alloc::System.realloc(block, layout, new_size);
+        advise_huge_pages(block, new_size);
+        block
+    }
+}
+
+/// Asks for huge pages on the whole 2 MiB pages inside a large block. Advice only: a kernel
+/// that declines (THP off) leaves the block as it is.
+fn advise_huge_pages(block: *mut u8, size: usize) {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        if block.is_null() || size < ADVISED_MIN {
+            return;
+        }
+        let start = (block as usize).next_multiple_of(HUGE_PAGE);
+        let end = (block as usize + size) / HUGE_PAGE * HUGE_PAGE;
+        if end > start {
+            // SAFETY: the range lies inside the block just allocated; MADV_HUGEPAGE changes
+            // no contents.
+            unsafe {
+                libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
+            }
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    let _ = (block, size);
 }

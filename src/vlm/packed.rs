@@ -9,9 +9,9 @@
 //!
 //! The weight is packed in column slices, one per compute thread at load, so a product splits
 //! over the worker's threads as the plain one does; the layer then keeps only the packed copy.
-//! The packed layout is larger than the weight (padding: 1.1–1.4× for the decoder's large
-//! matrices, several times for small ones), so weights with fewer than [`MIN_COLUMNS`] outputs
-//! stay plain.
+//! The packed layout is larger than the weight (MKL's padding: measured 1.1–1.4× for slices of
+//! 5000 columns or more, 1.75× for 1024 × 2048, 6× for 256 × 2048), so weights with fewer than
+//! [`MIN_COLUMNS`] outputs stay plain.
 //!
 //! A packed product gives a row the same bits whatever the number of rows beside it (MKL's
 //! packed kernels do not change with `m`; checked in the tests), so in bf16 a prompt decoded in a
