@@ -98,3 +98,61 @@ fn advise_huge_pages(block: *mut u8, size: usize) {
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     let _ = (block, size);
 }
+
+#[cfg(all(test, target_os = "linux", target_env = "gnu"))]
+mod tests {
+    use std::alloc::{GlobalAlloc, Layout};
+
+    use super::*;
+
+    /// The `VmFlags` of the mapping that holds `addr`, from the kernel's own account.
+    fn vm_flags_at(addr: usize) -> Option<String> {
+        let smaps = std::fs::read_to_string("/proc/self/smaps").ok()?;
+        let mut inside = false;
+        for line in smaps.lines() {
+            let range = line.split_whitespace().next().unwrap_or("");
+            if let Some((start, end)) = range.split_once('-') {
+                if let (Ok(start), Ok(end)) = (
+                    usize::from_str_radix(start, 16),
+                    usize::from_str_radix(end, 16),
+                ) {
+                    inside = (start..end).contains(&addr);
+                    continue;
+                }
+            }
+            if inside {
+                if let Some(flags) = line.strip_prefix("VmFlags:") {
+                    return Some(flags.trim().to_string());
+                }
+            }
+        }
+        None
+    }
+
+    #[test]
+    fn large_blocks_are_advised_huge_pages_and_small_ones_are_not() {
+        if !std::path::Path::new("/sys/kernel/mm/transparent_hugepage").exists() {
+            eprintln!("skipped: this kernel has no transparent huge pages");
+            return;
+        }
+        let large = Layout::from_size_align(ADVISED_MIN + 3 * HUGE_PAGE, 64).unwrap();
+        let small = Layout::from_size_align(HUGE_PAGE, 64).unwrap();
+        // SAFETY: non-zero layouts, freed below with the same layouts.
+        let (a, b) = unsafe { (TensorAllocator.alloc(large), TensorAllocator.alloc(small)) };
+        assert!(!a.is_null() && !b.is_null());
+        let inner = (a as usize).next_multiple_of(HUGE_PAGE) + HUGE_PAGE;
+        let flags = vm_flags_at(inner).expect("the block's mapping");
+        let small_flags = vm_flags_at(b as usize).expect("the small block's mapping");
+        // SAFETY: allocated above with these layouts.
+        unsafe {
+            TensorAllocator.dealloc(a, large);
+            TensorAllocator.dealloc(b, small);
+        }
+        // `hg`: the kernel's mark for MADV_HUGEPAGE.
+        assert!(flags.split(' ').any(|f| f == "hg"), "large block: {flags}");
+        assert!(
+            !small_flags.split(' ').any(|f| f == "hg"),
+            "small block: {small_flags}"
+        );
+    }
+}
