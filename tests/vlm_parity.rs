@@ -365,10 +365,17 @@ fn packed_bf16_weights_match_the_plain_ones() {
             return;
         }
     }
+    if !matches!(device(), Device::Cpu) {
+        eprintln!("skipped: weights are packed on the CPU only");
+        return;
+    }
     let tokens = decode_tokens();
     let kind = "qwen2_5_vl_tiny";
     let plain = load(kind, true, DType::BF16);
+    let (before, _) = lkalert::vlm::packed::packed_so_far();
     let packed = lkalert::vlm::packed::with_every_weight_packed(|| load(kind, true, DType::BF16));
+    let (after, _) = lkalert::vlm::packed::packed_so_far();
+    assert!(after > before, "no weight was packed");
     let case = Case::read(kind, "lora", "c_batch");
     let prompts: Vec<PromptInput> = (0..case.rows()).map(|r| case.prompt(r)).collect();
     let budgets = [6, 6];
@@ -385,7 +392,8 @@ fn packed_bf16_weights_match_the_plain_ones() {
             max_abs_diff(ours, &reference) < 0.05 * spread,
             "row {row}: packed logits off the f32 ones"
         );
-        // The same bf16 products, only summed in another order (a 1 % error is 2 % of the spread).
+        // The same bf16 products, only summed in another order; a 1 % error in every packed
+        // product moves these logits by about 2 % of their spread.
         assert!(
             max_abs_diff(ours, theirs) < 0.01 * spread,
             "row {row}: packed and plain bf16 logits differ by {}",

@@ -13,7 +13,8 @@ Reported per dtype and batch size, from one generate call each: vision seconds, 
 decode seconds per step (the mean over the following steps), and samples/s: the batch over
 prefill + `--steps` decode steps, one LKAlert answer per prompt. The machines here are noisy:
 `--rounds R` measures each setting R times, the two implementations side by side in alternating
-order, and reports medians with the range of the per-round ratios.
+order (an even R balances the order), and reports medians of the times and of the per-round
+ratios, with the range of those ratios.
 
     python tools/bench_vlm_transformers.py --checkpoint CHECKPOINT_DIR \
         --candle-bin target/release/bench_vlm
@@ -196,7 +197,8 @@ def main() -> None:
                     else:
                         run = []
                     rows += [dict(row, round=r) for row in run]
-    rounds = f", median of {args.rounds} rounds (per-round ratios: min-max)" if args.rounds > 1 else ""
+    rounds = (f"; times and ratio: medians of {args.rounds} rounds (per-round ratios: min-max)"
+              if args.rounds > 1 else "")
     print(f"\n| dtype | batch | stage | transformers | candle | candle / transformers, in time{rounds} |")
     print("|---|---|---|---|---|---|")
     stages = [("vision_s", "vision"), ("prefill_s", "prefill (incl. vision)"),
@@ -219,8 +221,9 @@ def main() -> None:
                 ref = med([p[0][key] for p in pairs])
                 ours = med([p[1][key] for p in pairs])
                 # In time: candle's over transformers'; for samples/s, transformers' over candle's.
+                # The ratio is the median of the per-round ratios (each pair measured side by side).
                 ratios = [p[1][key] / p[0][key] if key != "rate" else p[0][key] / p[1][key] for p in pairs]
-                ratio = ours / ref if key != "rate" else ref / ours
+                ratio = med(ratios)
                 spread = f" ({min(ratios):.2f}-{max(ratios):.2f})" if len(pairs) > 1 else ""
                 print(f"| {dtype} | {b} | {label} | {ref:.3f} | {ours:.3f} | {ratio:.2f}x{spread} |")
 

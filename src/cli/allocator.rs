@@ -10,8 +10,9 @@
 //! Decoding streams every weight from memory once per step, and on 4 KiB pages the CPU's
 //! prefetchers stop at each page's end. [`TensorAllocator`], the binaries' global allocator,
 //! asks for transparent huge pages (`madvise(MADV_HUGEPAGE)`, which the kernel's default
-//! `madvise` mode honours) on the blocks that glibc maps afresh: those above the mmap threshold,
-//! such as the large weight matrices. Measured on the f32 LM head (151936 × 2048, two threads):
+//! `madvise` mode honours) on blocks of at least the mmap threshold, such as the large f32 weight
+//! matrices. glibc maps those afresh, so the advice comes before their pages are touched (one
+//! served from a freed heap chunk instead keeps the pages it has; the advice is harmless there). Measured on the f32 LM head (151936 × 2048, two threads):
 //! 12.6–13.6 GB/s on 4 KiB pages, 16.4–17.5 GB/s on huge pages.
 
 /// glibc's largest accepted mmap threshold on 64-bit targets (`HEAP_MAX_SIZE / 2`).
@@ -33,8 +34,8 @@ pub fn tune_for_tensors() {
     }
 }
 
-/// Blocks at least this large are mapped afresh by glibc (the threshold set above), so their
-/// pages are not yet touched when the advice is given.
+/// Blocks at least this large are advised (the threshold set above: glibc maps them afresh
+/// unless a freed heap chunk fits).
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 const ADVISED_MIN: usize = MMAP_THRESHOLD as usize;
 

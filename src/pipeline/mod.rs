@@ -63,13 +63,22 @@ impl ModelFactory {
             Some(LaneNetWeights::File(file)) => Some(LaneNet::load(&files.path(&file), device)?),
         };
         let adapter = manifest.vlm.adapter.as_ref().map(|a| files.path(a));
-        let vlm = Vlm::load(
-            &files.path(&manifest.vlm.checkpoint),
-            adapter.as_deref(),
-            dtype,
-            device,
-        )
-        .with_context(|| format!("loading the VLM of model pack `{}`", manifest.name))?;
+        // bf16 weights are packed for MKL in one column slice per thread of the pool they are
+        // loaded in (`vlm::packed`), so the VLM loads in a pool of a worker's size.
+        let load_pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads_per_worker.max(1))
+            .build()
+            .context("starting the model's loading threads")?;
+        let vlm = load_pool
+            .install(|| {
+                Vlm::load(
+                    &files.path(&manifest.vlm.checkpoint),
+                    adapter.as_deref(),
+                    dtype,
+                    device,
+                )
+            })
+            .with_context(|| format!("loading the VLM of model pack `{}`", manifest.name))?;
         let plan = vlm.dtype();
         let mut info = pack.model_info(
             &backbone(&vlm),

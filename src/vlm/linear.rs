@@ -8,7 +8,7 @@
 //! (many rows) and, on the CPU in f32, streams each weight row once through dot products against
 //! all activation rows instead. Where MKL is loaded ([`super::mkl`]), prompts go to its GEMM
 //! instead of candle's, and bf16 (on a CPU with bf16 instructions) to its bf16 GEMM at every size,
-//! on weights packed once at load ([`super::packed`]) where they are large enough.
+//! the decoder's weights packed once at load ([`super::packed`]) where they are large enough.
 //!
 //! In f32, row `i` of the output depends only on row `i` of the input (the same dot products in the same
 //! order whatever the batch), so a prompt decoded in a batch of up to [`GEMV_MAX_ROWS`] gets
@@ -28,34 +28,36 @@ pub const GEMV_MAX_ROWS: usize = 8;
 pub struct Linear {
     inner: candle_nn::Linear,
     /// The weight packed for MKL's bf16 GEMM ([`PackedBf16`]) with the bias in f32; then
-    /// `inner` holds no weight of its own (an empty tensor), which saves the plain copy.
+    /// `inner` holds neither (an empty weight), which saves the plain copy.
     packed: Option<(PackedBf16, Option<Vec<f32>>)>,
 }
 
 impl Linear {
-    /// A layer of `weight (n, k)`; a bf16 CPU weight is packed here, once, where MKL's packed
-    /// bf16 GEMM will take its products ([`PackedBf16::pack`]).
-    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
-        if let Some(packed) = PackedBf16::pack(&weight)? {
-            let bias_f32 = bias
-                .as_ref()
-                .map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>())
-                .transpose()?;
-            let empty = Tensor::zeros(0, weight.dtype(), weight.device())?;
-            return Ok(Self {
-                inner: candle_nn::Linear::new(empty, bias),
-                packed: Some((packed, bias_f32)),
-            });
-        }
-        Ok(Self {
+    /// A layer of `weight (n, k)`, kept as it is.
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self {
             inner: candle_nn::Linear::new(weight, bias),
             packed: None,
-        })
+        }
     }
 
-    /// Whether the weight is held packed for MKL's bf16 GEMM.
-    pub fn is_packed(&self) -> bool {
-        self.packed.is_some()
+    /// A layer that decoding multiplies by a few rows at a time: a bf16 CPU weight is packed
+    /// here, once, where MKL's packed bf16 GEMM will take its products ([`PackedBf16::pack`]).
+    /// (The vision tower's layers only ever see thousands of rows, for which the packing MKL
+    /// does per call costs about 1 %, and their narrow inputs pad a packed copy up to 2.4×.)
+    pub fn for_decoding(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
+        let Some(packed) = PackedBf16::pack(&weight)? else {
+            return Ok(Self::new(weight, bias));
+        };
+        let bias_f32 = bias
+            .as_ref()
+            .map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>())
+            .transpose()?;
+        let empty = Tensor::zeros(0, weight.dtype(), weight.device())?;
+        Ok(Self {
+            inner: candle_nn::Linear::new(empty, None),
+            packed: Some((packed, bias_f32)),
+        })
     }
 
     /// Whether `x` takes the matrix-vector path.
@@ -125,7 +127,7 @@ mod tests {
         let (n, k) = (131, 203);
         let w = Tensor::from_vec(values(n * k, 1), (n, k), &dev)?;
         let b = Tensor::from_vec(values(n, 2), n, &dev)?;
-        let layer = Linear::new(w.clone(), Some(b.clone()))?;
+        let layer = Linear::new(w.clone(), Some(b.clone()));
         for m in [1, 3, GEMV_MAX_ROWS] {
             let x = Tensor::from_vec(values(m * k, 3 + m), (1, m, k), &dev)?;
             assert!(layer.uses_gemv(&x));
@@ -146,7 +148,7 @@ mod tests {
     fn a_row_gets_the_same_bits_in_any_batch() -> Result<()> {
         let dev = Device::Cpu;
         let (n, k) = (70, 300);
-        let layer = Linear::new(Tensor::from_vec(values(n * k, 5), (n, k), &dev)?, None)?;
+        let layer = Linear::new(Tensor::from_vec(values(n * k, 5), (n, k), &dev)?, None);
         let rows = values(4 * k, 6);
         let alone = layer.forward(&Tensor::from_slice(&rows[k..2 * k], (1, k), &dev)?)?;
         let batched = layer.forward(&Tensor::from_slice(&rows, (4, k), &dev)?)?;
@@ -157,7 +159,7 @@ mod tests {
     #[test]
     fn many_rows_take_the_gemm_path() -> Result<()> {
         let dev = Device::Cpu;
-        let layer = Linear::new(Tensor::zeros((4, 8), DType::F32, &dev)?, None)?;
+        let layer = Linear::new(Tensor::zeros((4, 8), DType::F32, &dev)?, None);
         let x = Tensor::zeros((GEMV_MAX_ROWS + 1, 8), DType::F32, &dev)?;
         assert!(!layer.uses_gemv(&x));
         assert_eq!(layer.forward(&x)?.dims(), &[GEMV_MAX_ROWS + 1, 4]);

@@ -24,9 +24,9 @@ use rayon::prelude::*;
 
 use super::kernels::with_cpu_slice as with_slice;
 
-const ROW_MAJOR: i32 = 101;
-const NO_TRANS: i32 = 111;
-const TRANS: i32 = 112;
+pub(super) const ROW_MAJOR: i32 = 101;
+pub(super) const NO_TRANS: i32 = 111;
+pub(super) const TRANS: i32 = 112;
 /// `CblasPacked`: the operand was packed by `cblas_gemm_bf16bf16f32_pack`.
 pub(super) const PACKED: i32 = 151;
 /// `CblasBMatrix`: the operand packed is the right-hand one.
@@ -164,21 +164,30 @@ thread_local! {
 }
 
 /// Runs `f` with every product on this thread left to candle, as where MKL is missing (the
-/// tests check both paths in one process).
+/// tests check both paths in one process). Weights loaded under it stay plain; a layer packed
+/// before ([`super::packed`]) still multiplies through MKL, the only code that reads its layout.
 pub fn with_candle_products<R>(f: impl FnOnce() -> R) -> R {
-    /// Puts the thread's setting back however `f` ends (a failed test's panic included).
-    struct Restore(bool);
+    with_flag_set(&CANDLE_ONLY, f)
+}
+
+/// Runs `f` with a thread's flag set, and puts it back however `f` ends (a failed test's
+/// panic included).
+pub(super) fn with_flag_set<R>(
+    flag: &'static std::thread::LocalKey<std::cell::Cell<bool>>,
+    f: impl FnOnce() -> R,
+) -> R {
+    struct Restore(&'static std::thread::LocalKey<std::cell::Cell<bool>>, bool);
     impl Drop for Restore {
         fn drop(&mut self) {
-            CANDLE_ONLY.set(self.0);
+            self.0.set(self.1);
         }
     }
-    let _restore = Restore(CANDLE_ONLY.replace(true));
+    let _restore = Restore(flag, flag.replace(true));
     f()
 }
 
 /// A dimension as MKL's 32-bit (LP64) interface takes it.
-fn int(x: usize) -> i32 {
+pub(super) fn int(x: usize) -> i32 {
     i32::try_from(x).expect("matrix dimension beyond MKL's 32-bit interface")
 }
 
@@ -285,7 +294,7 @@ impl<T> Clone for OutPtr<T> {
     }
 }
 impl<T> Copy for OutPtr<T> {}
-// SAFETY: every task writes only its own columns (see `Mkl::gemm_bf16`, `Mkl::sgemm`).
+// SAFETY: every task writes only its own columns (see `bf16_tiles`, `Mkl::sgemm`).
 unsafe impl<T: Send> Send for OutPtr<T> {}
 unsafe impl<T: Send> Sync for OutPtr<T> {}
 
@@ -427,9 +436,18 @@ pub(super) fn bf16_tiles(
 ) {
     assert!(out.len() >= m * n, "output too small");
     assert!(
-        tasks.iter().all(|&(c0, cols)| c0 + cols <= n),
-        "column task out of bounds"
+        bias.is_none_or(|bias| bias.len() == n),
+        "bias of the wrong length"
     );
+    // Each task writes its own columns through a shared pointer: they must not overlap.
+    let mut next_free = 0;
+    for &(c0, cols) in tasks {
+        assert!(
+            c0 >= next_free && c0 + cols <= n,
+            "column tasks overlap or leave the output"
+        );
+        next_free = c0 + cols;
+    }
     let dst = OutPtr(out.as_mut_ptr());
     tasks
         .par_iter()

@@ -7,29 +7,45 @@
 //! the product streams the weight once (measured on one Sapphire Rapids core, 4 rows against an
 //! 11008 × 2048 weight: 6.5 GB/s plain, 16–19 GB/s packed; 1190 rows: 13 % faster).
 //!
-//! The weight is packed in column slices, one per compute thread at load, so a product splits
-//! over the worker's threads as the plain one does; the layer then keeps only the packed copy.
-//! The packed layout is larger than the weight (MKL's padding: measured 1.1–1.4× for slices of
-//! 5000 columns or more, 1.75× for 1024 × 2048, 6× for 256 × 2048), so weights with fewer than
-//! [`MIN_COLUMNS`] outputs stay plain.
+//! The weight is packed in column slices, one per thread of the rayon pool it is loaded in (the
+//! service loads in a pool of a worker's size), so a product splits over the worker's threads;
+//! the layer then keeps only the packed copy. The packed layout is larger than the weight (MKL's
+//! padding: measured 1.1–1.4× for slices of 5000 columns or more, 1.75× for 1024 × 2048, 6× for
+//! 256 × 2048), so a slice is never narrower than [`MIN_COLUMNS`] (fewer slices than threads
+//! where needed), and weights with fewer outputs stay plain.
 //!
-//! A packed product gives a row the same bits whatever the number of rows beside it (MKL's
-//! packed kernels do not change with `m`; checked in the tests), so in bf16 a prompt decoded in a
-//! batch gets its own logits, as in f32.
+//! A packed product gives a row the same bits whatever the number of rows beside it (checked
+//! in the tests for batches of 1 to 64 rows), so in bf16 a prompt decoded in a batch gets its own
+//! logits, as in f32.
 
 use std::alloc::Layout;
 use std::ptr::NonNull;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use candle_core::{DType, Device, Tensor};
 use half::bf16;
 use rayon::prelude::*;
 
 use super::kernels::with_cpu_slice;
-use super::mkl::{self, PackedApi, B_MATRIX, PACKED, TILE_ROWS};
+use super::mkl::{self, int, PackedApi, B_MATRIX, NO_TRANS, PACKED, ROW_MAJOR, TILE_ROWS, TRANS};
 
-/// Weights with fewer output columns than this stay plain: their packed copy would be several
-/// times their size (MKL pads the packed layout to blocks of its own) for little gain.
+/// The narrowest column slice packed, and so the fewest outputs of a weight packed: narrower
+/// slices' packed copies would be several times their size (MKL pads the packed layout to
+/// blocks of its own) for little gain.
 pub const MIN_COLUMNS: usize = 1024;
+
+/// Weights packed in this process, and the bytes reserved for them (for the load's log).
+static PACKED_WEIGHTS: AtomicUsize = AtomicUsize::new(0);
+static PACKED_BYTES: AtomicUsize = AtomicUsize::new(0);
+
+/// How many weights this process has packed so far, and the bytes reserved for them (MKL's
+/// size estimate; what it writes is up to that).
+pub fn packed_so_far() -> (usize, usize) {
+    (
+        PACKED_WEIGHTS.load(Ordering::Relaxed),
+        PACKED_BYTES.load(Ordering::Relaxed),
+    )
+}
 
 thread_local! {
     static PACK_EVERY_WEIGHT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
@@ -37,21 +53,10 @@ thread_local! {
 
 /// Runs `f` with every bf16 weight loaded on this thread packed, whatever its size, so that
 /// small test checkpoints take the packed path too.
+#[doc(hidden)]
 pub fn with_every_weight_packed<R>(f: impl FnOnce() -> R) -> R {
-    /// Puts the thread's setting back however `f` ends.
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            PACK_EVERY_WEIGHT.set(self.0);
-        }
-    }
-    let _restore = Restore(PACK_EVERY_WEIGHT.replace(true));
-    f()
+    mkl::with_flag_set(&PACK_EVERY_WEIGHT, f)
 }
-
-const ROW_MAJOR: i32 = 101;
-const NO_TRANS: i32 = 111;
-const TRANS: i32 = 112;
 
 /// A linear layer's weight `w (n, k)`, packed as the right-hand side `wᵀ` of MKL's bf16 GEMM.
 pub struct PackedBf16 {
@@ -86,11 +91,11 @@ impl PackedBf16 {
             return Ok(None);
         };
         let (n, k) = weight.dims2()?;
-        if (n < MIN_COLUMNS && !PACK_EVERY_WEIGHT.get()) || k == 0 {
+        if (n < MIN_COLUMNS && !PACK_EVERY_WEIGHT.get()) || n == 0 || k == 0 {
             return Ok(None);
         }
-        let threads = rayon::current_num_threads().max(1);
-        let per_slice = n.div_ceil(threads).next_multiple_of(64).min(n);
+        let slices = rayon::current_num_threads().min(n / MIN_COLUMNS).max(1);
+        let per_slice = n.div_ceil(slices).next_multiple_of(64).min(n);
         let slices: Vec<(usize, usize)> = (0..n)
             .step_by(per_slice)
             .map(|c0| (c0, per_slice.min(n - c0)))
@@ -102,6 +107,13 @@ impl PackedBf16 {
                 .map(|&(c0, cols)| {
                     // SAFETY: MKL's documented signature; the returned size is in bytes.
                     let size = unsafe { (api.size)(B_MATRIX, int(TILE_ROWS), int(cols), int(k)) };
+                    // Never less than the slice itself: an MKL that said so would write past
+                    // the buffer.
+                    if size < cols * k * std::mem::size_of::<bf16>() {
+                        candle_core::bail!(
+                            "MKL asked for {size} bytes to pack {cols} × {k} bf16 values"
+                        );
+                    }
                     let buffer = Buffer::zeroed(size)?;
                     // SAFETY: rows c0..c0+cols of `w (n, k)` are in bounds (`wᵀ` from column
                     // c0, ld = k); `buffer` holds the size MKL asked for.
@@ -122,6 +134,9 @@ impl PackedBf16 {
                 })
                 .collect::<candle_core::Result<Vec<_>>>()
         })??;
+        PACKED_WEIGHTS.fetch_add(1, Ordering::Relaxed);
+        let reserved: usize = buffers.iter().map(|b| b.layout.size()).sum();
+        PACKED_BYTES.fetch_add(reserved, Ordering::Relaxed);
         Ok(Some(Self {
             n,
             k,
@@ -201,14 +216,11 @@ impl PackedBf16 {
     }
 }
 
-/// A dimension as MKL's 32-bit (LP64) interface takes it.
-fn int(x: usize) -> i32 {
-    i32::try_from(x).expect("matrix dimension beyond MKL's 32-bit interface")
-}
-
-/// Memory for one packed slice: zeroed, 64-byte aligned (as MKL advises for packed operands).
-/// Allocated zeroed through the allocator's `calloc` path, so the pages MKL's size estimate
-/// reserves but its layout never writes are not made resident.
+/// Memory for one packed slice, 64-byte aligned (as MKL advises for packed operands) and
+/// zeroed, so that any padding MKL's layout skips but its kernels read is defined. Through the
+/// allocator's `calloc` path: a block glibc maps afresh (32 MiB and more, see
+/// `cli::allocator`) is zero already, and the part of MKL's size estimate it never writes is
+/// then not made resident; smaller blocks come from the heap, zeroed in full.
 struct Buffer {
     base: NonNull<u8>,
     layout: Layout,
@@ -250,9 +262,8 @@ mod tests {
     use super::*;
 
     fn values(n: usize, seed: usize) -> Vec<bf16> {
-        (0..n)
-            .map(|i| bf16::from_f32(((i * 2654435761 + seed * 131) % 1000) as f32 / 500.0 - 1.0))
-            .collect()
+        let values = crate::vlm::kernels::test_values(n, seed);
+        values.into_iter().map(bf16::from_f32).collect()
     }
 
     /// Native bf16 with the packed API here; else `false` (skipped), or a failure where the CI
@@ -278,16 +289,24 @@ mod tests {
             return Ok(());
         }
         let dev = Device::Cpu;
-        // n not a multiple of the slice size, k not a multiple of MKL's blocks.
-        let (n, k) = (MIN_COLUMNS + 77, 203);
+        // Two slices where there are two threads; n not a multiple of the slice size, k not a
+        // multiple of MKL's blocks.
+        let (n, k) = (2 * MIN_COLUMNS + 77, 203);
         let w = Tensor::from_vec(values(n * k, 1), (n, k), &dev)?;
         let bias: Vec<f32> = values(n, 2).iter().map(|v| v.to_f32()).collect();
         let bias_t = Tensor::from_slice(&bias, n, &dev)?;
         let packed = PackedBf16::pack(&w)?.expect("packed");
         assert_eq!((packed.out_features(), packed.in_features()), (n, k));
-        let rows = values(9 * k, 3);
+        let threads = rayon::current_num_threads();
+        assert_eq!(
+            packed.slices.len(),
+            threads.clamp(1, 2),
+            "{:?}",
+            packed.slices
+        );
+        let rows = values(64 * k, 3);
         let mut alone = Vec::new();
-        for m in [1, 4, 9] {
+        for m in [1, 2, 4, 8, 9, 16, 17, 32, 64] {
             let x = Tensor::from_slice(&rows[..m * k], (1, m, k), &dev)?;
             let ours = packed.linear(&x, Some(&bias))?;
             assert_eq!(ours.dims(), &[1, m, n]);

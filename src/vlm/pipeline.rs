@@ -106,7 +106,16 @@ impl Vlm {
                 Err(why) => tracing::info!("matrix products on the CPU by candle: {why}"),
             }
         }
+        let (packed_before, bytes_before) = super::packed::packed_so_far();
         let model = Qwen2Vl::load(model_dir, adapter, plan.computes, device)?;
+        let (packed, bytes) = super::packed::packed_so_far();
+        if packed > packed_before {
+            tracing::info!(
+                weights = packed - packed_before,
+                reserved_mib = (bytes - bytes_before) >> 20,
+                "bf16 weights packed once for MKL's bf16 GEMM"
+            );
+        }
         let special = prompter.special();
         if special.image_pad != model.config.image_token_id {
             bail!(

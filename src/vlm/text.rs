@@ -19,7 +19,7 @@ fn linear(w: &Weights, name: &str, in_dim: usize, out_dim: usize, bias: bool) ->
     } else {
         None
     };
-    Linear::new(weight, bias)
+    Linear::for_decoding(weight, bias)
 }
 
 /// 3-D positions of a batch: `rows[b][axis][l]` for axes t, h, w.
@@ -352,7 +352,7 @@ impl TextModel {
             embed_tokens: Embedding::new(embed, d),
             layers,
             norm: RmsNorm::new(w.text("norm.weight", d)?, cfg.rms_norm_eps),
-            lm_head: Linear::new(lm_head, None)?,
+            lm_head: Linear::for_decoding(lm_head, None)?,
             rope: MultimodalRope::new(cfg),
             cfg: cfg.clone(),
             device: w.device().clone(),

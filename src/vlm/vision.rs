@@ -24,7 +24,7 @@ fn linear(w: &Weights, name: &str, in_dim: usize, out_dim: usize, bias: bool) ->
     } else {
         None
     };
-    Linear::new(weight, bias)
+    Ok(Linear::new(weight, bias))
 }
 
 /// RMSNorm for Qwen2.5-VL, LayerNorm with bias for Qwen2-VL.
