@@ -2,20 +2,24 @@
 //!
 //! candle allocates a fresh buffer for every intermediate tensor, many of them megabytes (the
 //! vision tower's activations, attention scores). glibc serves blocks above its mmap threshold
-//! (128 KiB at start, adapting upwards only slowly) with `mmap` and returns them with `munmap`,
-//! so each such buffer is page-faulted and zeroed by the kernel anew: about a sixth of the
-//! prompt's time on the 3B-shaped benchmark. Raising the threshold to its maximum and keeping
-//! freed memory in the process lets those buffers be reused from the heap.
+//! (128 KiB at start, adapting upwards only slowly, 32 MiB at most) with `mmap` and returns them
+//! with `munmap`, so each such buffer is page-faulted and zeroed by the kernel anew: about a sixth
+//! of the prompt's time on the 3B-shaped benchmark. [`tune_for_tensors`] turns `mmap` for
+//! blocks off and keeps freed memory in the process, so those buffers are reused from the heap.
+//! The price: memory freed after a large prompt stays with the process (up to the trim
+//! threshold) instead of going back to the kernel.
 //!
 //! Decoding streams every weight from memory once per step, and on 4 KiB pages the CPU's
 //! prefetchers stop at each page's end. [`TensorAllocator`], the binaries' global allocator,
 //! asks for transparent huge pages (`madvise(MADV_HUGEPAGE)`, which the kernel's default
-//! `madvise` mode honours) on blocks of at least the mmap threshold, such as the large f32 weight
-//! matrices. glibc maps those afresh, so the advice comes before their pages are touched (one
-//! served from a freed heap chunk instead keeps the pages it has; the advice is harmless there). Measured on the f32 LM head (151936 × 2048, two threads):
-//! 12.6–13.6 GB/s on 4 KiB pages, 16.4–17.5 GB/s on huge pages.
+//! `madvise` mode honours) on blocks of 32 MiB and more, such as the large f32 weight matrices.
+//! Loaded first, the weights come from memory the heap has just grown into, so the advice comes
+//! before their pages are touched (on a reused chunk it changes nothing). Measured on the f32 LM
+//! head (151936 × 2048, two threads): 12.6–13.6 GB/s on 4 KiB pages, 16.4–17.5 GB/s on huge
+//! pages.
 
-/// glibc's largest accepted mmap threshold on 64-bit targets (`HEAP_MAX_SIZE / 2`).
+/// glibc's largest accepted mmap threshold on 64-bit targets (`HEAP_MAX_SIZE / 2`); with
+/// `mmap` off it only stops glibc adapting the threshold.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 const MMAP_THRESHOLD: libc::c_int = 32 << 20;
 
@@ -30,14 +34,18 @@ pub fn tune_for_tensors() {
     // allocate and its failure (return 0) leaves the defaults in place.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
+        // No block is mapped by itself: even those above the largest threshold (a full
+        // attention block's scores, hundreds of MB) are served, and reused, from the heap.
+        // Measured, bf16 batch 1: vision 2.98–3.10 s → 2.29–2.59 s, peak RSS 5.07 → 6.12 GB.
+        libc::mallopt(libc::M_MMAP_MAX, 0);
         libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
     }
 }
 
-/// Blocks at least this large are advised (the threshold set above: glibc maps them afresh
-/// unless a freed heap chunk fits).
+/// Blocks at least this large are advised: large weight matrices, not the many smaller
+/// activations (each advice is a system call, and splits the heap's mapping where it lands).
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
-const ADVISED_MIN: usize = MMAP_THRESHOLD as usize;
+const ADVISED_MIN: usize = 32 << 20;
 
 /// A transparent huge page on x86-64 and on aarch64 with 4 KiB base pages.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]

@@ -218,9 +218,9 @@ impl PackedBf16 {
 
 /// Memory for one packed slice, 64-byte aligned (as MKL advises for packed operands) and
 /// zeroed, so that any padding MKL's layout skips but its kernels read is defined. Through the
-/// allocator's `calloc` path: a block glibc maps afresh (32 MiB and more, see
-/// `cli::allocator`) is zero already, and the part of MKL's size estimate it never writes is
-/// then not made resident; smaller blocks come from the heap, zeroed in full.
+/// allocator's `calloc` path, which leaves memory fresh from the kernel (zero already)
+/// untouched: the part of MKL's size estimate it never writes then need not become resident.
+/// Memory reused from the heap is zeroed in full.
 struct Buffer {
     base: NonNull<u8>,
     layout: Layout,
