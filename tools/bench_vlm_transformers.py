@@ -173,17 +173,19 @@ def main() -> None:
     dtypes = args.dtype or ["f32", "bf16"]
     batches = args.batch or [1, 4]
     build_checkpoint(args.checkpoint, args.tiny)
-    rows = []
+    # Per setting, one (transformers, candle) pair of rows per round, measured side by side.
+    pairs = {}
     for dtype in dtypes:
         for b in batches:
             # Interleaved per setting, so both see the same machine load; with several rounds
             # the order alternates, so a drift of the machine's speed favours neither.
             for r in range(args.rounds):
                 order = ["transformers", "candle"] if r % 2 == 0 else ["candle", "transformers"]
+                got = {}
                 for impl in order:
                     if impl == "transformers":
-                        run = bench_transformers(args.checkpoint, dtype, [b], args.steps, args.repeats,
-                                                 device, attn)
+                        got[impl] = bench_transformers(args.checkpoint, dtype, [b], args.steps,
+                                                       args.repeats, device, attn)[0]
                         if device.type == "cuda":
                             torch.cuda.empty_cache()  # the GPU's memory back for the candle run
                     elif args.candle_bin:
@@ -191,12 +193,13 @@ def main() -> None:
                                "--batch", str(b), "--steps", str(args.steps), "--repeats", str(args.repeats),
                                "--device", args.device]
                         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-                        run = [json.loads(line) for line in out.splitlines()]
-                        for line in out.splitlines():
-                            print(line, flush=True)
-                    else:
-                        run = []
-                    rows += [dict(row, round=r) for row in run]
+                        print(out, end="", flush=True)
+                        got[impl] = json.loads(out.splitlines()[-1])
+                if len(got) == 2:
+                    # One answer per prompt: the prompt pass, then `steps` decode steps.
+                    pair = tuple(dict(x, rate=b / (x["prefill_s"] + args.steps * x["decode_s_per_step"]))
+                                 for x in (got["transformers"], got["candle"]))
+                    pairs.setdefault((dtype, b), []).append(pair)
     rounds = (f"; times and ratio: medians of {args.rounds} rounds (per-round ratios: min-max)"
               if args.rounds > 1 else "")
     print(f"\n| dtype | batch | stage | transformers | candle | candle / transformers, in time{rounds} |")
@@ -205,27 +208,20 @@ def main() -> None:
               ("decode_s_per_step", "decode / step")]
     for dtype in dtypes:
         for b in batches:
-            # Per round, the pair measured side by side; medians over the rounds.
-            pairs = []
-            for r in range(args.rounds):
-                pick = lambda impl: next((x for x in rows if x["impl"] == impl and x["dtype"] == dtype
-                                          and x["batch"] == b and x["round"] == r), None)
-                ref, ours = pick("transformers"), pick("candle")
-                if ref and ours:
-                    rate = [b / (x["prefill_s"] + args.steps * x["decode_s_per_step"]) for x in (ref, ours)]
-                    pairs.append((dict(ref, rate=rate[0]), dict(ours, rate=rate[1])))
-            if not pairs:
+            if (dtype, b) not in pairs:
                 continue
             med = lambda xs: float(np.median(xs))
+            setting = pairs[(dtype, b)]
             for key, label in stages + [("rate", f"samples/s ({args.steps} new tokens)")]:
-                ref = med([p[0][key] for p in pairs])
-                ours = med([p[1][key] for p in pairs])
+                ref = med([p[0][key] for p in setting])
+                ours = med([p[1][key] for p in setting])
                 # In time: candle's over transformers'; for samples/s, transformers' over candle's.
                 # The ratio is the median of the per-round ratios (each pair measured side by side).
-                ratios = [p[1][key] / p[0][key] if key != "rate" else p[0][key] / p[1][key] for p in pairs]
+                ratios = [p[1][key] / p[0][key] if key != "rate" else p[0][key] / p[1][key] for p in setting]
                 ratio = med(ratios)
-                spread = f" ({min(ratios):.2f}-{max(ratios):.2f})" if len(pairs) > 1 else ""
+                spread = f" ({min(ratios):.2f}-{max(ratios):.2f})" if len(setting) > 1 else ""
                 print(f"| {dtype} | {b} | {label} | {ref:.3f} | {ours:.3f} | {ratio:.2f}x{spread} |")
+
 
 if __name__ == "__main__":
     main()

@@ -26,18 +26,24 @@ use super::packed::PackedBf16;
 pub const GEMV_MAX_ROWS: usize = 8;
 
 pub struct Linear {
-    inner: candle_nn::Linear,
-    /// The weight packed for MKL's bf16 GEMM ([`PackedBf16`]) with the bias in f32; then
-    /// `inner` holds neither (an empty weight), which saves the plain copy.
-    packed: Option<(PackedBf16, Option<Vec<f32>>)>,
+    weight: Weight,
+}
+
+/// A layer's weight and bias: as loaded, or the weight packed for MKL's bf16 GEMM
+/// ([`PackedBf16`], which replaces the plain copy) with the bias in f32.
+enum Weight {
+    Plain(candle_nn::Linear),
+    Packed {
+        weight: PackedBf16,
+        bias: Option<Vec<f32>>,
+    },
 }
 
 impl Linear {
     /// A layer of `weight (n, k)`, kept as it is.
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Self {
-            inner: candle_nn::Linear::new(weight, bias),
-            packed: None,
+            weight: Weight::Plain(candle_nn::Linear::new(weight, bias)),
         }
     }
 
@@ -49,68 +55,70 @@ impl Linear {
         let Some(packed) = PackedBf16::pack(&weight)? else {
             return Ok(Self::new(weight, bias));
         };
-        let bias_f32 = bias
-            .as_ref()
+        let bias = bias
             .map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>())
             .transpose()?;
-        let empty = Tensor::zeros(0, weight.dtype(), weight.device())?;
         Ok(Self {
-            inner: candle_nn::Linear::new(empty, None),
-            packed: Some((packed, bias_f32)),
+            weight: Weight::Packed {
+                weight: packed,
+                bias,
+            },
         })
     }
 
     /// Whether `x` takes the matrix-vector path.
     fn uses_gemv(&self, x: &Tensor) -> bool {
+        let Weight::Plain(inner) = &self.weight else {
+            return false;
+        };
         let rows = x.elem_count() / x.dim(candle_core::D::Minus1).unwrap_or(1).max(1);
         matches!(x.device(), Device::Cpu)
             && x.dtype() == DType::F32
-            && self.inner.weight().dtype() == DType::F32
-            && self.inner.weight().is_contiguous()
+            && inner.weight().dtype() == DType::F32
+            && inner.weight().is_contiguous()
             && (1..=GEMV_MAX_ROWS).contains(&rows)
             && kernels::fast()
     }
+}
 
-    fn forward_gemv(&self, x: &Tensor) -> Result<Tensor> {
-        let weight = self.inner.weight();
-        let (n, k) = weight.dims2()?;
-        let mut out_shape = x.dims().to_vec();
-        let last = out_shape.len() - 1;
-        if out_shape[last] != k {
-            anyhow::bail!(
-                "linear layer of input size {k} got rows of {}",
-                out_shape[last]
-            );
-        }
-        out_shape[last] = n;
-        let xs = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let m = xs.len() / k;
-        let mut y = vec![0f32; m * n];
-        with_cpu_f32(weight, |w| gemv_rows(w, n, k, &xs, m, &mut y))?;
-        let mut out = Tensor::from_vec(y, out_shape, x.device())?;
-        if let Some(bias) = self.inner.bias() {
-            out = out.broadcast_add(bias)?;
-        }
-        Ok(out)
+fn forward_gemv(inner: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
+    let weight = inner.weight();
+    let (n, k) = weight.dims2()?;
+    let mut out_shape = x.dims().to_vec();
+    let last = out_shape.len() - 1;
+    if out_shape[last] != k {
+        anyhow::bail!(
+            "linear layer of input size {k} got rows of {}",
+            out_shape[last]
+        );
     }
+    out_shape[last] = n;
+    let xs = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+    let m = xs.len() / k;
+    let mut y = vec![0f32; m * n];
+    with_cpu_f32(weight, |w| gemv_rows(w, n, k, &xs, m, &mut y))?;
+    let mut out = Tensor::from_vec(y, out_shape, x.device())?;
+    if let Some(bias) = inner.bias() {
+        out = out.broadcast_add(bias)?;
+    }
+    Ok(out)
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        if let Some((packed, bias)) = &self.packed {
+        let inner = match &self.weight {
             // Only MKL can multiply the packed layout; products left to candle on this thread
             // (`mkl::with_candle_products`) need a model loaded under that setting.
-            return packed.linear(x, bias.as_deref());
-        }
-        if mkl::takes_linear(x, self.inner.weight()) {
-            return mkl::linear(x, self.inner.weight(), self.inner.bias());
+            Weight::Packed { weight, bias } => return weight.linear(x, bias.as_deref()),
+            Weight::Plain(inner) => inner,
+        };
+        if mkl::takes_linear(x, inner.weight()) {
+            return mkl::linear(x, inner.weight(), inner.bias());
         }
         if self.uses_gemv(x) {
-            return self
-                .forward_gemv(x)
-                .map_err(|e| candle_core::Error::Msg(format!("{e:#}")));
+            return forward_gemv(inner, x).map_err(|e| candle_core::Error::Msg(format!("{e:#}")));
         }
-        self.inner.forward(x)
+        inner.forward(x)
     }
 }
 

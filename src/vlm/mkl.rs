@@ -563,7 +563,7 @@ fn offset_cols<T>(o: Operand<'_, T>, c: usize) -> Operand<'_, T> {
     }
 }
 
-pub(super) fn enabled_here() -> bool {
+fn enabled_here() -> bool {
     !CANDLE_ONLY.get()
 }
 

@@ -62,7 +62,8 @@ pub fn with_every_weight_packed<R>(f: impl FnOnce() -> R) -> R {
 pub struct PackedBf16 {
     n: usize,
     k: usize,
-    /// Column slices (first column, columns), one per compute thread at load.
+    /// Column slices (first column, columns): one per thread of the loading pool, none
+    /// narrower than [`MIN_COLUMNS`].
     slices: Vec<(usize, usize)>,
     buffers: Vec<Buffer>,
     api: PackedApi,
