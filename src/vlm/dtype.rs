@@ -3,16 +3,17 @@
 //! candle's CPU backend widens bf16 and f16 operands to f32 inside every product, so a
 //! half-precision decoder on candle alone re-reads and converts every weight at every decoding
 //! step (17× slower than f32 on the 3B-shaped benchmark). On the CPU a bf16 pack therefore
-//! computes in bf16 only where MKL's native bf16 GEMM can be used ([`super::mkl`]: a CPU
-//! with bf16 instructions and MKL found at run time); otherwise, and for f16, it computes in f32
-//! (weights widened once at load) and says why in the log and in `/v1/model`. CUDA computes in
-//! what was asked.
+//! computes in bf16 where [`super::bf16`] has kernels for it: MKL's native bf16 GEMM (a CPU
+//! with bf16 instructions and MKL found at run time) or our own (any CPU with AVX2+FMA, which
+//! widen bf16 to f32 in registers or cache-sized tiles). Otherwise, and for f16, it computes in
+//! f32 (weights widened once at load) and says why in the log and in `/v1/model`. CUDA computes
+//! in what was asked.
 
 use std::sync::OnceLock;
 
 use candle_core::{DType, Device};
 
-use super::mkl;
+use super::bf16;
 
 /// The dtype asked for, the one used, and why they differ.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -31,7 +32,7 @@ fn cpu_bf16_fallback() -> Option<&'static str> {
     static REASON: OnceLock<Option<String>> = OnceLock::new();
     REASON
         .get_or_init(|| {
-            mkl::bf16().err().map(|why| {
+            bf16::plan().err().map(|why| {
                 format!(
                     "no native bf16 matrix products here ({why}): computing in f32 (weights \
                      widened once at load)"
@@ -91,9 +92,9 @@ mod tests {
     }
 
     #[test]
-    fn bf16_on_the_cpu_computes_in_bf16_only_with_native_products() {
+    fn bf16_on_the_cpu_computes_in_bf16_wherever_it_has_bf16_kernels() {
         let p = plan(DType::BF16, &Device::Cpu);
-        match mkl::bf16() {
+        match bf16::plan() {
             Ok(_) => assert_eq!((p.computes, p.reason), (DType::BF16, None)),
             Err(why) => {
                 assert_eq!(p.computes, DType::F32);

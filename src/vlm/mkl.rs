@@ -387,6 +387,38 @@ impl Mkl {
         });
     }
 
+    /// `tile (m, n) = a (m, k) · btᵀ` in f32, one call on this thread, for a row-major `a` and
+    /// `bt (n, k)` (the widened tiles of [`super::bf16`]).
+    pub fn sgemm_tile(&self, (m, n, k): (usize, usize, usize), a: &[f32], bt: &[f32], tile: &mut [f32]) {
+        assert!(a.len() >= m * k && bt.len() >= n * k && tile.len() >= m * n);
+        if m == 0 || n == 0 {
+            return;
+        }
+        if k == 0 {
+            tile[..m * n].fill(0.0);
+            return;
+        }
+        // SAFETY: the three buffers hold what MKL reads and writes (checked above).
+        unsafe {
+            (self.sgemm)(
+                ROW_MAJOR,
+                NO_TRANS,
+                TRANS,
+                int(m),
+                int(n),
+                int(k),
+                1.0,
+                a.as_ptr(),
+                int(k),
+                bt.as_ptr(),
+                int(k),
+                0.0,
+                tile.as_mut_ptr(),
+                int(n),
+            )
+        }
+    }
+
     /// `out (m, n) = a (m, k) · b (k, n) + bias`, accumulated in f32 and rounded once to bf16;
     /// `out` is row-major with `n` columns. The columns are split over the current rayon pool
     /// ([`cols_per_task`]). Panics without a bf16 GEMM (see [`bf16`]).
@@ -567,12 +599,13 @@ fn enabled_here() -> bool {
     !CANDLE_ONLY.get()
 }
 
-/// Whether bf16 products of `t` run through MKL: a bf16 CPU tensor, native bf16 here.
+/// Whether bf16 products of `t` are made here rather than by candle: a bf16 CPU tensor, on a
+/// CPU where [`super::bf16::plan`] has kernels for them (MKL's native ones or our own).
 pub fn handles_bf16(t: &Tensor) -> bool {
     t.dtype() == DType::BF16
         && matches!(t.device(), Device::Cpu)
         && enabled_here()
-        && bf16().is_ok()
+        && super::bf16::plan().is_ok()
 }
 
 /// Whether f32 products of `t` with `rows` rows run through MKL.
@@ -587,9 +620,8 @@ fn handles_f32(t: &Tensor, rows: usize) -> bool {
 /// An element type MKL multiplies here.
 trait Elem: candle_core::WithDType + Send + Sync {
     const ZERO: Self;
-    #[allow(clippy::too_many_arguments)]
+    /// The product by the kernels that take this type (MKL's f32 GEMM; [`super::bf16`]).
     fn product(
-        mkl: &Mkl,
         dims: (usize, usize, usize),
         a: Operand<Self>,
         b: Operand<Self>,
@@ -605,14 +637,15 @@ trait Elem: candle_core::WithDType + Send + Sync {
 impl Elem for f32 {
     const ZERO: Self = 0.0;
     fn product(
-        mkl: &Mkl,
         dims: (usize, usize, usize),
         a: Operand<f32>,
         b: Operand<f32>,
         bias: Option<&[f32]>,
         out: &mut [f32],
     ) {
-        mkl.sgemm(dims, a, b, bias, out)
+        get()
+            .expect("f32 products are taken only where MKL loaded")
+            .sgemm(dims, a, b, bias, out)
     }
     fn scaled(self, scale: f32) -> f32 {
         self * scale
@@ -625,14 +658,13 @@ impl Elem for f32 {
 impl Elem for bf16 {
     const ZERO: Self = bf16::ZERO;
     fn product(
-        mkl: &Mkl,
         dims: (usize, usize, usize),
         a: Operand<bf16>,
         b: Operand<bf16>,
         bias: Option<&[f32]>,
         out: &mut [bf16],
     ) {
-        mkl.gemm_bf16(dims, a, b, bias, out)
+        super::bf16::product(dims, a, b, bias, out)
     }
     fn scaled(self, scale: f32) -> f32 {
         bf16::from_f32(self.to_f32() * scale).to_f32()
@@ -668,7 +700,6 @@ fn takes_product(a: &Tensor, b: &Tensor) -> candle_core::Result<Option<Precision
 
 /// The batched product's values, row-major `(…, m, n)`.
 fn batched<T: Elem>(a: &Tensor, b: &Tensor) -> candle_core::Result<Vec<T>> {
-    let mkl = get().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
     let r = a.rank();
     let (m, k, n) = (a.dims()[r - 2], a.dims()[r - 1], b.dims()[r - 1]);
     let batch: usize = a.dims()[..r - 2].iter().product();
@@ -691,7 +722,7 @@ fn batched<T: Elem>(a: &Tensor, b: &Tensor) -> candle_core::Result<Vec<T>> {
                         transposed: b_t,
                         ld: b_ld,
                     };
-                    T::product(mkl, (m, n, k), a, b, None, c);
+                    T::product((m, n, k), a, b, None, c);
                 })
         })
     })??;
@@ -841,7 +872,6 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> candle_core::Res
         bias: Option<&[f32]>,
         shape: Vec<usize>,
     ) -> candle_core::Result<Tensor> {
-        let mkl = get().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let mut c = vec![T::ZERO; m * n];
         with_slice::<T, _>(x, |xs| {
             with_slice::<T, _>(w, |ws| {
@@ -855,7 +885,7 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> candle_core::Res
                     transposed: true,
                     ld: k,
                 };
-                T::product(mkl, (m, n, k), a, b, bias, &mut c);
+                T::product((m, n, k), a, b, bias, &mut c);
             })
         })??;
         Tensor::from_vec(c, shape, &Device::Cpu)

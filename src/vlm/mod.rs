@@ -2,6 +2,8 @@
 //!
 //! - [`config`]: `config.json` in both layouts.
 //! - [`dtype`]: the dtype computed in on each device.
+//! - [`bf16`]: which kernels make bf16 products on the CPU, and our own (decoding, and prompts
+//!   on CPUs without bf16 instructions).
 //! - [`mkl`]: matrix products on the CPU through MKL (f32 prompts, native bf16), loaded at run time.
 //! - [`packed`]: bf16 weights packed once at load for MKL's bf16 GEMM.
 //! - [`weights`]: memory-mapped safetensors, both tensor-name conventions, shape checks.
@@ -17,6 +19,7 @@
 //! - [`pipeline`]: the [`Vlm`] facade: checkpoint directory in, "images + text → answer".
 
 mod attention;
+pub mod bf16;
 pub mod config;
 pub mod dtype;
 pub mod generate;

@@ -51,7 +51,8 @@ thread_local! {
     static PACK_EVERY_WEIGHT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
-/// Runs `f` with every bf16 weight loaded on this thread packed, whatever its size, so that
+/// Runs `f` with every bf16 weight loaded on this thread packed where MKL's native bf16 GEMM
+/// can be used, whatever its size and whether or not the CPU's plan packs weights, so that
 /// small test checkpoints take the packed path too.
 #[doc(hidden)]
 pub fn with_every_weight_packed<R>(f: impl FnOnce() -> R) -> R {
@@ -85,7 +86,10 @@ impl PackedBf16 {
     /// this thread), an MKL without the packed API, or fewer than [`MIN_COLUMNS`] outputs
     /// (unless [`with_every_weight_packed`]).
     pub fn pack(weight: &Tensor) -> candle_core::Result<Option<Self>> {
-        if !mkl::handles_bf16(weight) {
+        // Packed only where the plan says so (CPUs with AMX; elsewhere our matrix-vector kernel
+        // streams plain weights faster), or everywhere on request.
+        let planned = super::bf16::plan().is_ok_and(|p| p.packs_weights);
+        if !mkl::handles_bf16(weight) || !(planned || PACK_EVERY_WEIGHT.get()) {
             return Ok(None);
         }
         let Some(api) = mkl::bf16().ok().and_then(|m| m.packed_bf16) else {

@@ -1,0 +1,529 @@
+//! bf16 matrix products on the CPU: which kernels make them, and the project's own.
+//!
+//! A bf16 product here is what PyTorch's is: bf16 operands, f32 accumulation, one rounding of
+//! the result to bf16 (a bias added in f32 before it). The product of two bf16 values is exact
+//! in f32, so kernels that widen the operands to f32 and multiply-add in f32 compute the same
+//! sums as native bf16 instructions; only the summation order differs.
+//!
+//! Two kinds of products, two choices, made once per process ([`plan`]):
+//! - **Decoding** (a few activation rows against every weight, memory-bound): our own
+//!   matrix-vector kernel ([`gemv_tile`]) streams each bf16 weight once, widening it in
+//!   registers, on every CPU with AVX2+FMA. Only on CPUs with AMX tiles are the decoder's
+//!   weights instead packed for MKL's packed bf16 GEMM ([`super::packed`], measured at
+//!   16–19 GB/s on Sapphire Rapids); without AMX MKL's packed products with one row ran at
+//!   about 1 GB/s of weights (AMD Zen 4), against the 20+ GB/s a plain GEMV streams.
+//! - **Prompts** (thousands of rows, compute-bound): MKL's native bf16 GEMM where the CPU has
+//!   bf16 instructions (AVX512_BF16) and MKL loads; elsewhere the weight's column slices are
+//!   widened to f32 in cache-sized tiles and multiplied by an f32 GEMM (MKL's when it loads,
+//!   else the `gemm` crate's), so a CPU without bf16 instructions computes a prompt at its
+//!   f32 speed while keeping bf16 weights (half the memory, half the bytes per decoding step).
+//!
+//! `LKALERT_BF16_KERNELS` overrides the choice: `own` (our kernels for every bf16 product;
+//! MKL, if loaded, only for the f32 GEMM of widened tiles), `mkl` (MKL's native and packed bf16
+//! GEMMs wherever the CPU has bf16 instructions, as before this module existed), or `auto`.
+
+use std::sync::OnceLock;
+
+use half::bf16;
+use rayon::prelude::*;
+
+use super::kernels;
+use super::mkl::{self, Operand};
+
+/// Up to this many rows a bf16 product against a stored-transposed right-hand side (a weight
+/// `(n, k)`, or the keys of the cache) takes the matrix-vector kernel: the same bound as f32's
+/// ([`super::linear::GEMV_MAX_ROWS`]), so a prompt decoded in a batch of up to this many rows
+/// gets the bits it gets alone.
+pub const GEMV_MAX_ROWS: usize = super::linear::GEMV_MAX_ROWS;
+
+/// Widened right-hand-side values per prompt task: 2^20 f32 (4 MiB) keeps a task's slice in
+/// the last-level cache while its rows are multiplied.
+const WIDE_SLICE_VALUES: usize = 1 << 20;
+
+/// The kernels a prompt-sized bf16 product goes to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PromptKernel {
+    /// MKL's native bf16 GEMM (AVX512_BF16 or AMX).
+    MklNative,
+    /// Operands widened to f32 in tiles, multiplied by an f32 GEMM.
+    Widened,
+}
+
+/// How this process computes bf16 products on the CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Plan {
+    pub prompt: PromptKernel,
+    /// Whether the decoder's large weights are packed for MKL's packed GEMM at load; when not,
+    /// decoding rows go to [`gemv_tile`].
+    pub packs_weights: bool,
+}
+
+impl Plan {
+    /// One line for `/v1/model` and the log.
+    pub fn describe(&self) -> String {
+        let prompt = match self.prompt {
+            PromptKernel::MklNative => "prompts by MKL's native bf16 GEMM".to_string(),
+            PromptKernel::Widened => format!(
+                "prompts by {} f32 GEMM on weights widened in tiles (no native bf16 products \
+                 chosen here)",
+                if mkl::get().is_ok() { "MKL's" } else { "the gemm crate's" }
+            ),
+        };
+        let decode = if self.packs_weights {
+            "decoding on weights packed for MKL (AMX)"
+        } else {
+            "decoding by lkalert's bf16 matrix-vector kernel"
+        };
+        format!("bf16 weights; {prompt}; {decode}")
+    }
+}
+
+/// Whether this CPU has AMX tiles for bf16 (CPUID leaf 7, EDX bit 22).
+pub fn cpu_has_amx_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // CPUID leaf 7 exists on every x86-64 CPU that runs this (AVX2-era and later); on an
+        // older one the bit reads as 0.
+        let leaf = std::arch::x86_64::__cpuid_count(7, 0);
+        leaf.edx & (1 << 22) != 0
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The choice for this process (see the module doc), or why bf16 cannot be computed here.
+pub fn plan() -> Result<Plan, &'static str> {
+    static PLAN: OnceLock<Result<Plan, String>> = OnceLock::new();
+    PLAN.get_or_init(|| {
+        let choice = std::env::var("LKALERT_BF16_KERNELS").unwrap_or_default();
+        decide(choice.as_str(), mkl::bf16().is_ok(), cpu_has_amx_bf16(), kernels::fast())
+    })
+    .as_ref()
+    .map(|p| *p)
+    .map_err(|e| e.as_str())
+}
+
+/// [`plan`] from its inputs: the override, whether MKL's native bf16 GEMM is usable here,
+/// whether the CPU has AMX, and whether our kernels run at full speed (AVX2+FMA).
+fn decide(choice: &str, native: bool, amx: bool, own_fast: bool) -> Result<Plan, String> {
+    let own = Plan {
+        prompt: PromptKernel::Widened,
+        packs_weights: false,
+    };
+    let native_plan = |packs| Plan {
+        prompt: PromptKernel::MklNative,
+        packs_weights: packs,
+    };
+    match choice {
+        "" | "auto" => Ok(if native {
+            native_plan(amx)
+        } else if own_fast {
+            own
+        } else {
+            return Err("neither bf16 instructions with MKL nor AVX2+FMA for lkalert's own \
+                        bf16 kernels"
+                .into());
+        }),
+        "own" => Ok(own),
+        "mkl" if native => Ok(native_plan(true)),
+        "mkl" => Err("LKALERT_BF16_KERNELS=mkl, but MKL's native bf16 GEMM is not usable here \
+                      (no AVX512_BF16, or MKL not loaded)"
+            .into()),
+        other => Err(format!(
+            "LKALERT_BF16_KERNELS is `{other}`; expected auto, own or mkl"
+        )),
+    }
+}
+
+/// `out (m, n) = a (m, k) · b (k, n) + bias`, accumulated in f32 and rounded once to bf16, by
+/// the kernels of [`plan`]; `out` is row-major with `n` columns. Panics where [`plan`] fails
+/// (callers check [`mkl::handles_bf16`] first).
+pub fn product(
+    (m, n, k): (usize, usize, usize),
+    a: Operand<bf16>,
+    b: Operand<bf16>,
+    bias: Option<&[f32]>,
+    out: &mut [bf16],
+) {
+    let plan = plan().expect("bf16 products asked for where none can be made");
+    if m <= GEMV_MAX_ROWS && b.transposed {
+        return gemv((m, n, k), a, b, bias, out);
+    }
+    match plan.prompt {
+        PromptKernel::MklNative => mkl::bf16()
+            .expect("the plan chose MKL's native bf16 GEMM")
+            .gemm_bf16((m, n, k), a, b, bias, out),
+        PromptKernel::Widened => widened((m, n, k), a, b, bias, out),
+    }
+}
+
+/// `a` as f32 rows (m, k), however it is stored.
+fn widen_rows(m: usize, k: usize, a: Operand<bf16>) -> Vec<f32> {
+    let mut wide = vec![0f32; m * k];
+    wide.par_chunks_mut(k.max(1))
+        .enumerate()
+        .for_each(|(i, row)| {
+            if a.transposed {
+                for (p, v) in row.iter_mut().enumerate() {
+                    *v = widen(a.data[p * a.ld + i]);
+                }
+            } else {
+                widen_into(&a.data[i * a.ld..][..k], row);
+            }
+        });
+    wide
+}
+
+/// A bf16 value as f32: its bits in the upper half (exact).
+#[inline(always)]
+fn widen(v: bf16) -> f32 {
+    f32::from_bits((v.to_bits() as u32) << 16)
+}
+
+/// `dst[i] = src[i]` widened; a loop the compiler vectorises.
+#[inline(always)]
+fn widen_into(src: &[bf16], dst: &mut [f32]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = widen(s);
+    }
+}
+
+/// Columns per decoding task: as the f32 matrix-vector path (balance over the threads).
+const GEMV_COLS_PER_TASK: usize = 256;
+
+/// The matrix-vector path: each column of `b` (a row of the stored `bᵀ`) streamed once against
+/// the few rows of `a`, widened to f32 once.
+fn gemv(
+    (m, n, k): (usize, usize, usize),
+    a: Operand<bf16>,
+    b: Operand<bf16>,
+    bias: Option<&[f32]>,
+    out: &mut [bf16],
+) {
+    assert!(b.transposed, "the matrix-vector path reads columns of b as rows");
+    let x = widen_rows(m, k, a);
+    let tasks = column_tasks(n, GEMV_COLS_PER_TASK);
+    mkl::bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
+        let (c0, cols) = tasks[task];
+        gemv_tile(&b.data[c0 * b.ld..], b.ld, cols, k, &x[r0 * k..][..rows * k], tile);
+    });
+}
+
+/// `tile (rows, cols) = x (rows, k) · wᵀ` for `w`'s first `cols` stored rows (stride `ld`),
+/// each weight row read once from memory. Row `i` of the result depends only on row `i` of `x`:
+/// the same sums in the same order, whatever the batch and the CPU.
+pub fn gemv_tile(w: &[bf16], ld: usize, cols: usize, k: usize, x: &[f32], tile: &mut [f32]) {
+    let rows = x.len() / k.max(1);
+    assert!(tile.len() >= rows * cols, "tile too small");
+    assert!(cols == 0 || w.len() >= (cols - 1) * ld + k, "weight out of bounds");
+    for j in 0..cols {
+        let w_row = &w[j * ld..][..k];
+        for i in 0..rows {
+            tile[i * cols + j] = dot(w_row, &x[i * k..][..k]);
+        }
+    }
+}
+
+/// Lanes of the partial sums: as the f32 kernels ([`kernels::dot`]).
+const LANES: usize = 64;
+
+/// A dot product of bf16 weights with f32 values, with a fixed summation order.
+pub fn dot(w: &[bf16], x: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the features this copy is compiled for.
+            return unsafe { dot_avx512(w, x) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { dot_avx2(w, x) };
+        }
+    }
+    dot_portable(w, x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,fma")]
+unsafe fn dot_avx512(w: &[bf16], x: &[f32]) -> f32 {
+    dot_portable(w, x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_avx2(w: &[bf16], x: &[f32]) -> f32 {
+    dot_portable(w, x)
+}
+
+/// Written so that the compiler vectorises it (a widening load, then fused multiply-adds into
+/// `LANES` independent sums), combined pairwise as [`kernels::dot`] does.
+#[inline(always)]
+fn dot_portable(w: &[bf16], x: &[f32]) -> f32 {
+    let k = w.len().min(x.len());
+    let mut acc = [0f32; LANES];
+    let chunks = k / LANES;
+    for c in 0..chunks {
+        let (wc, xc) = (&w[c * LANES..][..LANES], &x[c * LANES..][..LANES]);
+        for l in 0..LANES {
+            acc[l] = widen(wc[l]).mul_add(xc[l], acc[l]);
+        }
+    }
+    let mut width = LANES;
+    while width > 1 {
+        width /= 2;
+        for l in 0..width {
+            acc[l] += acc[l + width];
+        }
+    }
+    let mut sum = acc[0];
+    for i in chunks * LANES..k {
+        sum = widen(w[i]).mul_add(x[i], sum);
+    }
+    sum
+}
+
+/// `(first column, columns)` tasks of at most `per_task` columns over `n`.
+fn column_tasks(n: usize, per_task: usize) -> Vec<(usize, usize)> {
+    let per_task = per_task.max(1);
+    (0..n)
+        .step_by(per_task)
+        .map(|c0| (c0, per_task.min(n - c0)))
+        .collect()
+}
+
+thread_local! {
+    /// Each thread's widened slice of the right-hand side, kept between calls.
+    static WIDE_B: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The prompt path without bf16 instructions: `a` widened once, each task's column slice of
+/// `b` widened into its thread's cache-sized buffer, multiplied by an f32 GEMM per row block.
+fn widened(
+    (m, n, k): (usize, usize, usize),
+    a: Operand<bf16>,
+    b: Operand<bf16>,
+    bias: Option<&[f32]>,
+    out: &mut [bf16],
+) {
+    let wide_a = widen_rows(m, k, a);
+    // Enough tasks to balance the threads, none wider than a cache-sized slice.
+    let threads = rayon::current_num_threads().max(1);
+    let by_cache = (WIDE_SLICE_VALUES / k.max(1)).max(16);
+    let per_task = n.div_ceil(threads).min(by_cache).next_multiple_of(16).max(16);
+    let tasks = column_tasks(n, per_task);
+    mkl::bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
+        let (c0, cols) = tasks[task];
+        WIDE_B.with_borrow_mut(|wide_b| {
+            // The slice as `cols` rows of k (bᵀ's rows), whatever b's layout.
+            if wide_b.len() < cols * k {
+                wide_b.resize(cols * k, 0.0);
+            }
+            let wide_b = &mut wide_b[..cols * k];
+            if b.transposed {
+                for (j, row) in wide_b.chunks_mut(k).enumerate() {
+                    widen_into(&b.data[(c0 + j) * b.ld..][..k], row);
+                }
+            } else {
+                for p in 0..k {
+                    let src = &b.data[p * b.ld + c0..][..cols];
+                    for (j, &v) in src.iter().enumerate() {
+                        wide_b[j * k + p] = widen(v);
+                    }
+                }
+            }
+            f32_product(rows, cols, k, &wide_a[r0 * k..][..rows * k], wide_b, tile);
+        })
+    });
+}
+
+/// `tile (m, n) = a (m, k) · btᵀ` in f32 on this thread, for row-major `a` and `bt (n, k)`:
+/// MKL's GEMM where it loads, else the `gemm` crate's.
+fn f32_product(m: usize, n: usize, k: usize, a: &[f32], bt: &[f32], tile: &mut [f32]) {
+    assert!(a.len() >= m * k && bt.len() >= n * k && tile.len() >= m * n);
+    if let Ok(mkl) = mkl::get() {
+        return mkl.sgemm_tile((m, n, k), a, bt, tile);
+    }
+    // SAFETY: `tile` holds m × n (row stride n), `a` m × k (row stride k), `bt` n × k read
+    // as the k × n right-hand side (column stride k); all checked above.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            tile.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            1,
+            k as isize,
+            bt.as_ptr(),
+            k as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, seed: usize) -> Vec<bf16> {
+        (0..n)
+            .map(|i| bf16::from_f32(((i * 2654435761 + seed * 131) % 1000) as f32 / 500.0 - 1.0))
+            .collect()
+    }
+
+    /// f64 sums of the bf16 values, the reference every kernel path is held to.
+    fn reference(m: usize, n: usize, k: usize, a: &[bf16], b: &[bf16], b_t: bool) -> Vec<f64> {
+        let mut c = vec![0f64; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = (0..k)
+                    .map(|p| {
+                        let bv = if b_t { b[j * k + p] } else { b[p * n + j] };
+                        a[i * k + p].to_f64() * bv.to_f64()
+                    })
+                    .sum();
+            }
+        }
+        c
+    }
+
+    fn check(m: usize, n: usize, k: usize, b_t: bool, run: impl Fn(Operand<bf16>, Operand<bf16>, &[f32], &mut [bf16])) {
+        let a = values(m * k, 1);
+        let b = values(k * n, 2);
+        let a_op = Operand {
+            data: &a,
+            transposed: false,
+            ld: k,
+        };
+        let b_op = Operand {
+            data: &b,
+            transposed: b_t,
+            ld: if b_t { k } else { n },
+        };
+        let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.01).collect();
+        let mut c = vec![bf16::NAN; m * n];
+        run(a_op, b_op, &bias, &mut c);
+        let want = reference(m, n, k, &a, &b, b_t);
+        for (i, (got, want)) in c.iter().zip(&want).enumerate() {
+            let want = want + bias[i % n] as f64;
+            // One rounding to bf16 of an f32 sum: within one bf16 unit in the last place.
+            let ulp = (bf16::from_f64(want.abs()).to_f64() / 128.0).max(1e-3);
+            assert!(
+                (got.to_f64() - want).abs() <= ulp,
+                "m={m} n={n} k={k} b_t={b_t} at {i}: {got} vs {want}"
+            );
+        }
+    }
+
+    const SHAPES: [(usize, usize, usize); 7] = [
+        (1, 700, 96),
+        (3, 300, 130),
+        (8, 257, 65),
+        (150, 40, 64),
+        (257, 3, 17),
+        (600, 70, 24),
+        (40, 1000, 0),
+    ];
+
+    #[test]
+    fn widened_products_match_exact_sums_in_every_layout() {
+        for (m, n, k) in SHAPES {
+            for b_t in [true, false] {
+                check(m, n, k, b_t, |a, b, bias, out| widened((m, n, k), a, b, Some(bias), out));
+            }
+        }
+    }
+
+    #[test]
+    fn widened_products_on_the_gemm_crate_match_too() {
+        // Without MKL's f32 GEMM (the path of an image without MKL): the gemm crate's.
+        for (m, n, k) in [(150, 40, 64), (9, 33, 300)] {
+            let a = values(m * k, 3);
+            let b = values(n * k, 4);
+            let wa: Vec<f32> = a.iter().map(|&v| widen(v)).collect();
+            let wb: Vec<f32> = b.iter().map(|&v| widen(v)).collect();
+            let mut tile = vec![f32::NAN; m * n];
+            // SAFETY-free wrapper around the crate call that f32_product makes without MKL.
+            unsafe {
+                gemm::gemm(m, n, k, tile.as_mut_ptr(), 1, n as isize, false, wa.as_ptr(), 1,
+                    k as isize, wb.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false,
+                    gemm::Parallelism::None);
+            }
+            let want = reference(m, n, k, &a, &b, true);
+            for (g, w) in tile.iter().zip(&want) {
+                assert!((*g as f64 - w).abs() < 1e-3, "{g} vs {w}");
+            }
+        }
+    }
+
+    #[test]
+    fn decoding_rows_match_exact_sums() {
+        for (m, n, k) in SHAPES.into_iter().filter(|s| s.0 <= GEMV_MAX_ROWS) {
+            check(m, n, k, true, |a, b, bias, out| gemv((m, n, k), a, b, Some(bias), out));
+        }
+    }
+
+    #[test]
+    fn a_decoding_row_gets_the_same_bits_in_any_batch() {
+        let (n, k) = (300, 2048 + 17);
+        let w = values(n * k, 5);
+        let x: Vec<f32> = values(GEMV_MAX_ROWS * k, 6).iter().map(|&v| widen(v)).collect();
+        let mut alone = vec![0f32; n];
+        gemv_tile(&w, k, n, k, &x[2 * k..3 * k], &mut alone);
+        let mut all = vec![0f32; GEMV_MAX_ROWS * n];
+        gemv_tile(&w, k, n, k, &x, &mut all);
+        assert_eq!(alone, all[2 * n..3 * n]);
+    }
+
+    #[test]
+    fn dot_matches_a_plain_sum_at_every_length() {
+        for k in [0, 1, 63, 64, 65, 200, 1000] {
+            let w = values(k, 7);
+            let x: Vec<f32> = (0..k).map(|i| (i % 5) as f32 * 0.5).collect();
+            let plain: f64 = w.iter().zip(&x).map(|(a, b)| a.to_f64() * *b as f64).sum();
+            assert!((dot(&w, &x) as f64 - plain).abs() < 1e-3, "k={k}");
+        }
+    }
+
+    #[test]
+    fn the_plan_follows_the_cpu_and_the_override() {
+        let own = Plan {
+            prompt: PromptKernel::Widened,
+            packs_weights: false,
+        };
+        // No bf16 instructions (AVX2 machines, AMD Zen 3): our kernels.
+        assert_eq!(decide("", false, false, true), Ok(own));
+        // AVX512_BF16 without AMX (AMD Zen 4): MKL for prompts, our GEMV for decoding.
+        assert_eq!(
+            decide("auto", true, false, true),
+            Ok(Plan {
+                prompt: PromptKernel::MklNative,
+                packs_weights: false
+            })
+        );
+        // AMX (Sapphire Rapids): MKL for both, weights packed.
+        assert_eq!(
+            decide("", true, true, true),
+            Ok(Plan {
+                prompt: PromptKernel::MklNative,
+                packs_weights: true
+            })
+        );
+        assert_eq!(decide("own", true, true, true), Ok(own));
+        assert!(decide("mkl", false, false, true).is_err());
+        assert!(decide("fast", true, true, true).unwrap_err().contains("fast"));
+        assert!(decide("", false, false, false).is_err());
+    }
+}
