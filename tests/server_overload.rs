@@ -8,7 +8,7 @@ mod server_support;
 use std::time::Duration;
 
 use lkalert::server::config::ServerConfig;
-use serde_json::json;
+use serde_json::{json, Value};
 use server_support::*;
 use tokio::io::AsyncWriteExt;
 
@@ -405,5 +405,66 @@ async fn running_work_nobody_waits_for_is_dropped_and_the_worker_moves_on() {
     for (reason, n) in [("deadline", 1.0), ("client_gone", 1.0)] {
         let series = format!("lkalert_dropped_while_running_total{{reason=\"{reason}\"}}");
         assert_eq!(metric(&text, &series), n, "{series}");
+    }
+}
+
+/// Invariant 3 of the engine's notes, end to end. A model slower than every deadline (the test
+/// pipeline held: it never finishes, and drops what nobody waits for, as the real one does
+/// between steps), a fresh server, 20 requests one after the other. Each batch cut short shows
+/// that a batch takes at least as long as it ran; from then on a request that could not be
+/// answered in time is refused at admission (503, or the CAN rule's answer at once), instead
+/// of waiting its whole deadline. Only a few run: the first, probes now and then, and one that
+/// arrives while the first is still being cut short.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_slower_than_every_deadline_is_answered_at_once_after_its_first_batch() {
+    use lkalert::server::degraded::DegradedMode;
+    for mode in [DegradedMode::Never, DegradedMode::WhenNeeded] {
+        let s = TestServer::start(ServerConfig {
+            degraded: mode,
+            ..one_worker()
+        })
+        .await;
+        let sample = &samples(CLIP, 1)[0];
+        s.controls
+            .drop_unwanted
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+        s.controls.hold();
+        let mut at_once = 0;
+        for i in 0..20 {
+            let mut body = json_body(sample, &format!("slow-{i}"));
+            // Long beside the time a request takes to reach the model, so the time a batch
+            // ran before being cut short is well over the 80 % of it admission may use.
+            body["deadline_ms"] = json!(1_000);
+            let r = s.post_json("/v1/predict", &body).await;
+            let status = r.status().as_u16();
+            let answer: Value = r.json().await.unwrap();
+            // Refused at admission: 503 overloaded, or degraded for being overloaded.
+            let refused = match mode {
+                DegradedMode::Never => status == 503,
+                _ => status == 200 && answer["degraded_reason"] == "overloaded",
+            };
+            if refused {
+                at_once += 1;
+            } else if mode == DegradedMode::Never {
+                assert_eq!(status, 504, "request {i}: {answer}");
+            } else {
+                assert_eq!(answer["degraded_reason"], "late", "request {i}: {answer}");
+            }
+        }
+        let started = s
+            .controls
+            .batches_started
+            .load(std::sync::atomic::Ordering::SeqCst);
+        assert!(at_once >= 15, "{mode:?}: {at_once} of 20 answered at once");
+        assert!(started <= 5, "{mode:?}: {started} batches ran");
+        // The operator sees why: what a batch was seen to take at least.
+        let text = s.metrics().await;
+        let bound = metric(&text, "lkalert_batch_cost_seconds{bound=\"lower_bound\"}");
+        assert!(bound > 0.0, "{text}");
+        assert!(
+            metric(&text, "lkalert_batch_cost_seconds{bound=\"estimate\"}") >= bound,
+            "{text}"
+        );
+        s.controls.release();
     }
 }

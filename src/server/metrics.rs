@@ -73,6 +73,8 @@ pub struct Metrics {
     pub answers: IntCounterVec,
     /// Degraded answers, by why the model's answer was not used.
     pub degraded: IntCounterVec,
+    /// What admission and the batcher expect a batch of one to take, by `bound`.
+    batch_cost: prometheus::GaugeVec,
     recent_samples: Mutex<VecDeque<(Instant, usize)>>,
 }
 
@@ -193,6 +195,17 @@ impl Metrics {
             &["reason"],
         )
         .expect("valid metric");
+        let batch_cost = prometheus::GaugeVec::new(
+            Opts::new(
+                "batch_cost_seconds",
+                "The engine's time for a batch of one, as admission uses it: estimate (the fit \
+                 to finished batches, or the lower bound when larger; 0 before any batch), \
+                 lower_bound (the longest a batch ran cut short, nobody waiting for it any \
+                 more, since the last one that finished; 0 when none)",
+            ),
+            &["bound"],
+        )
+        .expect("valid metric");
         let metrics = Metrics {
             registry,
             request_duration,
@@ -212,14 +225,16 @@ impl Metrics {
             streams_expired,
             answers,
             degraded,
+            batch_cost,
             recent_samples: Mutex::new(VecDeque::new()),
         };
         metrics.register_all();
+        metrics.report_cost(None, None);
         metrics
     }
 
     fn register_all(&self) {
-        let collectors: [Box<dyn prometheus::core::Collector>; 17] = [
+        let collectors: [Box<dyn prometheus::core::Collector>; 18] = [
             Box::new(self.request_duration.clone()),
             Box::new(self.stage_duration.clone()),
             Box::new(self.batch_size.clone()),
@@ -237,6 +252,7 @@ impl Metrics {
             Box::new(self.streams_expired.clone()),
             Box::new(self.answers.clone()),
             Box::new(self.degraded.clone()),
+            Box::new(self.batch_cost.clone()),
         ];
         for c in collectors {
             self.registry.register(c).expect("metric names are unique");
@@ -245,6 +261,14 @@ impl Metrics {
 
     pub fn refuse(&self, why: Refusal) {
         self.refusals.with_label_values(&[why.label()]).inc();
+    }
+
+    /// Publishes the cost a batch of one is expected to take, and its lower bound.
+    pub fn report_cost(&self, estimate: Option<Duration>, lower_bound: Option<Duration>) {
+        for (bound, d) in [("estimate", estimate), ("lower_bound", lower_bound)] {
+            let secs = d.map_or(0.0, |d| d.as_secs_f64());
+            self.batch_cost.with_label_values(&[bound]).set(secs);
+        }
     }
 
     pub fn observe_stage(&self, stage: &str, ms: f64) {

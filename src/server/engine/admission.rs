@@ -10,9 +10,13 @@
 //! overload every accepted answer then comes close to its deadline.
 //!
 //! Each admitted request is promised its limit: it is expected to be answered within it. The
-//! batcher keeps that promise: a later item joins a batch only if the batch still finishes by
-//! what was promised to the items in it (where a batch costs the sum of its items, as on a CPU,
-//! joining would only delay them), else it runs in the next one ([`super::queue`]).
+//! batcher keeps that promise: a later item joins a batch only if it breaks no promise (nor
+//! deadline) the batch still keeps without it, else it runs in the next one; a batch holding an
+//! item already late takes joiners that save time (`queue::within_promises`).
+//!
+//! The decision and the reservation are one step under the queue's lock
+//! ([`super::queue::JobQueue::try_reserve_with`]): requests arriving together are each decided
+//! on a backlog holding those decided before them.
 //!
 //! The estimate places a request behind everything queued now. The queue is earliest deadline
 //! first, so later arrivals with nearer deadlines can still pass a request that had slack; if
@@ -110,12 +114,38 @@ impl Backlog {
         cost.batch_cost(max).unwrap_or_default() * rounds as u32
     }
 
+    /// An idle engine admits whatever the fit says: the fit may be stale, and only running
+    /// work can correct it (so a cost once learnt too high cannot refuse everything for good).
+    /// A lower bound is not an estimate but something seen: a batch of this size ran longer
+    /// than the request's share of its deadline and still had not finished. Admitting would
+    /// only make the request wait its whole deadline for nothing, so it is refused at once
+    /// (degraded, or 503), but for a probe now and then ([`super::cost::PROBE_AFTER`]): the
+    /// model may have become faster, and nothing else would show it.
+    fn admit_idle(
+        &self,
+        slots: usize,
+        by_deadline: Duration,
+        limit: Duration,
+        cost: &CostModel,
+    ) -> Result<Duration, WouldMiss> {
+        let own_batch = slots.clamp(1, self.max_batch_size.max(1));
+        match cost.lower_bound(own_batch) {
+            Some(bound) if cost.refuse_on_bound(bound, by_deadline) => Err(WouldMiss {
+                expected: bound,
+                limit: by_deadline,
+                kind: Limit::Deadline,
+                // Nothing is ahead: what a retry waits for is a batch's time at the least.
+                retry_after: bound,
+            }),
+            _ => Ok(limit),
+        }
+    }
+
     /// Admits `slots` items that must be answered within `budget` (expected to finish within
     /// [`BUDGET_SHARE`] of it, and within the policy's latency target) and returns the limit
-    /// they are promised, from now; or says when they would be answered. An idle engine always
-    /// admits: its estimate may be stale, and only running work can correct it (so a cost once
-    /// learnt too high cannot refuse everything for good). Before any batch has run there is no
-    /// estimate, and everything is admitted.
+    /// they are promised, from now; or says when they would be answered. Before any batch has
+    /// run (or been cut short) there is no estimate, and everything is admitted; an idle engine
+    /// refuses only on what a cut-short batch showed ([`Backlog::admit_idle`]).
     pub fn admit(
         &self,
         slots: usize,
@@ -131,9 +161,11 @@ impl Backlog {
             Some(target) if target < by_deadline => (target, Limit::LatencyTarget),
             _ => (by_deadline, Limit::Deadline),
         };
-        let idle = self.queued == 0 && self.running.is_empty();
-        if idle || !learnt {
+        if !learnt {
             return Ok(limit);
+        }
+        if self.queued == 0 && self.running.is_empty() {
+            return self.admit_idle(slots, by_deadline, limit, cost);
         }
         let last = self.queued + slots.max(1) - 1;
         let (wait, own_batch) = self.wait_before(last, cost);
@@ -353,5 +385,36 @@ mod tests {
         assert!(close(b.idle_latency(10, &c), 9.0));
         b.workers = 2;
         assert!(close(b.idle_latency(10, &c), 6.0));
+    }
+
+    /// Invariant "an idle engine refuses only on what it has seen": a fit learnt too high
+    /// does not refuse an idle engine, a batch seen cut short past the budget does, but for
+    /// a probe every `PROBE_AFTER` refusals.
+    #[test]
+    fn an_idle_engine_refuses_only_on_what_it_has_seen() {
+        let c = CostModel::new();
+        c.observe(1, Duration::from_secs(10));
+        let budget = Duration::from_secs(1);
+        assert!(backlog(0, vec![]).admit(1, budget, NONE, &c).is_ok());
+        // A batch of one ran 900 ms without finishing: over 80 % of a 1 s budget.
+        c.observe_cut_short(1, Duration::from_millis(900));
+        c.observe(1, Duration::from_millis(10)); // …then one finished: the bound is gone
+        assert!(backlog(0, vec![]).admit(1, budget, NONE, &c).is_ok());
+        c.observe_cut_short(1, Duration::from_millis(900));
+        let answers: Vec<bool> = (0..=crate::server::engine::cost::PROBE_AFTER)
+            .map(|_| backlog(0, vec![]).admit(1, budget, NONE, &c).is_ok())
+            .collect();
+        let (probe, refused) = answers.split_last().unwrap();
+        assert!(*probe && refused.iter().all(|ok| !ok), "{answers:?}");
+        let err = backlog(0, vec![]).admit(1, budget, NONE, &c).unwrap_err();
+        assert_eq!(err.kind, Limit::Deadline);
+        assert!(
+            close(err.expected, 0.9) && close(err.retry_after, 0.9),
+            "{err:?}"
+        );
+        // A budget the bound fits in is admitted.
+        assert!(backlog(0, vec![])
+            .admit(1, Duration::from_secs(2), NONE, &c)
+            .is_ok());
     }
 }

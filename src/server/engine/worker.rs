@@ -197,17 +197,25 @@ impl WorkerPool {
         let result = catch_unwind(AssertUnwindSafe(|| {
             pipeline.run_batch(items, Wanted::when(&still))
         }));
-        self.set_running(id, None);
-        // Only work that ran to its end teaches the cost: a fast failure, or a batch cut short
-        // by dropped items, would make the model look faster than it is and admit too much.
+        // Work that ran to its end teaches the cost. A batch cut short by dropped items only
+        // shows that its cost is at least the time it ran (see `cost`): taken as its cost it
+        // would make the model look faster than it is, left out it would teach nothing about
+        // a model slower than every deadline. A fast failure teaches nothing.
         if let Ok(results) = &result {
             let cut_short = results
                 .iter()
                 .any(|r| matches!(r, Err(ItemError::Cancelled)));
-            if results.len() == items.len() && !failed_whole(results) && !cut_short {
+            if results.len() == items.len() && cut_short {
+                self.cost.observe_cut_short(items.len(), started.elapsed());
+            } else if results.len() == items.len() && !failed_whole(results) {
                 self.cost.observe(items.len(), started.elapsed());
             }
+            self.metrics
+                .report_cost(self.cost.batch_cost(1), self.cost.lower_bound(1));
         }
+        // Only now: a request arriving while the batch still counts as running is costed
+        // behind it; one arriving after sees what it taught.
+        self.set_running(id, None);
         match result {
             Ok(results) => Outcome::Ran(fit_results(results, items.len())),
             Err(_) => Outcome::Panicked,
