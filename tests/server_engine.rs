@@ -228,6 +228,57 @@ async fn client_that_goes_away_has_its_queued_work_cancelled() {
     );
 }
 
+/// Invariant 5 of the engine's notes: a queued job whose client left, or whose deadline passed,
+/// stops holding its queue place as soon as it dies, not when a worker pops it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dead_jobs_free_their_place_at_once() {
+    let s = std::sync::Arc::new(TestServer::start(one_at_a_time(2)).await);
+    let sample = &samples(CLIP, 1)[0];
+    s.controls.hold();
+    let send = |vehicle: &str, deadline_ms: u64| {
+        let s = std::sync::Arc::clone(&s);
+        let mut body = json_body(sample, vehicle);
+        body["deadline_ms"] = json!(deadline_ms);
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+    let blocker = send("blocker", 60_000);
+    s.controls.wait_batches_started(1).await;
+    let engine = &s.server.state.engine;
+
+    // Its client leaves: once the server has dropped its handler, no place is held.
+    let leaving = send("leaving", 60_000);
+    wait_until(|| engine.queue_occupancy() == 1).await;
+    leaving.abort();
+    let _ = leaving.await;
+    wait_until(|| s.server.state.metrics.in_flight.get() == 1).await;
+    assert_eq!(engine.queue_occupancy(), 0);
+
+    // Its deadline passes: answered 504, and no place is held either.
+    let expiring = send("expiring", 300);
+    assert_eq!(expiring.await.unwrap(), 504);
+    assert_eq!(engine.queue_occupancy(), 0);
+    assert_eq!(engine.queue_depth(), 0);
+
+    // Both places are free for new work, which is run; the dead never are.
+    let fresh = [send("fresh-1", 60_000), send("fresh-2", 60_000)];
+    wait_until(|| engine.queue_depth() == 2).await;
+    s.controls.release();
+    assert_eq!(blocker.await.unwrap(), 200);
+    for f in fresh {
+        assert_eq!(f.await.unwrap(), 200);
+    }
+    // (The two fresh ones arrived together, in either order.)
+    let mut run = s.controls.vehicles_run.lock().unwrap().clone();
+    run.sort();
+    let names = ["blocker", "fresh-1", "fresh-2"].map(|v| Some(v.to_string()));
+    assert_eq!(run, names, "{run:?}");
+    let text = s.metrics().await;
+    for (reason, n) in [("cancelled", 1.0), ("deadline", 1.0), ("queue_full", 0.0)] {
+        let series = format!("lkalert_refusals_total{{reason=\"{reason}\"}}");
+        assert_eq!(metric(&text, &series), n, "{series}");
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_under_load_answers_every_accepted_request() {
     let config = ServerConfig {

@@ -73,6 +73,9 @@ impl super::queue::Queued for Job {
     fn promised(&self) -> Option<Instant> {
         self.promised
     }
+    fn is_dead(&self, now: Instant) -> bool {
+        self.deadline <= now || self.is_abandoned()
+    }
 }
 
 impl Job {

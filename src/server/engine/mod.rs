@@ -40,7 +40,7 @@ pub enum Refused {
 use crate::model::{PipelineFactory, PreparedItem};
 use crate::server::metrics::Metrics;
 use job::Job;
-use queue::JobQueue;
+use queue::{JobQueue, RefusedWith, Undertaker};
 use worker::WorkerPool;
 
 pub struct Engine {
@@ -61,7 +61,11 @@ impl Engine {
         admission: AdmissionPolicy,
         metrics: Arc<Metrics>,
     ) -> anyhow::Result<Self> {
-        let queue = JobQueue::with_gauge(queue_capacity, Some(metrics.queue_depth.clone()));
+        let queue = JobQueue::with_hooks(
+            queue_capacity,
+            Some(metrics.queue_depth.clone()),
+            Some(undertaker(Arc::clone(&metrics))),
+        );
         let pool = WorkerPool::start(
             workers,
             Arc::clone(&queue),
@@ -76,7 +80,8 @@ impl Engine {
         })
     }
 
-    /// Reserves `slots` places for items that must be answered by `deadline`.
+    /// Reserves `slots` places for items that must be answered by `deadline`: decided and
+    /// reserved in one step (invariant 5 of the module notes).
     pub fn reserve(&self, slots: usize, deadline: Instant) -> Result<Slot, Refused> {
         if self.queue.is_closed() {
             return Err(Refused::Closed);
@@ -85,19 +90,23 @@ impl Engine {
             return Err(Refused::NoWorkers);
         }
         let now = Instant::now();
-        let backlog = self.pool.backlog(self.queue.occupancy());
         let budget = deadline.saturating_duration_since(now);
-        let promised = backlog
-            .admit(slots, budget, self.admission, self.pool.cost())
-            .map_err(Refused::WouldMiss)?;
-        let mut slot = self.queue.try_reserve(slots).map_err(|e| match e {
-            queue::Refused::Closed => Refused::Closed,
-            queue::Refused::Full => Refused::Full {
-                retry_after: backlog.retry_after(self.pool.cost()),
+        let cost = self.pool.cost();
+        let decided = self
+            .queue
+            .try_reserve_with(slots, |occupancy| -> Result<_, WouldMiss> {
+                let backlog = self.pool.backlog(occupancy);
+                let promised = backlog.admit(slots, budget, self.admission, cost)?;
+                Ok(now.checked_add(promised))
+            });
+        decided.map_err(|e| match e {
+            RefusedWith::Decided(miss) => Refused::WouldMiss(miss),
+            RefusedWith::Queue(queue::Refused::Closed) => Refused::Closed,
+            // A hint: read apart from the decision, which is no matter.
+            RefusedWith::Queue(queue::Refused::Full) => Refused::Full {
+                retry_after: (self.pool.backlog(self.queue.occupancy())).retry_after(cost),
             },
-        })?;
-        slot.promised = now.checked_add(promised);
-        Ok(slot)
+        })
     }
 
     /// Queues one prepared item in a reserved place; the receiver gets its answer. Dropping
@@ -169,4 +178,19 @@ impl Engine {
     pub fn join(&self) {
         self.pool.join();
     }
+}
+
+/// Answers a job that died in the queue (see `queue`) as the batcher would have on popping
+/// it: past its deadline, 504 (the handler may have answered already); abandoned, counted as
+/// cancelled unless the server answered it another way.
+fn undertaker(metrics: Arc<Metrics>) -> Undertaker<Job> {
+    Box::new(move |job: Job| {
+        let now = Instant::now();
+        if job.deadline <= now {
+            metrics.observe_stage("queue", ms_between(job.enqueued, now));
+            let _ = job.reply.send(Err(JobError::DeadlineExceeded));
+        } else if !job.settled.is_answered_otherwise() {
+            metrics.refuse(crate::server::metrics::Refusal::Cancelled);
+        }
+    })
 }

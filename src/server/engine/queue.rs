@@ -6,6 +6,11 @@
 //! decoded job, or dropped (bad input), which frees the slot. Capacity counts reserved and
 //! queued items together, so decoding never overfills the queue.
 //!
+//! A dead item (its deadline passed, or nobody waits for it any more: [`Queued::is_dead`]) is
+//! taken out under the lock by every operation that reads or changes the queue, and handed to
+//! the queue's undertaker to be answered: it holds no place and counts in no backlog from the
+//! first look after its death, instead of until a worker pops it.
+//!
 //! Items leave in deadline order (ties in arrival order): under load, work whose deadline is
 //! near goes first, and work with slack waits without missing its own. An item may be placed
 //! earlier than its deadline (see [`Queued::place`]): a vehicle's frame that replaced an older
@@ -28,7 +33,15 @@ pub trait Queued {
     fn promised(&self) -> Option<Instant> {
         None
     }
+    /// Whether it is no longer worth a place at `now`: its deadline passed, or nobody waits
+    /// for its answer.
+    fn is_dead(&self, _now: Instant) -> bool {
+        false
+    }
 }
+
+/// What is done with the dead items taken out of the queue (answered, counted).
+pub type Undertaker<T> = Box<dyn Fn(T) + Send + Sync>;
 
 /// Why a reservation was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -37,6 +50,13 @@ pub enum Refused {
     Full,
     #[error("the service is shutting down")]
     Closed,
+}
+
+/// Why [`JobQueue::try_reserve_with`] refused: the queue, or the caller's decision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RefusedWith<E> {
+    Queue(Refused),
+    Decided(E),
 }
 
 struct State<T> {
@@ -52,16 +72,22 @@ pub struct JobQueue<T> {
     capacity: usize,
     /// Kept equal to the occupancy (queued + reserved) on every change.
     gauge: Option<prometheus::IntGauge>,
+    undertaker: Option<Undertaker<T>>,
 }
 
 impl<T> JobQueue<T> {
     #[cfg(test)]
     pub fn new(capacity: usize) -> Arc<Self> {
-        Self::with_gauge(capacity, None)
+        Self::with_hooks(capacity, None, None)
     }
 
-    /// A queue that keeps `gauge` at its occupancy.
-    pub fn with_gauge(capacity: usize, gauge: Option<prometheus::IntGauge>) -> Arc<Self> {
+    /// A queue that keeps `gauge` at its occupancy and hands dead items to `undertaker`
+    /// (without one they are dropped).
+    pub fn with_hooks(
+        capacity: usize,
+        gauge: Option<prometheus::IntGauge>,
+        undertaker: Option<Undertaker<T>>,
+    ) -> Arc<Self> {
         Arc::new(JobQueue {
             state: Mutex::new(State {
                 items: Vec::new(),
@@ -71,6 +97,7 @@ impl<T> JobQueue<T> {
             changed: Condvar::new(),
             capacity,
             gauge,
+            undertaker,
         })
     }
 
@@ -88,35 +115,6 @@ impl<T> JobQueue<T> {
 
     pub fn capacity(&self) -> usize {
         self.capacity
-    }
-
-    /// Items waiting for a worker.
-    pub fn depth(&self) -> usize {
-        self.lock().items.len()
-    }
-
-    /// Items waiting plus slots reserved by requests still decoding.
-    pub fn occupancy(&self) -> usize {
-        let s = self.lock();
-        s.items.len() + s.reserved
-    }
-
-    /// Reserves `slots` places, all or nothing.
-    pub fn try_reserve(self: &Arc<Self>, slots: usize) -> Result<Reservation<T>, Refused> {
-        let mut s = self.lock();
-        if s.closed {
-            return Err(Refused::Closed);
-        }
-        if s.items.len() + s.reserved + slots > self.capacity {
-            return Err(Refused::Full);
-        }
-        s.reserved += slots;
-        self.publish(&s);
-        Ok(Reservation {
-            queue: Arc::clone(self),
-            slots,
-            promised: None,
-        })
     }
 
     /// Takes out the first queued item `matches`, if one is still queued (not yet popped by a
@@ -148,6 +146,13 @@ impl<T> JobQueue<T> {
         self.lock().closed
     }
 
+    fn bury(&self, dead: Vec<T>) {
+        match &self.undertaker {
+            Some(undertaker) => dead.into_iter().for_each(|item| undertaker(item)),
+            None => drop(dead),
+        }
+    }
+
     fn release(&self, slots: usize) {
         if slots == 0 {
             return;
@@ -161,12 +166,75 @@ impl<T> JobQueue<T> {
 }
 
 impl<T: Queued> JobQueue<T> {
+    /// The lock, with the dead items already taken out (see the module notes); they are in
+    /// the guard's `dead` until it is dropped, then handed to the undertaker.
+    fn live(&self) -> Live<'_, T> {
+        let mut state = self.lock();
+        let dead = take_dead(&mut state.items, Instant::now());
+        if !dead.is_empty() {
+            self.publish(&state);
+        }
+        Live {
+            queue: self,
+            state: Some(state),
+            dead,
+        }
+    }
+
+    /// Items waiting for a worker.
+    pub fn depth(&self) -> usize {
+        self.live().items.len()
+    }
+
+    /// Items waiting plus slots reserved by requests still decoding.
+    pub fn occupancy(&self) -> usize {
+        let s = self.live();
+        s.items.len() + s.reserved
+    }
+
+    /// Reserves `slots` places, all or nothing, whatever the backlog.
+    #[cfg(test)]
+    pub fn try_reserve(self: &Arc<Self>, slots: usize) -> Result<Reservation<T>, Refused> {
+        let admit = |_| Ok::<_, std::convert::Infallible>(None);
+        self.try_reserve_with(slots, admit).map_err(|e| match e {
+            RefusedWith::Queue(e) => e,
+            RefusedWith::Decided(never) => match never {},
+        })
+    }
+
+    /// Reserves `slots` places if `decide`, given the occupancy (queued and reserved items,
+    /// the dead left out), admits them, and returns the reservation with the answer time
+    /// `decide` promised. Deciding and reserving are one step under the queue's lock, so
+    /// requests arriving together are each decided on a backlog that holds the ones decided
+    /// before (read apart, they would all see the same backlog and all be admitted).
+    pub fn try_reserve_with<E>(
+        self: &Arc<Self>,
+        slots: usize,
+        decide: impl FnOnce(usize) -> Result<Option<Instant>, E>,
+    ) -> Result<Reservation<T>, RefusedWith<E>> {
+        let mut s = self.live();
+        if s.closed {
+            return Err(RefusedWith::Queue(Refused::Closed));
+        }
+        let occupancy = s.items.len() + s.reserved;
+        let promised = decide(occupancy).map_err(RefusedWith::Decided)?;
+        if occupancy + slots > self.capacity {
+            return Err(RefusedWith::Queue(Refused::Full));
+        }
+        s.reserved += slots;
+        self.publish(&s);
+        Ok(Reservation {
+            queue: Arc::clone(self),
+            slots,
+            promised,
+        })
+    }
     /// Waits for the next batch: blocks until an item arrives, then gathers more until
     /// `max_items` are there or the gather window closes: `max_wait` after the oldest item
     /// arrived, and never later than the earliest deadline (or answer time admission promised)
     /// minus `cost(n)`, the time a batch of `n` is expected to take (so waiting for company
-    /// cannot make an item late). Returns the items with the earliest deadlines, as many as
-    /// finish by what was promised to them (at least one), or `None` once the queue is closed
+    /// cannot make an item late). Returns the items with the earliest places, as many as break
+    /// no commitment the batch keeps without them (at least one: see [`within_promises`]), or `None` once the queue is closed
     /// and drained, which tells a worker to exit.
     ///
     /// (Items leave in place order: their deadline, or the earlier place they took over.)
@@ -178,11 +246,24 @@ impl<T: Queued> JobQueue<T> {
     ) -> Option<Vec<T>> {
         let mut s = self.lock();
         loop {
+            // The dead are answered outside the lock, then everything is looked at afresh.
+            let dead = take_dead(&mut s.items, Instant::now());
+            if !dead.is_empty() {
+                self.publish(&s);
+                drop(s);
+                self.bury(dead);
+                s = self.lock();
+                continue;
+            }
             while s.items.is_empty() {
                 if s.closed && s.reserved == 0 {
                     return None;
                 }
                 s = self.changed.wait(s).unwrap_or_else(|e| e.into_inner());
+            }
+            // Woken (or still) with items: some may have died meanwhile.
+            if s.items.iter().any(|item| item.is_dead(Instant::now())) {
+                continue;
             }
             // Once closed, nothing new can arrive except reserved items: no gathering.
             if s.items.len() >= max_items || (s.closed && s.reserved == 0) {
@@ -237,39 +318,108 @@ impl<T: Queued> JobQueue<T> {
     }
 }
 
+/// Takes the dead items out of `items`, keeping the order of the rest.
+fn take_dead<T: Queued>(items: &mut Vec<T>, now: Instant) -> Vec<T> {
+    if !items.iter().any(|item| item.is_dead(now)) {
+        return Vec::new();
+    }
+    let (dead, live) = std::mem::take(items)
+        .into_iter()
+        .partition(|item| item.is_dead(now));
+    *items = live;
+    dead
+}
+
+/// The queue's lock, holding the dead items taken out under it until it is released: the
+/// undertaker answers them after, so it never runs under the lock.
+struct Live<'a, T: Queued> {
+    queue: &'a JobQueue<T>,
+    state: Option<MutexGuard<'a, State<T>>>,
+    dead: Vec<T>,
+}
+
+impl<T: Queued> std::ops::Deref for Live<'_, T> {
+    type Target = State<T>;
+    fn deref(&self) -> &State<T> {
+        self.state.as_ref().expect("held until drop")
+    }
+}
+
+impl<T: Queued> std::ops::DerefMut for Live<'_, T> {
+    fn deref_mut(&mut self) -> &mut State<T> {
+        self.state.as_mut().expect("held until drop")
+    }
+}
+
+impl<T: Queued> Drop for Live<'_, T> {
+    fn drop(&mut self) {
+        drop(self.state.take());
+        self.queue.bury(std::mem::take(&mut self.dead));
+    }
+}
+
 /// When an item must be answered by: its deadline, or earlier what admission promised it.
 fn due<T: Queued>(item: &T) -> Instant {
     item.promised()
         .map_or(item.deadline(), |p| p.min(item.deadline()))
 }
 
-/// How many of `items` (in queue order) to run together: the first, then each next one while
-/// the batch with it still finishes (at `cost` of the batch) by what was promised to the items
-/// already in it. Where a batch costs the sum of its items, putting a later item in only
-/// delays the ones before it (even one already late: more so); it runs in the next batch
-/// instead. The items of one request (one promise, next to each other in the queue) stay
-/// together: it is answered when its last item is.
+/// How many of `items` (in queue order) to run together: the first, then each next one (a
+/// joiner) while it breaks no commitment the batch without it still keeps.
+///
+/// Each item in a batch has two commitments: what admission promised it (soft: the answer is
+/// expected by then) and its deadline (hard: after it, the answer is worth nothing). A joiner
+/// delays every item in the batch by `cost(n + 1) - cost(n)` (the per-item part); running in
+/// the next batch instead, it (and everything behind it) waits `cost(n) + cost(1)`, so joining
+/// saves `cost(n) + cost(1) - cost(n + 1)`: the fixed part of a batch.
+///
+/// - A commitment the batch keeps without the joiner must be kept with it: a joiner never
+///   breaks a promise (or a deadline) that can still be kept.
+/// - A commitment already broken without the joiner cannot be broken again; the joiner only
+///   makes that item later. Refusing every joiner then (as when the first late item closed
+///   the batch) shrinks batches to one item exactly under overload, paying the fixed part
+///   once per item and making everything behind later still. So a joiner is taken when it
+///   saves time (a fixed part), and the late item's deadline, if it can still be kept, is
+///   kept by the first rule. Where a batch costs the sum of its items (no fixed part) joining
+///   saves nothing and only delays the late item: the joiner runs in the next batch.
+///
+/// The items of one request (one promise, next to each other in the queue) stay together: it
+/// is answered when its last item is.
 fn within_promises<T: Queued>(
     items: &[T],
     cost: impl Fn(usize) -> Duration,
     now: Instant,
 ) -> usize {
-    // The earliest promise among the items taken so far, and the last one's own.
-    let mut earliest: Option<Instant> = None;
-    let mut previous: Option<Instant> = None;
-    for (n, item) in items.iter().enumerate() {
-        let own = item.promised();
-        let same_request = own.is_some() && own == previous;
-        if let Some(by) = earliest.filter(|_| !same_request) {
-            if now.checked_add(cost(n + 1)).is_none_or(|t| t > by) {
-                return n;
-            }
+    let finish = |n: usize| now.checked_add(cost(n));
+    let kept = |at: Option<Instant>, by: Instant| at.is_some_and(|at| at <= by);
+    for n in 1..items.len() {
+        let own = items[n].promised();
+        if own.is_some() && own == items[n - 1].promised() {
+            continue; // the same request
         }
-        earliest = earliest.into_iter().chain(own).min();
-        previous = own;
+        let (without, with) = (finish(n), finish(n + 1));
+        let taken = &items[..n];
+        let commitments = |item: &T| [item.promised(), Some(item.deadline())];
+        let breaks = (taken.iter().flat_map(commitments).flatten())
+            .any(|by| kept(without, by) && !kept(with, by));
+        if breaks {
+            return n;
+        }
+        let late = taken
+            .iter()
+            .any(|item| item.promised().is_some_and(|by| !kept(without, by)));
+        // Rounding of a fitted cost can make a proportional one look a nanosecond cheaper
+        // in one batch than in two.
+        let saves = (cost(n) + cost(1)).saturating_sub(cost(n + 1)) > SAVING_NOISE;
+        if late && !saves {
+            return n;
+        }
     }
     items.len()
 }
+
+/// A saving below this is the rounding of a fitted cost, not a fixed part.
+const SAVING_NOISE: Duration = Duration::from_micros(10);
 
 /// Places held in the queue; unfilled places are released on drop.
 pub struct Reservation<T> {
@@ -332,8 +482,9 @@ mod tests {
         }
     }
 
+    /// Invariant 8 of the engine's notes (where a batch costs the sum of its items).
     #[test]
-    fn a_batch_takes_in_only_what_keeps_the_promises_in_it() {
+    fn a_joiner_never_breaks_a_commitment_that_can_still_be_kept() {
         let now = Instant::now();
         let ms = Duration::from_millis;
         let per_item = |n: usize| ms(100) * n as u32;
@@ -360,7 +511,8 @@ mod tests {
             numbers(q.pop_batch(8, Duration::ZERO, per_item).unwrap()),
             [3, 4]
         );
-        // An item past its promise still runs, alone: a later one would only make it later.
+        // An item past its promise still runs, alone: with no fixed part to share, a later one
+        // would only make it later.
         let mut r = q.try_reserve(2).unwrap();
         r.push(Promised(5, due, Some(now)));
         r.push(Promised(6, due + ms(1), None));
@@ -415,8 +567,9 @@ mod tests {
         }
     }
 
+    /// Invariant 6: an item stands at its place, not its deadline.
     #[test]
-    fn an_item_stands_at_its_place_not_its_deadline() {
+    fn items_leave_in_place_order() {
         let now = Instant::now();
         let q = JobQueue::new(4);
         let mut r = q.try_reserve(3).unwrap();
@@ -539,5 +692,133 @@ mod tests {
         let batch = q.pop_batch(8, Duration::from_millis(10), FREE).unwrap();
         assert_eq!(ids(batch), vec![7, 8]);
         assert_eq!(q.pop_batch(8, Duration::from_millis(10), FREE), None);
+    }
+
+    /// Invariant 8, with a fixed part: 3 s a batch, 1 s an item (long, so the test's own
+    /// time is nothing beside the margins).
+    #[test]
+    fn a_late_batch_takes_in_joiners_that_save_time() {
+        let now = Instant::now();
+        let ms = Duration::from_millis;
+        let cost = |n: usize| ms(3000) + ms(1000) * n as u32;
+        let q = JobQueue::new(8);
+        let numbers = |b: Vec<Promised>| b.into_iter().map(|p| p.0).collect::<Vec<_>>();
+        let pop = || numbers(q.pop_batch(8, Duration::ZERO, cost).unwrap());
+        let far = now + Duration::from_secs(60);
+        // 1 is past its promise, its deadline far: each joiner saves 3 s and keeps every
+        // deadline, so all join (today's rule ran 1 alone, then 2 and 3).
+        let mut r = q.try_reserve(3).unwrap();
+        r.push(Promised(1, far, Some(now)));
+        r.push(Promised(2, far + ms(1), Some(far)));
+        r.push(Promised(3, far + ms(2), None));
+        assert_eq!(pop(), [1, 2, 3]);
+        // 4 is late for its promise but can still make its deadline alone (4 s ≤ 4.5 s), not
+        // with a joiner (5 s): the joiner waits.
+        r = q.try_reserve(2).unwrap();
+        r.push(Promised(4, now + ms(4500), Some(now)));
+        r.push(Promised(5, far, None));
+        assert_eq!(pop(), [4]);
+        assert_eq!(pop(), [5]);
+        // A joiner still keeps the promise of an item that is not late: 6, promised in 5.5 s,
+        // with 9 (late) ahead of it, takes no joiner (6 s), though 9 alone would have.
+        r = q.try_reserve(4).unwrap();
+        r.push(Promised(9, far - ms(2), Some(now)));
+        r.push(Promised(6, far - ms(1), Some(now + ms(5500))));
+        r.push(Promised(7, far, None));
+        r.push(Promised(8, far + ms(1), None));
+        drop(r);
+        assert_eq!(pop(), [9, 6]);
+        assert_eq!(pop(), [7, 8]);
+    }
+
+    /// An item that can be killed from outside, as a job whose client leaves.
+    #[derive(Debug)]
+    struct Mortal(u32, Arc<std::sync::atomic::AtomicBool>);
+
+    impl Queued for Mortal {
+        fn deadline(&self) -> Instant {
+            Instant::now() + Duration::from_secs(600)
+        }
+        fn enqueued(&self) -> Instant {
+            Instant::now() - Duration::from_secs(60)
+        }
+        fn is_dead(&self, _now: Instant) -> bool {
+            self.1.load(std::sync::atomic::Ordering::SeqCst)
+        }
+    }
+
+    /// Invariant 5.
+    #[test]
+    fn a_dead_item_holds_no_place() {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let buried = Arc::new(Mutex::new(Vec::new()));
+        let undertaker: Undertaker<Mortal> = {
+            let buried = Arc::clone(&buried);
+            Box::new(move |m: Mortal| buried.lock().unwrap().push(m.0))
+        };
+        let q = JobQueue::with_hooks(2, None, Some(undertaker));
+        let lives: Vec<_> = (0..2).map(|_| Arc::new(AtomicBool::new(false))).collect();
+        let mut r = q.try_reserve(2).unwrap();
+        r.push(Mortal(1, Arc::clone(&lives[0])));
+        r.push(Mortal(2, Arc::clone(&lives[1])));
+        assert_eq!(q.try_reserve(1).err(), Some(Refused::Full));
+        lives[0].store(true, Ordering::SeqCst);
+        // Gone from the count and the backlog at the first look, its place free, answered.
+        assert_eq!((q.occupancy(), q.depth()), (1, 1));
+        assert_eq!(*buried.lock().unwrap(), [1]);
+        let mut place = q.try_reserve(1).unwrap();
+        // A worker never gets one that dies while queued.
+        lives[1].store(true, Ordering::SeqCst);
+        place.push(Mortal(3, Arc::new(AtomicBool::new(false))));
+        drop((r, place));
+        let batch = q.pop_batch(8, Duration::ZERO, FREE).unwrap();
+        assert_eq!(batch.iter().map(|m| m.0).collect::<Vec<_>>(), [3]);
+        assert_eq!(*buried.lock().unwrap(), [1, 2]);
+    }
+
+    /// Invariant 1: a decision under way holds the queue, so one made at the same time waits
+    /// and is made on a backlog that holds the first one's reservation.
+    #[test]
+    fn admission_decides_and_reserves_in_one_step() {
+        use std::sync::mpsc::channel;
+        let q = JobQueue::<It>::new(8);
+        let (inside, inside_rx) = channel();
+        let (go, go_rx) = channel::<()>();
+        let first = {
+            let q = Arc::clone(&q);
+            thread::spawn(move || {
+                q.try_reserve_with(1, |seen| {
+                    inside.send(seen).unwrap();
+                    go_rx.recv().unwrap();
+                    Ok::<_, ()>(None)
+                })
+            })
+        };
+        assert_eq!(inside_rx.recv().unwrap(), 0);
+        let (started, started_rx) = channel();
+        let second = {
+            let q = Arc::clone(&q);
+            thread::spawn(move || {
+                started.send(()).unwrap();
+                let mut seen = None;
+                let r = q.try_reserve_with(1, |occupancy| {
+                    seen = Some(occupancy);
+                    Ok::<_, ()>(None)
+                });
+                (seen, r)
+            })
+        };
+        started_rx.recv().unwrap();
+        // Time for the second to overtake, were it able to (the verdict does not depend on
+        // it: with one step the second always waits).
+        thread::sleep(Duration::from_millis(50));
+        go.send(()).unwrap();
+        let _first = first.join().unwrap().unwrap();
+        let (seen, _second) = second.join().unwrap();
+        assert_eq!((seen, _second.is_ok()), (Some(1), true));
+        // A refusal reserves nothing.
+        let refused = q.try_reserve_with(3, |_| Err::<Option<Instant>, _>("no"));
+        assert!(matches!(refused, Err(RefusedWith::Decided("no"))));
+        assert_eq!(q.occupancy(), 2);
     }
 }
