@@ -85,8 +85,9 @@ mod tests {
         assert_eq!((t.run.len(), t.expired.len(), t.abandoned), (1, 1, 1));
     }
 
+    /// Invariant 9 of the engine's notes.
     #[test]
-    fn a_job_that_cannot_finish_before_its_deadline_is_not_started() {
+    fn no_work_starts_that_cannot_end_by_its_deadline() {
         let now = Instant::now();
         let (soon, _rx1) = job(now + Duration::from_millis(300));
         let (later, _rx2) = job(now + Duration::from_secs(2));

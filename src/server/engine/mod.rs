@@ -5,6 +5,49 @@
 //! [`Engine::submit`] → a worker pops the earliest-deadline jobs, up to `max_batch_size` or
 //! until the gather window closes → expired jobs are answered 504, abandoned ones dropped →
 //! the pipeline runs the batch (a failed batch again item by item).
+//!
+//! # Three notions of "when"
+//!
+//! - The **deadline**: the client's. After it an answer is worth nothing (504, or the CAN
+//!   rule's answer just before it). Hard.
+//! - The **place**: where a job stands in the queue, which is earliest place first. It is the
+//!   deadline, or earlier: a vehicle's frame that replaced an older one keeps the older one's
+//!   place ([`Engine::withdraw`]). Never later than the deadline.
+//! - The **promise**: when admission expects the answer, at the latest (`admission`): the
+//!   share of the budget an estimate may use, or the latency target when nearer. Never later
+//!   than the deadline. Soft: the estimate is a mean, and later arrivals with nearer places can
+//!   still pass a job.
+//!
+//! # Invariants, and the tests named after them
+//!
+//! 1. Admission is one step: the backlog a request is decided on holds every request decided
+//!    before it, reservations included (`admission_decides_and_reserves_in_one_step`).
+//! 2. What is admitted is promised its limit, which is within its deadline
+//!    (`what_is_admitted_is_promised_its_limit`).
+//! 3. The estimate never falls below what a batch cut short was seen to run, until a batch runs
+//!    to its end (`a_cut_short_batch_teaches_a_lower_bound`); so after one such batch on a
+//!    model slower than the deadlines, requests are refused (or degraded) at once
+//!    (`a_model_slower_than_every_deadline_is_answered_at_once_after_its_first_batch`).
+//! 4. An idle engine refuses only on what it has seen (a lower bound), and lets a probe through
+//!    now and then: no estimate refuses everything for good
+//!    (`an_idle_engine_refuses_only_on_what_it_has_seen`,
+//!    `a_cost_learnt_too_high_does_not_refuse_for_good`).
+//! 5. A dead job (deadline passed, or nobody waiting) holds no place and counts in no backlog
+//!    from the first look at the queue after its death (`a_dead_item_holds_no_place`,
+//!    `dead_jobs_free_their_place_at_once`).
+//! 6. Jobs leave in place order (`items_leave_in_place_order`).
+//! 7. Waiting for company never makes a job miss its promise or deadline
+//!    (`gathering_never_outlasts_an_items_budget`).
+//! 8. A joiner never breaks a commitment (promise or deadline) its batch still keeps without
+//!    it, and a batch with a late job still takes joiners that save time
+//!    (`a_joiner_never_breaks_a_commitment_that_can_still_be_kept`,
+//!    `a_late_batch_takes_in_joiners_that_save_time`).
+//! 9. No work is started that cannot end by its deadline, unless the worker would idle
+//!    otherwise (`no_work_starts_that_cannot_end_by_its_deadline`).
+//!
+//! Who keeps what: `admission` (1, 2, 4) decides under the queue's lock, `queue` (5-8)
+//! orders, gathers and forms batches, the batcher (9) triages a popped batch, and the worker
+//! (3) teaches the cost model what each batch showed, before it stops counting as running.
 
 mod admission;
 mod batcher;
