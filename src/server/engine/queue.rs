@@ -148,7 +148,7 @@ impl<T> JobQueue<T> {
 
     fn bury(&self, dead: Vec<T>) {
         match &self.undertaker {
-            Some(undertaker) => dead.into_iter().for_each(|item| undertaker(item)),
+            Some(undertaker) => dead.into_iter().for_each(undertaker),
             None => drop(dead),
         }
     }
@@ -229,6 +229,7 @@ impl<T: Queued> JobQueue<T> {
             promised,
         })
     }
+
     /// Waits for the next batch: blocks until an item arrives, then gathers more until
     /// `max_items` are there or the gather window closes: `max_wait` after the oldest item
     /// arrived, and never later than the earliest deadline (or answer time admission promised)
@@ -706,7 +707,7 @@ mod tests {
         let pop = || numbers(q.pop_batch(8, Duration::ZERO, cost).unwrap());
         let far = now + Duration::from_secs(60);
         // 1 is past its promise, its deadline far: each joiner saves 3 s and keeps every
-        // deadline, so all join (today's rule ran 1 alone, then 2 and 3).
+        // deadline, so all join (closing the batch at its first late item would run 1 alone).
         let mut r = q.try_reserve(3).unwrap();
         r.push(Promised(1, far, Some(now)));
         r.push(Promised(2, far + ms(1), Some(far)));
