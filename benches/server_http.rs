@@ -47,6 +47,7 @@ impl PipelineFactory for FixedCost {
             dtype: "f32".into(),
             requested_dtype: "f32".into(),
             dtype_note: None,
+            bf16_kernels: None,
             device: "cpu".into(),
             adapter: None,
             guidance: None,

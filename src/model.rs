@@ -164,6 +164,9 @@ pub struct ModelInfo {
     pub requested_dtype: String,
     /// Why `dtype` differs from `requested_dtype`, if it does.
     pub dtype_note: Option<String>,
+    /// Which kernels make the VLM's bf16 matrix products on this CPU, and why (they are chosen
+    /// per CPU); `None` where the VLM does not compute in bf16 on the CPU.
+    pub bf16_kernels: Option<String>,
     /// Device the model runs on, e.g. `cpu`, `cuda:0`.
     pub device: String,
     /// LoRA adapter merged into the decoder, if any.

@@ -23,6 +23,7 @@ fn info() -> ModelInfo {
         dtype: "f32".into(),
         requested_dtype: "f32".into(),
         dtype_note: None,
+        bf16_kernels: None,
         device: "cpu".into(),
         adapter: None,
         guidance: Some("random:0".into()),

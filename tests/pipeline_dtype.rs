@@ -1,13 +1,13 @@
-//! A pack asking for half precision on the CPU computes in it only with native products (bf16
-//! through MKL on a CPU with bf16 instructions); otherwise in f32, saying so in `/v1/model`'s
-//! model description.
+//! A pack asking for bf16 on the CPU computes in bf16 wherever the CPU has bf16 kernels (MKL's
+//! native ones, or the project's own on any CPU with AVX2+FMA) and says which; otherwise in
+//! f32, saying why in `/v1/model`'s model description.
 
 use lkalert::model::PipelineFactory;
 use lkalert::pack::{default_pack, DtypeSetting, PerDeviceDtype};
 use lkalert::pipeline::ModelFactory;
 
 #[test]
-fn bf16_on_the_cpu_computes_in_bf16_with_mkl_else_in_f32_saying_why() {
+fn bf16_on_the_cpu_computes_in_bf16_with_bf16_kernels_else_in_f32_saying_why() {
     let mut pack = default_pack().unwrap();
     pack.manifest.vlm.dtype = Some(DtypeSetting::PerDevice(PerDeviceDtype {
         cpu: Some("bf16".into()),
@@ -16,13 +16,14 @@ fn bf16_on_the_cpu_computes_in_bf16_with_mkl_else_in_f32_saying_why() {
     let info = ModelFactory::load(&pack, &candle_core::Device::Cpu, 1)
         .unwrap()
         .info();
-    match lkalert::vlm::mkl::bf16() {
-        Ok(_) => {
+    match lkalert::vlm::bf16::plan() {
+        Ok(plan) => {
             assert_eq!(
                 (info.requested_dtype.as_str(), info.dtype.as_str()),
                 ("bf16", "bf16")
             );
             assert_eq!(info.dtype_note, None);
+            assert_eq!(info.bf16_kernels, Some(plan.describe()));
         }
         Err(why) => {
             assert_eq!(
@@ -31,6 +32,7 @@ fn bf16_on_the_cpu_computes_in_bf16_with_mkl_else_in_f32_saying_why() {
             );
             let note = info.dtype_note.unwrap();
             assert!(note.contains("f32") && note.contains(why), "{note}");
+            assert_eq!(info.bf16_kernels, None);
         }
     }
 }
@@ -63,6 +65,21 @@ fn f32_is_computed_as_asked() {
         ("f32", "f32")
     );
     assert_eq!(info.dtype_note, None);
+    assert_eq!(info.bf16_kernels, None);
+}
+
+/// On an x86-64 CPU with AVX2+FMA bf16 is always computed in bf16 (MKL's kernels or ours), so
+/// the CI's machines, whichever CPU they have, exercise the bf16 path.
+#[test]
+fn bf16_kernels_exist_on_every_avx2_cpu() {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        let plan = lkalert::vlm::bf16::plan().expect("bf16 kernels on an AVX2+FMA CPU");
+        if !lkalert::vlm::mkl::cpu_has_bf16() {
+            assert_eq!(plan.prompt, lkalert::vlm::bf16::PromptKernel::Widened);
+            assert!(!plan.packs_weights);
+        }
+    }
 }
 
 #[test]

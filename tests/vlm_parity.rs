@@ -261,7 +261,7 @@ fn qwen2_vl_lora_matches_peft() {
 /// product left to candle, as on a machine without MKL.
 #[test]
 fn candle_products_match_transformers_too() {
-    lkalert::vlm::mkl::with_candle_products(|| {
+    lkalert::vlm::products::with_candle_products(|| {
         check_alone("qwen2_5_vl_tiny", false);
         check_alone("qwen2_vl_tiny", true);
     });

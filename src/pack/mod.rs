@@ -235,6 +235,7 @@ impl ModelPack {
             dtype: dtype.to_string(),
             requested_dtype: dtype.to_string(),
             dtype_note: None,
+            bf16_kernels: None,
             device: device.to_string(),
             adapter: m.vlm.adapter.clone(),
             guidance: m.guidance.lanenet.clone(),

@@ -87,6 +87,9 @@ impl ModelFactory {
         );
         info.requested_dtype = dtype::name(plan.requested).to_string();
         info.dtype_note = plan.reason.map(str::to_string);
+        if matches!(device, candle_core::Device::Cpu) && plan.computes == candle_core::DType::BF16 {
+            info.bf16_kernels = crate::vlm::bf16::plan().ok().map(|p| p.describe());
+        }
         Ok(Self {
             shared: Arc::new(Shared {
                 vlm,

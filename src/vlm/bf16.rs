@@ -28,7 +28,9 @@ use half::bf16;
 use rayon::prelude::*;
 
 use super::kernels;
-use super::mkl::{self, Operand};
+use super::mkl;
+
+use super::tiles::{self, Operand};
 
 /// Up to this many rows a bf16 product against a stored-transposed right-hand side (a weight
 /// `(n, k)`, or the keys of the cache) takes the matrix-vector kernel: the same bound as f32's
@@ -61,14 +63,17 @@ pub struct Plan {
 impl Plan {
     /// One line for `/v1/model` and the log.
     pub fn describe(&self) -> String {
-        let prompt = match self.prompt {
-            PromptKernel::MklNative => "prompts by MKL's native bf16 GEMM".to_string(),
-            PromptKernel::Widened => format!(
+        let prompt =
+            match self.prompt {
+                PromptKernel::MklNative => "prompts by MKL's native bf16 GEMM".to_string(),
+                PromptKernel::Widened => {
+                    format!(
                 "prompts by {} f32 GEMM on weights widened in tiles (no native bf16 products \
                  chosen here)",
                 if mkl::get().is_ok() { "MKL's" } else { "the gemm crate's" }
-            ),
-        };
+            )
+                }
+            };
         let decode = if self.packs_weights {
             "decoding on weights packed for MKL (AMX)"
         } else {
@@ -98,7 +103,12 @@ pub fn plan() -> Result<Plan, &'static str> {
     static PLAN: OnceLock<Result<Plan, String>> = OnceLock::new();
     PLAN.get_or_init(|| {
         let choice = std::env::var("LKALERT_BF16_KERNELS").unwrap_or_default();
-        decide(choice.as_str(), mkl::bf16().is_ok(), cpu_has_amx_bf16(), kernels::fast())
+        decide(
+            choice.as_str(),
+            mkl::bf16().is_ok(),
+            cpu_has_amx_bf16(),
+            kernels::fast(),
+        )
     })
     .as_ref()
     .map(|p| *p)
@@ -122,15 +132,19 @@ fn decide(choice: &str, native: bool, amx: bool, own_fast: bool) -> Result<Plan,
         } else if own_fast {
             own
         } else {
-            return Err("neither bf16 instructions with MKL nor AVX2+FMA for lkalert's own \
+            return Err(
+                "neither bf16 instructions with MKL nor AVX2+FMA for lkalert's own \
                         bf16 kernels"
-                .into());
+                    .into(),
+            );
         }),
         "own" => Ok(own),
         "mkl" if native => Ok(native_plan(true)),
-        "mkl" => Err("LKALERT_BF16_KERNELS=mkl, but MKL's native bf16 GEMM is not usable here \
+        "mkl" => Err(
+            "LKALERT_BF16_KERNELS=mkl, but MKL's native bf16 GEMM is not usable here \
                       (no AVX512_BF16, or MKL not loaded)"
-            .into()),
+                .into(),
+        ),
         other => Err(format!(
             "LKALERT_BF16_KERNELS is `{other}`; expected auto, own or mkl"
         )),
@@ -139,7 +153,7 @@ fn decide(choice: &str, native: bool, amx: bool, own_fast: bool) -> Result<Plan,
 
 /// `out (m, n) = a (m, k) · b (k, n) + bias`, accumulated in f32 and rounded once to bf16, by
 /// the kernels of [`plan`]; `out` is row-major with `n` columns. Panics where [`plan`] fails
-/// (callers check [`mkl::handles_bf16`] first).
+/// (callers check [`super::products::handles_bf16`] first).
 pub fn product(
     (m, n, k): (usize, usize, usize),
     a: Operand<bf16>,
@@ -202,12 +216,22 @@ fn gemv(
     bias: Option<&[f32]>,
     out: &mut [bf16],
 ) {
-    assert!(b.transposed, "the matrix-vector path reads columns of b as rows");
+    assert!(
+        b.transposed,
+        "the matrix-vector path reads columns of b as rows"
+    );
     let x = widen_rows(m, k, a);
     let tasks = column_tasks(n, GEMV_COLS_PER_TASK);
-    mkl::bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
+    tiles::bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
         let (c0, cols) = tasks[task];
-        gemv_tile(&b.data[c0 * b.ld..], b.ld, cols, k, &x[r0 * k..][..rows * k], tile);
+        gemv_tile(
+            &b.data[c0 * b.ld..],
+            b.ld,
+            cols,
+            k,
+            &x[r0 * k..][..rows * k],
+            tile,
+        );
     });
 }
 
@@ -217,7 +241,10 @@ fn gemv(
 pub fn gemv_tile(w: &[bf16], ld: usize, cols: usize, k: usize, x: &[f32], tile: &mut [f32]) {
     let rows = x.len() / k.max(1);
     assert!(tile.len() >= rows * cols, "tile too small");
-    assert!(cols == 0 || w.len() >= (cols - 1) * ld + k, "weight out of bounds");
+    assert!(
+        cols == 0 || w.len() >= (cols - 1) * ld + k,
+        "weight out of bounds"
+    );
     for j in 0..cols {
         let w_row = &w[j * ld..][..k];
         for i in 0..rows {
@@ -312,9 +339,13 @@ fn widened(
     // Enough tasks to balance the threads, none wider than a cache-sized slice.
     let threads = rayon::current_num_threads().max(1);
     let by_cache = (WIDE_SLICE_VALUES / k.max(1)).max(16);
-    let per_task = n.div_ceil(threads).min(by_cache).next_multiple_of(16).max(16);
+    let per_task = n
+        .div_ceil(threads)
+        .min(by_cache)
+        .next_multiple_of(16)
+        .max(16);
     let tasks = column_tasks(n, per_task);
-    mkl::bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
+    tiles::bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
         let (c0, cols) = tasks[task];
         WIDE_B.with_borrow_mut(|wide_b| {
             // The slice as `cols` rows of k (bᵀ's rows), whatever b's layout.
@@ -399,7 +430,13 @@ mod tests {
         c
     }
 
-    fn check(m: usize, n: usize, k: usize, b_t: bool, run: impl Fn(Operand<bf16>, Operand<bf16>, &[f32], &mut [bf16])) {
+    fn check(
+        m: usize,
+        n: usize,
+        k: usize,
+        b_t: bool,
+        run: impl Fn(Operand<bf16>, Operand<bf16>, &[f32], &mut [bf16]),
+    ) {
         let a = values(m * k, 1);
         let b = values(k * n, 2);
         let a_op = Operand {
@@ -441,7 +478,9 @@ mod tests {
     fn widened_products_match_exact_sums_in_every_layout() {
         for (m, n, k) in SHAPES {
             for b_t in [true, false] {
-                check(m, n, k, b_t, |a, b, bias, out| widened((m, n, k), a, b, Some(bias), out));
+                check(m, n, k, b_t, |a, b, bias, out| {
+                    widened((m, n, k), a, b, Some(bias), out)
+                });
             }
         }
     }
@@ -457,9 +496,27 @@ mod tests {
             let mut tile = vec![f32::NAN; m * n];
             // SAFETY-free wrapper around the crate call that f32_product makes without MKL.
             unsafe {
-                gemm::gemm(m, n, k, tile.as_mut_ptr(), 1, n as isize, false, wa.as_ptr(), 1,
-                    k as isize, wb.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false,
-                    gemm::Parallelism::None);
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    tile.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    wa.as_ptr(),
+                    1,
+                    k as isize,
+                    wb.as_ptr(),
+                    k as isize,
+                    1,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
             }
             let want = reference(m, n, k, &a, &b, true);
             for (g, w) in tile.iter().zip(&want) {
@@ -471,7 +528,9 @@ mod tests {
     #[test]
     fn decoding_rows_match_exact_sums() {
         for (m, n, k) in SHAPES.into_iter().filter(|s| s.0 <= GEMV_MAX_ROWS) {
-            check(m, n, k, true, |a, b, bias, out| gemv((m, n, k), a, b, Some(bias), out));
+            check(m, n, k, true, |a, b, bias, out| {
+                gemv((m, n, k), a, b, Some(bias), out)
+            });
         }
     }
 
@@ -479,7 +538,10 @@ mod tests {
     fn a_decoding_row_gets_the_same_bits_in_any_batch() {
         let (n, k) = (300, 2048 + 17);
         let w = values(n * k, 5);
-        let x: Vec<f32> = values(GEMV_MAX_ROWS * k, 6).iter().map(|&v| widen(v)).collect();
+        let x: Vec<f32> = values(GEMV_MAX_ROWS * k, 6)
+            .iter()
+            .map(|&v| widen(v))
+            .collect();
         let mut alone = vec![0f32; n];
         gemv_tile(&w, k, n, k, &x[2 * k..3 * k], &mut alone);
         let mut all = vec![0f32; GEMV_MAX_ROWS * n];
@@ -523,7 +585,9 @@ mod tests {
         );
         assert_eq!(decide("own", true, true, true), Ok(own));
         assert!(decide("mkl", false, false, true).is_err());
-        assert!(decide("fast", true, true, true).unwrap_err().contains("fast"));
+        assert!(decide("fast", true, true, true)
+            .unwrap_err()
+            .contains("fast"));
         assert!(decide("", false, false, false).is_err());
     }
 }

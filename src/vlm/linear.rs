@@ -6,9 +6,10 @@
 //! handles it badly: it packs (copies) the whole right-hand side before multiplying, so every
 //! weight is read twice and written once per step. [`Linear`] keeps candle's GEMM for prompts
 //! (many rows) and, on the CPU in f32, streams each weight row once through dot products against
-//! all activation rows instead. Where MKL is loaded ([`super::mkl`]), prompts go to its GEMM
-//! instead of candle's, and bf16 (on a CPU with bf16 instructions) to its bf16 GEMM at every size,
-//! the decoder's weights packed once at load ([`super::packed`]) where they are large enough.
+//! all activation rows instead. Where MKL is loaded ([`super::mkl`]), f32 prompts go to its GEMM
+//! instead of candle's. bf16 products go to [`super::bf16`] at every size (our matrix-vector
+//! kernel for decoding; MKL's native GEMM or widened f32 tiles for prompts), the decoder's
+//! weights packed once at load for MKL ([`super::packed`]) on CPUs with AMX.
 //!
 //! In f32, row `i` of the output depends only on row `i` of the input (the same dot products in the same
 //! order whatever the batch), so a prompt decoded in a batch of up to [`GEMV_MAX_ROWS`] gets
@@ -18,8 +19,8 @@ use anyhow::Result;
 use candle_core::{DType, Device, Module, Tensor};
 
 use super::kernels::{self, gemv_rows, with_cpu_f32};
-use super::mkl;
 use super::packed::PackedBf16;
+use super::products;
 
 /// Up to this many activation rows, the CPU uses the matrix-vector path: past it the weights are
 /// re-used enough that a blocked GEMM wins.
@@ -108,12 +109,12 @@ impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let inner = match &self.weight {
             // Only MKL can multiply the packed layout; products left to candle on this thread
-            // (`mkl::with_candle_products`) need a model loaded under that setting.
+            // (`products::with_candle_products`) need a model loaded under that setting.
             Weight::Packed { weight, bias } => return weight.linear(x, bias.as_deref()),
             Weight::Plain(inner) => inner,
         };
-        if mkl::takes_linear(x, inner.weight()) {
-            return mkl::linear(x, inner.weight(), inner.bias());
+        if products::takes_linear(x, inner.weight()) {
+            return products::linear(x, inner.weight(), inner.bias());
         }
         if self.uses_gemv(x) {
             return forward_gemv(inner, x).map_err(|e| candle_core::Error::Msg(format!("{e:#}")));

@@ -4,8 +4,10 @@
 //! - [`dtype`]: the dtype computed in on each device.
 //! - [`bf16`]: which kernels make bf16 products on the CPU, and our own (decoding, and prompts
 //!   on CPUs without bf16 instructions).
-//! - [`mkl`]: matrix products on the CPU through MKL (f32 prompts, native bf16), loaded at run time.
-//! - [`packed`]: bf16 weights packed once at load for MKL's bf16 GEMM.
+//! - [`products`]: the model's matrix products on the CPU, routed to the kernels below.
+//! - [`mkl`]: Intel MKL's GEMMs (f32, native bf16), loaded at run time.
+//! - [`packed`]: bf16 weights packed once at load for MKL's bf16 GEMM (CPUs with AMX).
+//! - `tiles`: what those kernels share: operands, column tasks, bf16 results from f32 tiles.
 //! - [`weights`]: memory-mapped safetensors, both tensor-name conventions, shape checks.
 //! - [`lora`]: PEFT LoRA adapters merged into the decoder at load.
 //! - [`image_processor`]: transformers' Qwen2-VL image processor (smart_resize, patchify).
@@ -31,9 +33,11 @@ pub mod mkl;
 pub mod model;
 pub mod packed;
 pub mod pipeline;
+pub mod products;
 pub mod prompt;
 pub mod rope_index;
 pub mod text;
+mod tiles;
 pub mod vision;
 pub mod weights;
 

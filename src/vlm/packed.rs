@@ -27,7 +27,9 @@ use half::bf16;
 use rayon::prelude::*;
 
 use super::kernels::with_cpu_slice;
-use super::mkl::{self, int, PackedApi, B_MATRIX, NO_TRANS, PACKED, ROW_MAJOR, TILE_ROWS, TRANS};
+use super::mkl::{self, int, PackedApi, B_MATRIX, NO_TRANS, PACKED, ROW_MAJOR, TRANS};
+use super::products;
+use super::tiles::{self, TILE_ROWS};
 
 /// The narrowest column slice packed, and so the fewest outputs of a weight packed: narrower
 /// slices' packed copies would be several times their size (MKL pads the packed layout to
@@ -56,7 +58,7 @@ thread_local! {
 /// small test checkpoints take the packed path too.
 #[doc(hidden)]
 pub fn with_every_weight_packed<R>(f: impl FnOnce() -> R) -> R {
-    mkl::with_flag_set(&PACK_EVERY_WEIGHT, f)
+    products::with_flag_set(&PACK_EVERY_WEIGHT, f)
 }
 
 /// A linear layer's weight `w (n, k)`, packed as the right-hand side `wᵀ` of MKL's bf16 GEMM.
@@ -89,7 +91,7 @@ impl PackedBf16 {
         // Packed only where the plan says so (CPUs with AMX; elsewhere our matrix-vector kernel
         // streams plain weights faster), or everywhere on request.
         let planned = super::bf16::plan().is_ok_and(|p| p.packs_weights);
-        if !mkl::handles_bf16(weight) || !(planned || PACK_EVERY_WEIGHT.get()) {
+        if !products::handles_bf16(weight) || !(planned || PACK_EVERY_WEIGHT.get()) {
             return Ok(None);
         }
         let Some(api) = mkl::bf16().ok().and_then(|m| m.packed_bf16) else {
@@ -187,7 +189,7 @@ impl PackedBf16 {
         let x = x.contiguous()?;
         let mut out = vec![bf16::ZERO; m * n];
         with_cpu_slice::<bf16, _>(&x, |xs| {
-            mkl::bf16_tiles(
+            tiles::bf16_tiles(
                 (m, n, k),
                 &self.slices,
                 bias,
@@ -348,7 +350,7 @@ mod tests {
         let narrow = Tensor::zeros((MIN_COLUMNS - 1, 8), DType::BF16, &dev)?;
         assert!(PackedBf16::pack(&narrow)?.is_none());
         let wide = Tensor::zeros((MIN_COLUMNS, 8), DType::BF16, &dev)?;
-        assert!(mkl::with_candle_products(|| PackedBf16::pack(&wide))?.is_none());
+        assert!(products::with_candle_products(|| PackedBf16::pack(&wide))?.is_none());
         Ok(())
     }
 

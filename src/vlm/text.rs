@@ -9,7 +9,7 @@ use candle_nn::{Embedding, RmsNorm};
 use super::attention;
 use super::config::TextConfig;
 use super::linear::Linear;
-use super::mkl;
+use super::products;
 use super::weights::Weights;
 
 fn linear(w: &Weights, name: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
@@ -162,12 +162,12 @@ impl Attention {
         let kt = k.t()?;
         // Score row r is query position r % l of batch row r / (nkv · n_rep · l).
         let row = |r: usize| (r / (nkv * n_rep * l)) * l + r % l;
-        let row_mask = mask.map(|values| mkl::RowMask {
+        let row_mask = mask.map(|values| products::RowMask {
             values,
             row_of: &row,
         });
-        if let Some(probs) = mkl::attention_probs(&q, &kt, scale, row_mask)? {
-            return Ok(mkl::matmul(&probs, &v)?.reshape((b, self.num_heads, l, hd))?);
+        if let Some(probs) = products::attention_probs(&q, &kt, scale, row_mask)? {
+            return Ok(products::matmul(&probs, &v)?.reshape((b, self.num_heads, l, hd))?);
         }
         let scores = (q.matmul(&kt)? * scale)?.to_dtype(DType::F32)?;
         let scores = match mask {

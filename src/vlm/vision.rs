@@ -11,7 +11,7 @@ use candle_nn::{LayerNorm, RmsNorm};
 
 use super::config::{Family, VisionConfig};
 use super::linear::Linear;
-use super::mkl;
+use super::products;
 use super::weights::Weights;
 
 const VISION_NORM_EPS: f64 = 1e-6;
@@ -187,14 +187,14 @@ fn attention_in_chunks(
     for first in (0..len).step_by(rows) {
         let q = q.narrow(q.rank() - 2, first, rows.min(len - first))?;
         // transformers computes the vision softmax in f32.
-        let probs = match mkl::attention_probs(&q, &kt, scale, None)? {
+        let probs = match products::attention_probs(&q, &kt, scale, None)? {
             Some(probs) => probs,
             None => {
                 candle_nn::ops::softmax_last_dim(&(q.matmul(&kt)? * scale)?.to_dtype(DType::F32)?)?
                     .to_dtype(dtype)?
             }
         };
-        chunks.push(mkl::matmul(&probs, v)?);
+        chunks.push(products::matmul(&probs, v)?);
     }
     Ok(Tensor::cat(&chunks, q.rank() - 2)?)
 }
@@ -433,7 +433,7 @@ impl VisionTower {
             bail!("image grid {g:?} is not a multiple of the merge size {merge}");
         }
         let xs = pixel_values.to_dtype(self.dtype)?.to_device(&self.device)?;
-        let mut xs = mkl::matmul(&xs, &self.patch_embed)?;
+        let mut xs = products::matmul(&xs, &self.patch_embed)?;
         let rope = VisionRope::new(grids, self.cfg.head_dim(), merge, &self.device)?;
         let full = full_cu_seqlens(grids);
         let embeds = match self.family {

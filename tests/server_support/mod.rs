@@ -115,6 +115,7 @@ impl PipelineFactory for TestFactory {
             dtype: "f32".into(),
             requested_dtype: "f32".into(),
             dtype_note: None,
+            bf16_kernels: None,
             device: "cpu".into(),
             adapter: None,
             guidance: Some("bright-pixel mask".into()),

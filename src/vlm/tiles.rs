@@ -1,0 +1,183 @@
+//! Shared pieces of the CPU's matrix products: operands as stored, output split into column
+//! tasks over the rayon pool, and bf16 results made from f32 accumulator tiles (one rounding,
+//! the bias added in f32 first, as PyTorch's fused `addmm`). MKL's GEMMs ([`super::mkl`]), its
+//! packed weights ([`super::packed`]) and our own bf16 kernels ([`super::bf16`]) all fill such
+//! tiles.
+
+use half::bf16;
+use rayon::prelude::*;
+
+/// Columns of the output per parallel task when the output has few rows (decoding: a few rows
+/// against a large weight): small enough to balance the threads.
+pub(super) const COLS_PER_SMALL_TASK: usize = 256;
+/// Up to this many rows an output counts as few.
+pub(super) const FEW_ROWS: usize = 16;
+/// Rows of a bf16 product's f32 accumulator tile per MKL call.
+pub const TILE_ROWS: usize = 512;
+
+/// A matrix operand in memory: row-major, or the transpose of a row-major matrix.
+#[derive(Debug)]
+pub struct Operand<'a, T> {
+    pub data: &'a [T],
+    /// Whether the matrix is stored transposed (its columns are contiguous).
+    pub transposed: bool,
+    /// Distance between consecutive stored rows.
+    pub ld: usize,
+}
+
+impl<T> Clone for Operand<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Operand<'_, T> {}
+
+/// The output, handed to parallel tasks that each write their own columns.
+pub(super) struct OutPtr<T>(pub(super) *mut T);
+impl<T> Clone for OutPtr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for OutPtr<T> {}
+// SAFETY: every task writes only its own columns (see `bf16_tiles`, `Mkl::sgemm`).
+unsafe impl<T: Send> Send for OutPtr<T> {}
+unsafe impl<T: Send> Sync for OutPtr<T> {}
+
+impl<T> OutPtr<T> {
+    /// The output from element `i` on (a method, so closures capture the whole wrapper).
+    ///
+    /// # Safety
+    /// `i` is within the output.
+    pub(super) unsafe fn at(self, i: usize) -> *mut T {
+        self.0.add(i)
+    }
+}
+
+/// Columns per parallel task: one slice of `b` per thread for prompts (each thread's MKL call
+/// packs only its slice, once), small slices for decoding's few rows (balance).
+pub(super) fn cols_per_task(m: usize, n: usize) -> usize {
+    if m <= FEW_ROWS {
+        COLS_PER_SMALL_TASK
+    } else {
+        n.div_ceil(rayon::current_num_threads().max(1))
+            .next_multiple_of(64)
+    }
+}
+
+thread_local! {
+    /// Each thread's f32 accumulator tile, kept between calls: a fresh one per call would be
+    /// page-faulted and zeroed anew (tens of MB for a prompt's MLP).
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// A bf16 product `out (m, n)` made in column tasks (`tasks`: first column, columns) over the
+/// current rayon pool, each task in row blocks of at most [`TILE_ROWS`]: `call(task, r0, rows,
+/// tile)` fills the f32 tile (rows × the task's columns) for rows `r0..r0 + rows`, which is then
+/// rounded once to bf16 into `out`, with the bias added in f32 first. `k` = 0 gives zeros.
+pub(super) fn bf16_tiles(
+    (m, n, k): (usize, usize, usize),
+    tasks: &[(usize, usize)],
+    bias: Option<&[f32]>,
+    out: &mut [bf16],
+    call: impl Fn(usize, usize, usize, &mut [f32]) + Sync,
+) {
+    assert!(out.len() >= m * n, "output too small");
+    assert!(
+        bias.is_none_or(|bias| bias.len() == n),
+        "bias of the wrong length"
+    );
+    // Each task writes its own columns through a shared pointer: they must not overlap.
+    let mut next_free = 0;
+    for &(c0, cols) in tasks {
+        assert!(
+            c0 >= next_free && c0 + cols <= n,
+            "column tasks overlap or leave the output"
+        );
+        next_free = c0 + cols;
+    }
+    let dst = OutPtr(out.as_mut_ptr());
+    tasks
+        .par_iter()
+        .enumerate()
+        .for_each(|(task, &(c0, cols))| {
+            SCRATCH.with_borrow_mut(|tile| {
+                // Row blocks bound the tile (and the memory each thread keeps) to
+                // TILE_ROWS × cols; an unpacked `b` is packed again by each block, a few per cent.
+                for r0 in (0..m).step_by(TILE_ROWS) {
+                    let rows = TILE_ROWS.min(m - r0);
+                    // Grown, never cleared: with beta = 0 MKL writes every element unread.
+                    if tile.len() < rows * cols {
+                        tile.resize(rows * cols, 0.0);
+                    }
+                    let tile = &mut tile[..rows * cols];
+                    if k > 0 {
+                        call(task, r0, rows, tile);
+                    } else {
+                        tile.fill(0.0);
+                    }
+                    for (i, row) in tile.chunks(cols).enumerate() {
+                        // SAFETY: row r0 + i, columns c0..c0+cols of `out` are this task's
+                        // (the tasks' columns do not overlap).
+                        let dst = unsafe {
+                            std::slice::from_raw_parts_mut(dst.at((r0 + i) * n + c0), cols)
+                        };
+                        match bias {
+                            Some(bias) => {
+                                for ((d, &v), &b) in dst.iter_mut().zip(row).zip(&bias[c0..]) {
+                                    *d = bf16::from_f32(v + b);
+                                }
+                            }
+                            None => {
+                                for (d, &v) in dst.iter_mut().zip(row) {
+                                    *d = bf16::from_f32(v);
+                                }
+                            }
+                        }
+                    }
+                }
+            })
+        });
+}
+
+/// Whether an operand of `rows × cols` is laid out as MKL requires: rows at least as long as
+/// what they store, and its elements within the slice.
+pub(super) fn fits<T>(rows: usize, cols: usize, o: Operand<T>) -> bool {
+    if rows == 0 || cols == 0 {
+        return true; // nothing is read (no MKL call is made)
+    }
+    let stored_cols = if o.transposed { rows } else { cols };
+    o.ld >= stored_cols && o.data.len() >= extent(rows, cols, o)
+}
+
+/// Elements an operand of `rows × cols` spans.
+pub(super) fn extent<T>(rows: usize, cols: usize, o: Operand<T>) -> usize {
+    let (stored_rows, stored_cols) = if o.transposed {
+        (cols, rows)
+    } else {
+        (rows, cols)
+    };
+    if stored_rows == 0 {
+        0
+    } else {
+        (stored_rows - 1) * o.ld + stored_cols
+    }
+}
+
+/// The operand from its row `r` on.
+pub(super) fn offset_rows<T>(o: Operand<'_, T>, r: usize) -> Operand<'_, T> {
+    let at = if o.transposed { r } else { r * o.ld };
+    Operand {
+        data: &o.data[at..],
+        ..o
+    }
+}
+
+/// The operand from its column `c` on.
+pub(super) fn offset_cols<T>(o: Operand<'_, T>, c: usize) -> Operand<'_, T> {
+    let at = if o.transposed { c * o.ld } else { c };
+    Operand {
+        data: &o.data[at..],
+        ..o
+    }
+}
