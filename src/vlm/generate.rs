@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 use candle_core::{Tensor, D};
 
+use super::cancel::StillWanted;
 use super::model::{PromptInput, Qwen2Vl};
 
 /// Token ids that end a generation, and the two answer tokens of the alert probability.
@@ -76,7 +77,9 @@ pub fn greedy_batch(
 
 /// [`greedy_batch`], asking `wanted(row)` before every decoding step: a row no longer wanted
 /// leaves the batch (its KV cache rows are dropped, so the steps after it get cheaper) and is
-/// returned `cancelled`. The rows that stay compute exactly what they would have.
+/// returned `cancelled`. The rows that stay compute exactly what they would have. The vision
+/// tower and the prompt forward, which compute the rows together, stop before their next layer
+/// once no row is wanted: every row is then returned `cancelled`, with no tokens.
 pub fn greedy_batch_while(
     model: &Qwen2Vl,
     prompts: &[PromptInput],
@@ -105,7 +108,25 @@ pub fn greedy_batch_while(
         .collect();
 
     let started = Instant::now();
-    let prefilled = model.prefill(prompts, limits.iter().copied().max().unwrap_or(0))?;
+    let go_on = StillWanted::new(prompts.len(), wanted);
+    let max_new = limits.iter().copied().max().unwrap_or(0);
+    let Some(prefilled) = model.prefill_while(prompts, max_new, go_on)? else {
+        let outputs = prompts
+            .iter()
+            .map(|_| GreedyOutput {
+                token_ids: Vec::new(),
+                // Never read: a cancelled row has no answer.
+                yes_probability: f64::NAN,
+                first_logits: Vec::new(),
+                cancelled: true,
+            })
+            .collect();
+        let timings = StageTimings {
+            prefill: started.elapsed(),
+            ..Default::default()
+        };
+        return Ok((outputs, timings));
+    };
     let first_logits = rows_of(&prefilled.logits)?;
     let mut timings = StageTimings {
         vision: prefilled.vision_time,

@@ -14,12 +14,14 @@
 //! - [`rope_index`]: the 3-D M-RoPE positions of a prompt.
 //! - [`linear`]: the decoder's linear layers, with a matrix-vector path for decoding.
 //! - [`text`]: the Qwen2 decoder with M-RoPE and a KV cache.
+//! - [`cancel`]: whether a batch is still wanted, asked per layer of the long stages.
 //! - [`model`]: vision + decoder over a left-padded batch.
 //! - [`generate`]: batched greedy decoding and the alert probability.
 //! - [`pipeline`]: the [`Vlm`] facade: checkpoint directory in, "images + text → answer".
 
 mod attention;
 pub mod bf16;
+pub mod cancel;
 pub mod config;
 pub mod dtype;
 pub mod generate;
@@ -37,6 +39,7 @@ pub mod text;
 pub mod vision;
 pub mod weights;
 
+pub use cancel::StillWanted;
 pub use config::{Family, VlmConfig};
 pub use generate::{greedy_batch, DecodeTokens, GreedyOutput, StageTimings};
 pub use model::{PromptInput, Qwen2Vl};

@@ -6,6 +6,7 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 
+use super::cancel::StillWanted;
 use super::config::VlmConfig;
 use super::lora::LoraAdapter;
 use super::rope_index::{rope_positions, RopePositions};
@@ -83,6 +84,16 @@ impl Qwen2Vl {
 
     /// Image embeddings `(tokens, hidden)` for the concatenated images of `grids`.
     pub fn image_embeddings(&self, pixel_values: &[f32], grids: &[[usize; 3]]) -> Result<Tensor> {
+        self.image_embeddings_while(pixel_values, grids, StillWanted::always())?
+            .context("the vision tower stopped though always wanted")
+    }
+
+    fn image_embeddings_while(
+        &self,
+        pixel_values: &[f32],
+        grids: &[[usize; 3]],
+        go_on: StillWanted,
+    ) -> Result<Option<Tensor>> {
         let dim = self.vision.patch_dim();
         if !pixel_values.len().is_multiple_of(dim) {
             bail!(
@@ -91,7 +102,7 @@ impl Qwen2Vl {
             );
         }
         let pv = Tensor::from_slice(pixel_values, (pixel_values.len() / dim, dim), &self.device)?;
-        self.vision.forward(&pv, grids)
+        self.vision.forward_while(&pv, grids, go_on)
     }
 
     /// transformers' `get_rope_index` for one prompt.
@@ -107,6 +118,18 @@ impl Qwen2Vl {
     /// Runs the vision tower and the decoder over all prompts at once (left-padded), with a
     /// cache that has room for `new_tokens` more per row.
     pub fn prefill(&self, prompts: &[PromptInput], new_tokens: usize) -> Result<Prefilled> {
+        self.prefill_while(prompts, new_tokens, StillWanted::always())?
+            .context("the prefill stopped though always wanted")
+    }
+
+    /// [`Self::prefill`], asking `go_on` before every layer of the vision tower and of the
+    /// decoder: `None` when no row of the batch was wanted any more.
+    pub fn prefill_while(
+        &self,
+        prompts: &[PromptInput],
+        new_tokens: usize,
+        go_on: StillWanted,
+    ) -> Result<Option<Prefilled>> {
         if prompts.is_empty() {
             bail!("no prompts to run");
         }
@@ -138,7 +161,10 @@ impl Qwen2Vl {
             }
         }
         let started = std::time::Instant::now();
-        let image_embeds = self.batch_image_embeddings(prompts)?;
+        let image_embeds = match self.batch_image_embeddings(prompts, go_on)? {
+            Some(embeds) => embeds,
+            None => return Ok(None),
+        };
         // A GPU runs the kernels after they are queued: wait for them, so the vision time is
         // the vision encoder's and not the time to queue it (a no-op on the CPU).
         self.device.synchronize()?;
@@ -201,17 +227,20 @@ impl Qwen2Vl {
         };
         let embeds = embeds.reshape((batch, width, self.config.text.hidden_size))?;
         let mut cache = KvCache::new(self.text.num_layers(), batch, width + new_tokens);
-        let hidden = self
-            .text
-            .forward(&embeds, &batch_positions, &valid, &mut cache)?;
+        let Some(hidden) =
+            self.text
+                .forward_while(&embeds, &batch_positions, &valid, &mut cache, go_on)?
+        else {
+            return Ok(None);
+        };
         let last = hidden.narrow(1, width - 1, 1)?.squeeze(1)?;
         let logits = self.text.logits(&last)?;
-        Ok(Prefilled {
+        Ok(Some(Prefilled {
             cache,
             next_positions: positions.iter().map(|p| p.next).collect(),
             logits,
             vision_time,
-        })
+        }))
     }
 
     /// One decoding step: `tokens[b]` at position `positions[b]`; returns `(B, vocab)` logits.
@@ -233,18 +262,26 @@ impl Qwen2Vl {
         self.text.logits(&hidden.squeeze(1)?)
     }
 
-    fn batch_image_embeddings(&self, prompts: &[PromptInput]) -> Result<Option<Tensor>> {
+    /// The batch's image embeddings: `Some(None)` when it has no image, `None` when `go_on`
+    /// stopped the vision tower.
+    fn batch_image_embeddings(
+        &self,
+        prompts: &[PromptInput],
+        go_on: StillWanted,
+    ) -> Result<Option<Option<Tensor>>> {
         let grids: Vec<[usize; 3]> = prompts
             .iter()
             .flat_map(|p| p.grids.iter().copied())
             .collect();
         if grids.is_empty() {
-            return Ok(None);
+            return Ok(Some(None));
         }
         let pixels: Vec<f32> = prompts
             .iter()
             .flat_map(|p| p.pixel_values.iter().copied())
             .collect();
-        Ok(Some(self.image_embeddings(&pixels, &grids)?))
+        Ok(self
+            .image_embeddings_while(&pixels, &grids, go_on)?
+            .map(Some))
     }
 }

@@ -7,6 +7,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Embedding, RmsNorm};
 
 use super::attention;
+use super::cancel::StillWanted;
 use super::config::TextConfig;
 use super::linear::Linear;
 use super::mkl;
@@ -382,6 +383,21 @@ impl TextModel {
         valid: &[Vec<bool>],
         cache: &mut KvCache,
     ) -> Result<Tensor> {
+        self.forward_while(embeds, positions, valid, cache, StillWanted::always())?
+            .ok_or_else(|| anyhow::anyhow!("the decoder stopped though always wanted"))
+    }
+
+    /// [`Self::forward`], asking `go_on` before every layer: `None` when it said no row is
+    /// wanted any more, and `cache` is then half-filled, to be dropped (see [`super::cancel`]
+    /// for why per layer).
+    pub fn forward_while(
+        &self,
+        embeds: &Tensor,
+        positions: &BatchPositions,
+        valid: &[Vec<bool>],
+        cache: &mut KvCache,
+        go_on: StillWanted,
+    ) -> Result<Option<Tensor>> {
         let (b, l, _) = embeds.dims3()?;
         if positions.len() != b || valid.len() != b || cache.key_valid.len() != b {
             bail!(
@@ -403,6 +419,9 @@ impl TextModel {
         let (cos, sin) = self.rope.cos_sin(positions, self.dtype, &self.device)?;
         let mut xs = embeds.clone();
         for (layer, kv) in self.layers.iter().zip(cache.layers.iter_mut()) {
+            if !go_on.any() {
+                return Ok(None);
+            }
             let h = layer.self_attn.forward(
                 &layer.input_layernorm.forward(&xs)?,
                 &cos,
@@ -418,7 +437,7 @@ impl TextModel {
                 .forward(&layer.post_attention_layernorm.forward(&xs)?)?;
             xs = (xs + h)?;
         }
-        Ok(self.norm.forward(&xs)?)
+        Ok(Some(self.norm.forward(&xs)?))
     }
 
     /// Logits in f32 for hidden states `(..., D)`.

@@ -9,6 +9,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{LayerNorm, RmsNorm};
 
+use super::cancel::StillWanted;
 use super::config::{Family, VisionConfig};
 use super::linear::Linear;
 use super::mkl;
@@ -414,6 +415,18 @@ impl VisionTower {
     /// `pixel_values` (N, C*T*P*P) of the concatenated images → (N/4, text hidden) embeddings,
     /// in patch order.
     pub fn forward(&self, pixel_values: &Tensor, grids: &[[usize; 3]]) -> Result<Tensor> {
+        self.forward_while(pixel_values, grids, StillWanted::always())?
+            .context("the vision tower stopped though always wanted")
+    }
+
+    /// [`Self::forward`], asking `go_on` before every block: `None` when it said no row of the
+    /// batch is wanted any more (see [`super::cancel`] for why per block).
+    pub fn forward_while(
+        &self,
+        pixel_values: &Tensor,
+        grids: &[[usize; 3]],
+        go_on: StillWanted,
+    ) -> Result<Option<Tensor>> {
         let (n, dim) = pixel_values
             .dims2()
             .context("pixel_values must be a matrix")?;
@@ -439,6 +452,9 @@ impl VisionTower {
         let embeds = match self.family {
             Family::Qwen2Vl => {
                 for block in &self.blocks {
+                    if !go_on.any() {
+                        return Ok(None);
+                    }
                     xs = block.forward(&xs, &rope, &full)?;
                 }
                 self.merger.forward(&xs)?
@@ -457,6 +473,9 @@ impl VisionTower {
                     .index_select(&order_t, 0)?
                     .reshape((n, e))?;
                 for (i, block) in self.blocks.iter().enumerate() {
+                    if !go_on.any() {
+                        return Ok(None);
+                    }
                     let cu = if self.cfg.fullatt_block_indexes.contains(&i) {
                         &full
                     } else {
@@ -473,7 +492,7 @@ impl VisionTower {
                 merged.index_select(&inverse, 0)?
             }
         };
-        Ok(embeds)
+        Ok(Some(embeds))
     }
 
     /// LLM tokens an image of this grid becomes.
