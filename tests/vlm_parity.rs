@@ -10,6 +10,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use lkalert::vlm::generate::greedy_batch_while;
 use lkalert::vlm::lora::LoraAdapter;
 use lkalert::vlm::{greedy_batch, DecodeTokens, PromptInput, Qwen2Vl};
 use serde_json::Value;
@@ -265,6 +266,73 @@ fn candle_products_match_transformers_too() {
         check_alone("qwen2_5_vl_tiny", false);
         check_alone("qwen2_vl_tiny", true);
     });
+}
+
+/// Layers the tiny Qwen2.5-VL runs before its first token: its vision blocks and decoder layers.
+fn prefill_layers(model: &Qwen2Vl) -> usize {
+    model.config.vision.depth + model.config.text.num_hidden_layers
+}
+
+/// A batch nobody waits for stops inside the vision tower or the prompt forward, before the
+/// next layer: row 0 is unwanted from the start (alone it must not stop a batch computed
+/// together), row 1 for its first `n` checks only. Every row comes back cancelled, with no token.
+#[test]
+fn prefill_stops_within_a_layer_once_no_row_is_wanted() {
+    let tokens = decode_tokens();
+    let kind = "qwen2_5_vl_tiny";
+    let model = load(kind, false, DType::F32);
+    let case = Case::read(kind, "base", "c_batch");
+    let prompts: Vec<PromptInput> = (0..case.rows()).map(|r| case.prompt(r)).collect();
+    let layers = prefill_layers(&model);
+    for n in 0..layers {
+        let asked = std::cell::Cell::new(0usize);
+        let wanted = |row: usize| {
+            if row == 0 {
+                return false;
+            }
+            asked.set(asked.get() + 1);
+            asked.get() <= n
+        };
+        let (out, _) = greedy_batch_while(&model, &prompts, &[12, 12], &tokens, &wanted).unwrap();
+        // One check per layer: `n` layers ran, and the check that said no was the last one.
+        assert_eq!(asked.get(), n + 1, "stopped after {n} layers of {layers}");
+        for (row, o) in out.iter().enumerate() {
+            assert!(o.cancelled, "n = {n}, row {row}");
+            assert!(o.token_ids.is_empty(), "n = {n}, row {row}");
+        }
+    }
+}
+
+/// Asked and always answered yes, the checks change nothing: the same tokens and bit for bit
+/// the same logits as the entry point that cannot be cancelled.
+#[test]
+fn always_wanted_equals_the_uncancellable_entry_point() {
+    let tokens = decode_tokens();
+    for kind in KINDS {
+        let model = load(kind, false, DType::F32);
+        let case = Case::read(kind, "base", "c_batch");
+        let prompts: Vec<PromptInput> = (0..case.rows()).map(|r| case.prompt(r)).collect();
+        let budgets = [12, 7];
+        let asked = std::cell::Cell::new(0usize);
+        let wanted = |_: usize| {
+            asked.set(asked.get() + 1);
+            true
+        };
+        let (checked, _) =
+            greedy_batch_while(&model, &prompts, &budgets, &tokens, &wanted).unwrap();
+        let (plain, _) = greedy_batch(&model, &prompts, &budgets, &tokens).unwrap();
+        // The prefill asked (row 0 answers for the batch) before each of its layers.
+        assert!(
+            asked.get() >= prefill_layers(&model),
+            "{kind}: {} checks",
+            asked.get()
+        );
+        for (row, (c, p)) in checked.iter().zip(&plain).enumerate() {
+            assert!(!c.cancelled, "{kind} row {row}");
+            assert_eq!(c.token_ids, p.token_ids, "{kind} row {row}");
+            assert_eq!(c.first_logits, p.first_logits, "{kind} row {row}");
+        }
+    }
 }
 
 /// Two prompts of different lengths and image sizes in one forward give each one's own result.
