@@ -236,8 +236,9 @@ fn gemv(
 }
 
 /// `tile (rows, cols) = x (rows, k) · wᵀ` for `w`'s first `cols` stored rows (stride `ld`),
-/// each weight row read once from memory. Row `i` of the result depends only on row `i` of `x`:
-/// the same sums in the same order, whatever the batch and the CPU.
+/// each weight row read once from memory and widened once per chunk, then multiplied into up
+/// to [`ROW_BLOCK`] activation rows at a time. Row `i` of the result depends only on row `i` of
+/// `x`: every row sums in the same order whatever the rows beside it, and on every CPU.
 pub fn gemv_tile(w: &[bf16], ld: usize, cols: usize, k: usize, x: &[f32], tile: &mut [f32]) {
     let rows = x.len() / k.max(1);
     assert!(tile.len() >= rows * cols, "tile too small");
@@ -245,71 +246,136 @@ pub fn gemv_tile(w: &[bf16], ld: usize, cols: usize, k: usize, x: &[f32], tile: 
         cols == 0 || w.len() >= (cols - 1) * ld + k,
         "weight out of bounds"
     );
+    let mut sums = [0f32; ROW_BLOCK];
     for j in 0..cols {
         let w_row = &w[j * ld..][..k];
-        for i in 0..rows {
-            tile[i * cols + j] = dot(w_row, &x[i * k..][..k]);
+        for i in (0..rows).step_by(ROW_BLOCK) {
+            let block = ROW_BLOCK.min(rows - i);
+            dot_rows(w_row, &x[i * k..(i + block) * k], &mut sums[..block]);
+            for (r, &v) in sums[..block].iter().enumerate() {
+                tile[(i + r) * cols + j] = v;
+            }
         }
     }
 }
 
-/// Lanes of the partial sums: as the f32 kernels ([`kernels::dot`]).
-const LANES: usize = 64;
+/// Activation rows multiplied per pass over a weight row: four rows of [`LANES`] sums take
+/// eight of AVX2's sixteen registers, leaving room for the widened weights.
+const ROW_BLOCK: usize = 4;
 
-/// A dot product of bf16 weights with f32 values, with a fixed summation order.
-pub fn dot(w: &[bf16], x: &[f32]) -> f32 {
+/// Lanes of each row's partial sums: two AVX2 registers per row. With two FMA pipes and four
+/// cycles' latency, four rows keep the pipes full, and one row still multiplies faster than
+/// memory delivers the weights.
+const LANES: usize = 16;
+
+/// Partial sums of up to [`ROW_BLOCK`] rows.
+type Sums = [[f32; LANES]; ROW_BLOCK];
+
+/// `out[r]` = `w · xs[r]` for the `out.len()` rows of `xs` (at most [`ROW_BLOCK`]): each chunk
+/// of [`LANES`] weights multiply-added into every row's `LANES` strided sums (the AVX2 kernel
+/// where the CPU has it; the same arithmetic lane by lane elsewhere), then the sums combined
+/// pairwise and the tail added, as [`kernels::dot`] does.
+fn dot_rows(w: &[bf16], xs: &[f32], out: &mut [f32]) {
+    let (k, rows) = (w.len(), out.len());
+    assert!(
+        rows <= ROW_BLOCK && xs.len() == rows * k,
+        "rows of the wrong size"
+    );
+    let chunks = k / LANES;
+    let mut acc: Sums = [[0f32; LANES]; ROW_BLOCK];
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the features this copy is compiled for.
-            return unsafe { dot_avx512(w, x) };
+    if kernels::fast() {
+        // SAFETY: the CPU has AVX2 and FMA (checked); `xs` holds rows × k values (checked).
+        unsafe { chunks_avx2(w, xs, rows, chunks, &mut acc) };
+    } else {
+        chunks_portable(w, xs, rows, chunks, &mut acc);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    chunks_portable(w, xs, rows, chunks, &mut acc);
+    for (r, (acc, out)) in acc.iter_mut().zip(out.iter_mut()).enumerate() {
+        let mut width = LANES;
+        while width > 1 {
+            width /= 2;
+            for l in 0..width {
+                acc[l] += acc[l + width];
+            }
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { dot_avx2(w, x) };
+        let mut sum = acc[0];
+        for i in chunks * LANES..k {
+            sum = widen(w[i]).mul_add(xs[r * k + i], sum);
+        }
+        *out = sum;
+    }
+}
+
+/// The chunks of [`dot_rows`], lane by lane.
+fn chunks_portable(w: &[bf16], xs: &[f32], rows: usize, chunks: usize, acc: &mut Sums) {
+    let k = w.len();
+    for c in 0..chunks {
+        for l in 0..LANES {
+            let wv = widen(w[c * LANES + l]);
+            for (r, acc) in acc[..rows].iter_mut().enumerate() {
+                acc[l] = wv.mul_add(xs[r * k + c * LANES + l], acc[l]);
+            }
         }
     }
-    dot_portable(w, x)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,fma")]
-unsafe fn dot_avx512(w: &[bf16], x: &[f32]) -> f32 {
-    dot_portable(w, x)
-}
-
+/// The chunks of [`dot_rows`] in AVX2: per chunk two widening loads (`vpmovzxwd` + shift), then
+/// two fused multiply-adds per row, all sums in registers.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `xs` holds `rows × w.len()` values, `rows` ≤ [`ROW_BLOCK`].
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn dot_avx2(w: &[bf16], x: &[f32]) -> f32 {
-    dot_portable(w, x)
+unsafe fn chunks_avx2(w: &[bf16], xs: &[f32], rows: usize, chunks: usize, acc: &mut Sums) {
+    match rows {
+        4 => chunks_avx2_rows::<4>(w, xs, chunks, acc),
+        3 => chunks_avx2_rows::<3>(w, xs, chunks, acc),
+        2 => chunks_avx2_rows::<2>(w, xs, chunks, acc),
+        _ => chunks_avx2_rows::<1>(w, xs, chunks, acc),
+    }
 }
 
-/// Written so that the compiler vectorises it (a widening load, then fused multiply-adds into
-/// `LANES` independent sums), combined pairwise as [`kernels::dot`] does.
-#[inline(always)]
-fn dot_portable(w: &[bf16], x: &[f32]) -> f32 {
-    let k = w.len().min(x.len());
-    let mut acc = [0f32; LANES];
-    let chunks = k / LANES;
+/// [`chunks_avx2`] for `R` rows.
+///
+/// # Safety
+/// As [`chunks_avx2`], with `rows` = `R`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn chunks_avx2_rows<const R: usize>(w: &[bf16], xs: &[f32], chunks: usize, acc: &mut Sums) {
+    use std::arch::x86_64::*;
+    let k = w.len();
+    let wp = w.as_ptr().cast::<u16>();
+    let mut lo = [_mm256_setzero_ps(); R];
+    let mut hi = [_mm256_setzero_ps(); R];
     for c in 0..chunks {
-        let (wc, xc) = (&w[c * LANES..][..LANES], &x[c * LANES..][..LANES]);
-        for l in 0..LANES {
-            acc[l] = widen(wc[l]).mul_add(xc[l], acc[l]);
+        let p = wp.add(c * LANES);
+        // bf16 → f32 is the 16 bits moved to the top half: exact.
+        let wl = _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(
+            _mm_loadu_si128(p.cast()),
+        )));
+        let wh = _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(
+            _mm_loadu_si128(p.add(8).cast()),
+        )));
+        for r in 0..R {
+            let xp = xs.as_ptr().add(r * k + c * LANES);
+            lo[r] = _mm256_fmadd_ps(wl, _mm256_loadu_ps(xp), lo[r]);
+            hi[r] = _mm256_fmadd_ps(wh, _mm256_loadu_ps(xp.add(8)), hi[r]);
         }
     }
-    let mut width = LANES;
-    while width > 1 {
-        width /= 2;
-        for l in 0..width {
-            acc[l] += acc[l + width];
-        }
+    for r in 0..R {
+        _mm256_storeu_ps(acc[r].as_mut_ptr(), lo[r]);
+        _mm256_storeu_ps(acc[r].as_mut_ptr().add(8), hi[r]);
     }
-    let mut sum = acc[0];
-    for i in chunks * LANES..k {
-        sum = widen(w[i]).mul_add(x[i], sum);
-    }
-    sum
+}
+
+/// A dot product of bf16 weights with f32 values, in the order of the matrix-vector kernel.
+pub fn dot(w: &[bf16], x: &[f32]) -> f32 {
+    let k = w.len().min(x.len());
+    let mut out = [0f32; 1];
+    gemv_tile(&w[..k], k, 1, k, &x[..k], &mut out);
+    out[0]
 }
 
 /// `(first column, columns)` tasks of at most `per_task` columns over `n`.
@@ -547,6 +613,26 @@ mod tests {
         let mut all = vec![0f32; GEMV_MAX_ROWS * n];
         gemv_tile(&w, k, n, k, &x, &mut all);
         assert_eq!(alone, all[2 * n..3 * n]);
+    }
+
+    #[test]
+    fn the_avx2_kernel_and_the_lane_by_lane_one_give_the_same_bits() {
+        if !kernels::fast() {
+            return; // only the lane-by-lane kernel runs here
+        }
+        let k = 16 * 9 + 5;
+        let w = values(k, 8);
+        let xs: Vec<f32> = values(ROW_BLOCK * k, 9).iter().map(|&v| widen(v)).collect();
+        for rows in 1..=ROW_BLOCK {
+            let (mut simd, mut plain): (Sums, Sums) = Default::default();
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: AVX2 and FMA are there (checked above); xs holds rows × k values.
+            unsafe {
+                chunks_avx2(&w, &xs[..rows * k], rows, k / LANES, &mut simd)
+            };
+            chunks_portable(&w, &xs[..rows * k], rows, k / LANES, &mut plain);
+            assert_eq!(simd, plain, "{rows} rows");
+        }
     }
 
     #[test]
