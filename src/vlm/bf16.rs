@@ -293,14 +293,7 @@ fn dot_rows(w: &[bf16], xs: &[f32], out: &mut [f32]) {
     #[cfg(not(target_arch = "x86_64"))]
     chunks_portable(w, xs, rows, chunks, &mut acc);
     for (r, (acc, out)) in acc.iter_mut().zip(out.iter_mut()).enumerate() {
-        let mut width = LANES;
-        while width > 1 {
-            width /= 2;
-            for l in 0..width {
-                acc[l] += acc[l + width];
-            }
-        }
-        let mut sum = acc[0];
+        let mut sum = kernels::combine_pairwise(acc);
         for i in chunks * LANES..k {
             sum = widen(w[i]).mul_add(xs[r * k + i], sum);
         }
@@ -443,6 +436,12 @@ fn f32_product(m: usize, n: usize, k: usize, a: &[f32], bt: &[f32], tile: &mut [
     if let Ok(mkl) = mkl::get() {
         return mkl.sgemm_tile((m, n, k), a, bt, tile);
     }
+    gemm_crate_product(m, n, k, a, bt, tile)
+}
+
+/// [`f32_product`] by the `gemm` crate (where MKL does not load), on this thread.
+fn gemm_crate_product(m: usize, n: usize, k: usize, a: &[f32], bt: &[f32], tile: &mut [f32]) {
+    assert!(a.len() >= m * k && bt.len() >= n * k && tile.len() >= m * n);
     // SAFETY: `tile` holds m × n (row stride n), `a` m × k (row stride k), `bt` n × k read
     // as the k × n right-hand side (column stride k); all checked above.
     unsafe {
@@ -474,27 +473,7 @@ fn f32_product(m: usize, n: usize, k: usize, a: &[f32], bt: &[f32], tile: &mut [
 mod tests {
     use super::*;
 
-    fn values(n: usize, seed: usize) -> Vec<bf16> {
-        (0..n)
-            .map(|i| bf16::from_f32(((i * 2654435761 + seed * 131) % 1000) as f32 / 500.0 - 1.0))
-            .collect()
-    }
-
-    /// f64 sums of the bf16 values, the reference every kernel path is held to.
-    fn reference(m: usize, n: usize, k: usize, a: &[bf16], b: &[bf16], b_t: bool) -> Vec<f64> {
-        let mut c = vec![0f64; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                c[i * n + j] = (0..k)
-                    .map(|p| {
-                        let bv = if b_t { b[j * k + p] } else { b[p * n + j] };
-                        a[i * k + p].to_f64() * bv.to_f64()
-                    })
-                    .sum();
-            }
-        }
-        c
-    }
+    use crate::vlm::tiles::test_support::{bf16_values as values, exact_product};
 
     fn check(
         m: usize,
@@ -518,7 +497,7 @@ mod tests {
         let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.01).collect();
         let mut c = vec![bf16::NAN; m * n];
         run(a_op, b_op, &bias, &mut c);
-        let want = reference(m, n, k, &a, &b, b_t);
+        let want = exact_product((m, n, k), &a, &b, b_t);
         for (i, (got, want)) in c.iter().zip(&want).enumerate() {
             let want = want + bias[i % n] as f64;
             // One rounding to bf16 of an f32 sum: within one bf16 unit in the last place.
@@ -560,31 +539,8 @@ mod tests {
             let wa: Vec<f32> = a.iter().map(|&v| widen(v)).collect();
             let wb: Vec<f32> = b.iter().map(|&v| widen(v)).collect();
             let mut tile = vec![f32::NAN; m * n];
-            // SAFETY-free wrapper around the crate call that f32_product makes without MKL.
-            unsafe {
-                gemm::gemm(
-                    m,
-                    n,
-                    k,
-                    tile.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    false,
-                    wa.as_ptr(),
-                    1,
-                    k as isize,
-                    wb.as_ptr(),
-                    k as isize,
-                    1,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                );
-            }
-            let want = reference(m, n, k, &a, &b, true);
+            gemm_crate_product(m, n, k, &wa, &wb, &mut tile);
+            let want = exact_product((m, n, k), &a, &b, true);
             for (g, w) in tile.iter().zip(&want) {
                 assert!((*g as f64 - w).abs() < 1e-3, "{g} vs {w}");
             }

@@ -115,18 +115,27 @@ fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
             acc[l] = ac[l].mul_add(bc[l], acc[l]);
         }
     }
-    let mut width = LANES;
+    let mut sum = combine_pairwise(&mut acc);
+    for i in chunks * LANES..a.len() {
+        sum = a[i].mul_add(b[i], sum);
+    }
+    sum
+}
+
+/// The sum of `acc` (a power-of-two number of partial sums), halving it pairwise: lane `l`
+/// takes lane `l + width/2`, until one is left. Every kernel that promises the same bits on
+/// every CPU combines its lanes this way.
+#[inline(always)]
+pub fn combine_pairwise(acc: &mut [f32]) -> f32 {
+    let mut width = acc.len();
+    debug_assert!(width.is_power_of_two());
     while width > 1 {
         width /= 2;
         for l in 0..width {
             acc[l] += acc[l + width];
         }
     }
-    let mut sum = acc[0];
-    for i in chunks * LANES..a.len() {
-        sum = a[i].mul_add(b[i], sum);
-    }
-    sum
+    acc[0]
 }
 
 /// `y += a · x`.

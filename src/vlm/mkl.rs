@@ -393,27 +393,7 @@ unsafe fn call_bf16(
 mod tests {
     use super::*;
 
-    fn values(n: usize, seed: usize) -> Vec<bf16> {
-        (0..n)
-            .map(|i| bf16::from_f32(((i * 2654435761 + seed * 131) % 1000) as f32 / 500.0 - 1.0))
-            .collect()
-    }
-
-    /// Plain f32 sums of the bf16 values: MKL accumulates in f32, so only the order differs.
-    fn reference(m: usize, n: usize, k: usize, a: &[bf16], b: &[bf16], b_t: bool) -> Vec<f32> {
-        let mut c = vec![0f32; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                c[i * n + j] = (0..k)
-                    .map(|p| {
-                        let bv = if b_t { b[j * k + p] } else { b[p * n + j] };
-                        a[i * k + p].to_f32() * bv.to_f32()
-                    })
-                    .sum();
-            }
-        }
-        c
-    }
+    use crate::vlm::tiles::test_support::{bf16_values as values, exact_product};
 
     #[test]
     fn matches_f32_sums_in_every_split_and_layout() {
@@ -449,14 +429,14 @@ mod tests {
                 let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.01).collect();
                 let mut c = vec![bf16::NAN; m * n];
                 mkl.gemm_bf16((m, n, k), a_op, b_op, Some(&bias), &mut c);
-                let want = reference(m, n, k, &a, &b, b_t);
+                let want = exact_product((m, n, k), &a, &b, b_t);
                 // Each sum rounded once to bf16: within one unit in the last place of the f32
                 // sum (the summation order differs from the reference's).
                 for (i, (got, want)) in c.iter().zip(&want).enumerate() {
-                    let want = want + bias[i % n];
-                    let ulp = bf16::from_f32(want.abs()).to_f32() / 128.0;
+                    let want = want + bias[i % n] as f64;
+                    let ulp = bf16::from_f64(want.abs()).to_f64() / 128.0;
                     assert!(
-                        (got.to_f32() - want).abs() <= ulp.max(1e-3),
+                        (got.to_f64() - want).abs() <= ulp.max(1e-3),
                         "m={m} n={n} k={k} b_t={b_t} at {i}: {got} vs {want}"
                     );
                 }

@@ -362,11 +362,7 @@ fn matrix_view(t: &Tensor) -> candle_core::Result<(Tensor, bool)> {
 mod tests {
     use super::*;
 
-    fn values(n: usize, seed: usize) -> Vec<bf16> {
-        (0..n)
-            .map(|i| bf16::from_f32(((i * 2654435761 + seed * 131) % 1000) as f32 / 500.0 - 1.0))
-            .collect()
-    }
+    use crate::vlm::tiles::test_support::bf16_values as values;
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         let d = (a.to_dtype(DType::F32).unwrap() - b.to_dtype(DType::F32).unwrap()).unwrap();

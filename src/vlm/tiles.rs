@@ -181,3 +181,38 @@ pub(super) fn offset_cols<T>(o: Operand<'_, T>, c: usize) -> Operand<'_, T> {
         ..o
     }
 }
+
+/// Operands and exact results for the tests of every product kernel.
+#[cfg(test)]
+pub(super) mod test_support {
+    use half::bf16;
+
+    /// Deterministic bf16 values in [-1, 1), varied by `seed`.
+    pub fn bf16_values(n: usize, seed: usize) -> Vec<bf16> {
+        (0..n)
+            .map(|i| bf16::from_f32(((i * 2654435761 + seed * 131) % 1000) as f32 / 500.0 - 1.0))
+            .collect()
+    }
+
+    /// `a (m, k) · b` summed in f64 (exact for these sizes), `b` stored `(k, n)`, or `(n, k)`
+    /// when `b_t`: what every kernel is held to, whatever its summation order.
+    pub fn exact_product(
+        (m, n, k): (usize, usize, usize),
+        a: &[bf16],
+        b: &[bf16],
+        b_t: bool,
+    ) -> Vec<f64> {
+        let mut c = vec![0f64; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = (0..k)
+                    .map(|p| {
+                        let bv = if b_t { b[j * k + p] } else { b[p * n + j] };
+                        a[i * k + p].to_f64() * bv.to_f64()
+                    })
+                    .sum();
+            }
+        }
+        c
+    }
+}
