@@ -176,17 +176,24 @@ pub fn product(
 /// `a` as f32 rows (m, k), however it is stored.
 fn widen_rows(m: usize, k: usize, a: Operand<bf16>) -> Vec<f32> {
     let mut wide = vec![0f32; m * k];
-    wide.par_chunks_mut(k.max(1))
-        .enumerate()
-        .for_each(|(i, row)| {
-            if a.transposed {
-                for (p, v) in row.iter_mut().enumerate() {
-                    *v = widen(a.data[p * a.ld + i]);
-                }
-            } else {
-                widen_into(&a.data[i * a.ld..][..k], row);
+    let widen_row = |(i, row): (usize, &mut [f32])| {
+        if a.transposed {
+            for (p, v) in row.iter_mut().enumerate() {
+                *v = widen(a.data[p * a.ld + i]);
             }
-        });
+        } else {
+            widen_into(&a.data[i * a.ld..][..k], row);
+        }
+    };
+    // A decoding step's few rows are widened on this thread (a parallel split would cost more
+    // than the copy, hundreds of times a step); a prompt's over the pool.
+    if m <= GEMV_MAX_ROWS {
+        wide.chunks_mut(k.max(1)).enumerate().for_each(widen_row);
+    } else {
+        wide.par_chunks_mut(k.max(1))
+            .enumerate()
+            .for_each(widen_row);
+    }
     wide
 }
 
@@ -407,20 +414,23 @@ fn widened(
     tiles::bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
         let (c0, cols) = tasks[task];
         WIDE_B.with_borrow_mut(|wide_b| {
-            // The slice as `cols` rows of k (bᵀ's rows), whatever b's layout.
+            // The slice as `cols` rows of k (bᵀ's rows), whatever b's layout, widened once per
+            // task: its later row blocks run right after on this thread (`bf16_tiles`).
             if wide_b.len() < cols * k {
                 wide_b.resize(cols * k, 0.0);
             }
             let wide_b = &mut wide_b[..cols * k];
-            if b.transposed {
-                for (j, row) in wide_b.chunks_mut(k).enumerate() {
-                    widen_into(&b.data[(c0 + j) * b.ld..][..k], row);
-                }
-            } else {
-                for p in 0..k {
-                    let src = &b.data[p * b.ld + c0..][..cols];
-                    for (j, &v) in src.iter().enumerate() {
-                        wide_b[j * k + p] = widen(v);
+            if r0 == 0 {
+                if b.transposed {
+                    for (j, row) in wide_b.chunks_mut(k).enumerate() {
+                        widen_into(&b.data[(c0 + j) * b.ld..][..k], row);
+                    }
+                } else {
+                    for p in 0..k {
+                        let src = &b.data[p * b.ld + c0..][..cols];
+                        for (j, &v) in src.iter().enumerate() {
+                            wide_b[j * k + p] = widen(v);
+                        }
                     }
                 }
             }
@@ -432,7 +442,6 @@ fn widened(
 /// `tile (m, n) = a (m, k) · btᵀ` in f32 on this thread, for row-major `a` and `bt (n, k)`:
 /// MKL's GEMM where it loads, else the `gemm` crate's.
 fn f32_product(m: usize, n: usize, k: usize, a: &[f32], bt: &[f32], tile: &mut [f32]) {
-    assert!(a.len() >= m * k && bt.len() >= n * k && tile.len() >= m * n);
     if let Ok(mkl) = mkl::get() {
         return mkl.sgemm_tile((m, n, k), a, bt, tile);
     }

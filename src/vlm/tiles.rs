@@ -75,6 +75,8 @@ thread_local! {
 /// current rayon pool, each task in row blocks of at most [`TILE_ROWS`]: `call(task, r0, rows,
 /// tile)` fills the f32 tile (rows × the task's columns) for rows `r0..r0 + rows`, which is then
 /// rounded once to bf16 into `out`, with the bias added in f32 first. `k` = 0 gives zeros.
+/// A task's row blocks are made in order (`r0` = 0 first), one right after the other on the
+/// same thread, so `call` may keep per-task work from its first block in thread-local storage.
 pub(super) fn bf16_tiles(
     (m, n, k): (usize, usize, usize),
     tasks: &[(usize, usize)],

@@ -247,23 +247,20 @@ impl<T: Queued> JobQueue<T> {
     ) -> Option<Vec<T>> {
         let mut s = self.lock();
         loop {
-            // The dead are answered outside the lock, then everything is looked at afresh.
-            let dead = take_dead(&mut s.items, Instant::now());
-            if !dead.is_empty() {
-                self.publish(&s);
-                drop(s);
-                self.bury(dead);
-                s = self.lock();
-                continue;
-            }
             while s.items.is_empty() {
                 if s.closed && s.reserved == 0 {
                     return None;
                 }
                 s = self.changed.wait(s).unwrap_or_else(|e| e.into_inner());
             }
-            // Woken (or still) with items: some may have died meanwhile.
-            if s.items.iter().any(|item| item.is_dead(Instant::now())) {
+            // The dead (some may have died while we waited) are answered outside the lock, then
+            // everything is looked at afresh.
+            let dead = take_dead(&mut s.items, Instant::now());
+            if !dead.is_empty() {
+                self.publish(&s);
+                drop(s);
+                self.bury(dead);
+                s = self.lock();
                 continue;
             }
             // Once closed, nothing new can arrive except reserved items: no gathering.

@@ -205,10 +205,12 @@ impl WorkerPool {
             let cut_short = results
                 .iter()
                 .any(|r| matches!(r, Err(ItemError::Cancelled)));
-            if results.len() == items.len() && cut_short {
-                self.cost.observe_cut_short(items.len(), started.elapsed());
-            } else if results.len() == items.len() && !failed_whole(results) {
-                self.cost.observe(items.len(), started.elapsed());
+            if results.len() == items.len() {
+                if cut_short {
+                    self.cost.observe_cut_short(items.len(), started.elapsed());
+                } else if !failed_whole(results) {
+                    self.cost.observe(items.len(), started.elapsed());
+                }
             }
             self.metrics
                 .report_cost(self.cost.batch_cost(1), self.cost.lower_bound(1));
