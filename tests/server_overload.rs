@@ -468,3 +468,57 @@ async fn a_model_slower_than_every_deadline_is_answered_at_once_after_its_first_
         s.controls.release();
     }
 }
+
+/// Invariant 3 of the engine's notes, with a long deadline in between: a model slower than the
+/// short deadlines (a 3B pack on a CPU) answers a request that can wait in full, and that must
+/// not teach the engine to let the next short ones wait their whole deadline again. The batch
+/// that ran to its end took longer than the cut-short one had run, so it confirms the bound.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_long_deadline_answered_in_full_keeps_short_ones_answered_at_once() {
+    use lkalert::server::degraded::DegradedMode;
+    let s = TestServer::start(ServerConfig {
+        degraded: DegradedMode::Never,
+        ..one_worker()
+    })
+    .await;
+    let sample = &samples(CLIP, 1)[0];
+    let short = |name: &str| {
+        let mut body = json_body(sample, name);
+        body["deadline_ms"] = json!(1_000);
+        body
+    };
+    // The first short request on a fresh server runs and is cut short at its deadline.
+    s.controls
+        .drop_unwanted
+        .store(true, std::sync::atomic::Ordering::SeqCst);
+    s.controls.hold();
+    let r = s.post_json("/v1/predict", &short("first")).await;
+    assert_eq!(r.status(), 504, "{}", r.text().await.unwrap());
+    // A request that can wait is answered in full, after longer than the cut one had run.
+    s.controls.release();
+    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(1_500);
+    let mut long = json_body(sample, "long");
+    long["deadline_ms"] = json!(60_000);
+    let r = s.post_json("/v1/predict", &long).await;
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    let started = s
+        .controls
+        .batches_started
+        .load(std::sync::atomic::Ordering::SeqCst);
+    // The next short ones are refused at admission (503), none runs.
+    for i in 0..3 {
+        let r = s
+            .post_json("/v1/predict", &short(&format!("after-{i}")))
+            .await;
+        assert_eq!(r.status(), 503, "request {i}: {}", r.text().await.unwrap());
+    }
+    assert_eq!(
+        s.controls
+            .batches_started
+            .load(std::sync::atomic::Ordering::SeqCst),
+        started
+    );
+    let text = s.metrics().await;
+    let bound = metric(&text, "lkalert_batch_cost_seconds{bound=\"lower_bound\"}");
+    assert!(bound > 0.5, "{text}");
+}

@@ -256,7 +256,7 @@ impl Metrics {
                 "The engine's time for a batch of one, as admission uses it: estimate (the fit \
                  to finished batches, or the lower bound when larger; 0 before any batch), \
                  lower_bound (the longest a batch ran cut short, nobody waiting for it any \
-                 more, since the last one that finished; 0 when none)",
+                 more, unless one has since finished in less time; 0 when none)",
             ),
             &["bound"],
         )

@@ -16,7 +16,10 @@
 //! down (it is an underestimate by construction). So it is kept apart, as a lower bound: the
 //! longest a batch of at most `n` items ran cut short since the last batch that ran to its end.
 //! The estimate of `n` is the larger of the fit and that bound. A batch that runs to its end
-//! clears the bounds: it shows the cost itself, and the model may have become faster.
+//! faster than a bound it falls under clears that bound (the model has become faster); one
+//! that takes longer confirms it, and the bound stays. Clearing it then would undo what was
+//! learnt: on a model slower than every short deadline, one request with a long deadline
+//! answered in full would let the next short ones wait their whole deadline again.
 
 use std::sync::Mutex;
 use std::time::Duration;
@@ -99,7 +102,10 @@ impl CostModel {
         s.t = DECAY * s.t + t;
         s.nn = DECAY * s.nn + n * n;
         s.nt = DECAY * s.nt + n * t;
-        st.bounds.clear();
+        // A batch of `n` that ended in `elapsed` refutes every bound it falls under (a bound
+        // for at most `n` items) that is longer than it took.
+        let (size, took) = (n as usize, elapsed.as_secs_f64());
+        st.bounds.retain(|&(m, u)| m > size || u <= took);
         st.refused_on_bound = 0;
     }
 
@@ -117,8 +123,8 @@ impl CostModel {
         st.bounds.push((n, t));
     }
 
-    /// The longest a batch of at most `n` items ran cut short since the last one that ran to
-    /// its end; `None` when there is no such batch.
+    /// The longest a batch of at most `n` items ran cut short, unless a batch of its size or
+    /// larger has since run to its end in less time; `None` when there is no such batch.
     pub fn lower_bound(&self, n: usize) -> Option<Duration> {
         (self.lock().lower_bound(n.max(1) as f64)).map(Duration::from_secs_f64)
     }
@@ -253,12 +259,30 @@ mod tests {
     }
 
     #[test]
-    fn a_batch_run_to_its_end_clears_the_bounds() {
+    fn a_batch_run_to_its_end_faster_than_a_bound_clears_it() {
         let m = CostModel::new();
         m.observe_cut_short(1, Duration::from_secs(2));
         m.observe(1, Duration::from_millis(100));
         assert_eq!(m.lower_bound(1), None);
         assert!((secs(m.batch_cost(1)) - 0.1).abs() < 1e-9);
+        // A smaller batch that ended quickly says nothing about a larger batch's bound.
+        m.observe_cut_short(4, Duration::from_secs(2));
+        m.observe(2, Duration::from_millis(100));
+        assert_eq!(m.lower_bound(4), Some(Duration::from_secs(2)));
+        m.observe(4, Duration::from_millis(300));
+        assert_eq!(m.lower_bound(4), None);
+    }
+
+    #[test]
+    fn a_batch_run_to_its_end_slower_than_a_bound_confirms_it() {
+        // A 3B model on a CPU: the first request (2 s deadline) is cut short at 1.97 s, the
+        // next (a long deadline) runs its 160 s. The bound holds: what a short deadline gets
+        // is still decided on what was seen.
+        let m = CostModel::new();
+        m.observe_cut_short(1, Duration::from_millis(1970));
+        m.observe(1, Duration::from_secs(160));
+        assert_eq!(m.lower_bound(1), Some(Duration::from_millis(1970)));
+        assert!((secs(m.batch_cost(1)) - 160.0).abs() < 1e-9);
     }
 
     #[test]

@@ -24,10 +24,13 @@
 //!    before it, reservations included (`admission_decides_and_reserves_in_one_step`).
 //! 2. What is admitted is promised its limit, which is within its deadline
 //!    (`what_is_admitted_is_promised_its_limit`).
-//! 3. The estimate never falls below what a batch cut short was seen to run, until a batch runs
-//!    to its end (`a_cut_short_batch_teaches_a_lower_bound`); so after one such batch on a
+//! 3. The estimate never falls below what a batch cut short was seen to run, until a batch as
+//!    large runs to its end in less time (`a_cut_short_batch_teaches_a_lower_bound`,
+//!    `a_batch_run_to_its_end_slower_than_a_bound_confirms_it`); so after one such batch on a
 //!    model slower than the deadlines, requests are refused (or degraded) at once
-//!    (`a_model_slower_than_every_deadline_is_answered_at_once_after_its_first_batch`).
+//!    (`a_model_slower_than_every_deadline_is_answered_at_once_after_its_first_batch`), also
+//!    after a request with a long enough deadline was answered in full
+//!    (`a_long_deadline_answered_in_full_keeps_short_ones_answered_at_once`).
 //! 4. An idle engine refuses only on what it has seen (a lower bound), and lets a probe through
 //!    now and then: no estimate refuses everything for good
 //!    (`an_idle_engine_refuses_only_on_what_it_has_seen`,
