@@ -1,13 +1,21 @@
 //! Checkpoint tensors: memory-mapped safetensors (one file or sharded through
 //! `model.safetensors.index.json`), both tensor-name conventions, shape checks that name the
 //! tensor, and LoRA deltas merged in as the decoder weights are read.
+//!
+//! Each tensor is copied out of the mapping once, into the model's own buffers, and its pages of
+//! the mapping are then released (`MADV_DONTNEED`): otherwise a mapped page stays resident until
+//! the whole checkpoint is unmapped, and loading a model peaks at twice its size (a 3B bf16
+//! checkpoint: 15 GB instead of 7.5).
 
-use std::collections::{BTreeSet, HashSet};
+use std::collections::{BTreeSet, HashMap, HashSet};
+use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use candle_core::safetensors::MmapedSafetensors;
+use candle_core::safetensors::Load;
 use candle_core::{DType, Device, Shape, Tensor};
+use memmap2::{Mmap, UncheckedAdvice};
+use safetensors::tensor::{SafeTensors, TensorInfo, TensorView};
 
 use super::lora::LoraAdapter;
 
@@ -46,9 +54,98 @@ impl NameLayout {
     }
 }
 
+/// The mapped safetensors files and where each tensor lies in them.
+struct MappedFiles {
+    maps: Vec<Mmap>,
+    /// Tensor name → (file, its entry in the header, where the file's data starts).
+    index: HashMap<String, (usize, TensorInfo, usize)>,
+}
+
+impl MappedFiles {
+    /// Maps every file and reads its header.
+    fn open(paths: &[PathBuf]) -> Result<Self> {
+        let mut maps = Vec::with_capacity(paths.len());
+        let mut index = HashMap::new();
+        for (i, path) in paths.iter().enumerate() {
+            let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
+            // SAFETY: the file is mapped read-only; like every safetensors loader we rely on it
+            // not being truncated while the model loads.
+            let map = unsafe { Mmap::map(&file) }
+                .with_context(|| format!("memory-mapping {}", path.display()))?;
+            let (header_len, metadata) = SafeTensors::read_metadata(&map)
+                .with_context(|| format!("{} is not a safetensors file", path.display()))?;
+            let data_start = 8 + header_len;
+            for (name, info) in metadata.tensors() {
+                let (start, end) = info.data_offsets;
+                if data_start + end > map.len() || start > end {
+                    bail!("tensor `{name}` lies outside {}", path.display());
+                }
+                if index
+                    .insert(name.clone(), (i, info.clone(), data_start))
+                    .is_some()
+                {
+                    bail!("tensor `{name}` is in more than one safetensors file");
+                }
+            }
+            maps.push(map);
+        }
+        Ok(Self { maps, index })
+    }
+
+    fn names(&self) -> HashSet<String> {
+        self.index.keys().cloned().collect()
+    }
+
+    fn shape(&self, name: &str) -> Option<&[usize]> {
+        self.index
+            .get(name)
+            .map(|(_, info, _)| info.shape.as_slice())
+    }
+
+    /// A copy of tensor `name` on the CPU, in its stored dtype; the mapping's pages that hold
+    /// only this tensor are released afterwards.
+    fn take(&self, name: &str) -> Result<Tensor> {
+        let (file, info, data_start) = self
+            .index
+            .get(name)
+            .with_context(|| format!("tensor `{name}` is missing from the checkpoint"))?;
+        let map = &self.maps[*file];
+        let (start, end) = (
+            data_start + info.data_offsets.0,
+            data_start + info.data_offsets.1,
+        );
+        let view = TensorView::new(info.dtype, info.shape.clone(), &map[start..end])
+            .with_context(|| format!("reading tensor `{name}`"))?;
+        let tensor = view
+            .load(&Device::Cpu)
+            .with_context(|| format!("loading tensor `{name}`"))?;
+        release_pages(map, start, end);
+        Ok(tensor)
+    }
+}
+
+/// Drops the whole pages of `map[start..end]` from the process's resident memory (the file's
+/// page cache keeps them; a later read faults them back in). Best effort: a failure only costs
+/// memory.
+fn release_pages(map: &Mmap, start: usize, end: usize) {
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(4096) as usize;
+    let base = map.as_ptr() as usize;
+    // Only pages wholly inside the range: the neighbours' bytes on a shared page stay.
+    let first = (base + start).div_ceil(page) * page - base;
+    let last = ((base + end) / page) * page - base;
+    if last > first {
+        // SAFETY: the mapping is a read-only file mapping nothing else borrows across this call
+        // (the tensor was copied out above); MADV_DONTNEED only drops resident copies of file
+        // pages, which are read back unchanged if touched again.
+        let _ =
+            unsafe { map.unchecked_advise_range(UncheckedAdvice::DontNeed, first, last - first) };
+    }
+}
+
 /// Reads the checkpoint's tensors in the model's dtype, on the model's device.
 pub struct Weights {
-    files: MmapedSafetensors,
+    files: MappedFiles,
     names: HashSet<String>,
     pub layout: NameLayout,
     dtype: DType,
@@ -65,11 +162,9 @@ impl Weights {
         lora: Option<LoraAdapter>,
     ) -> Result<Self> {
         let paths = safetensors_files(dir)?;
-        // SAFETY: the files are mapped read-only; like every safetensors loader we rely on them not
-        // being truncated while the model loads.
-        let files = unsafe { MmapedSafetensors::multi(&paths) }
-            .with_context(|| format!("memory-mapping safetensors in {}", dir.display()))?;
-        let names: HashSet<String> = files.tensors().into_iter().map(|(n, _)| n).collect();
+        let files = MappedFiles::open(&paths)
+            .with_context(|| format!("safetensors in {}", dir.display()))?;
+        let names = files.names();
         let layout =
             NameLayout::detect(&names).with_context(|| format!("weights in {}", dir.display()))?;
         Ok(Self {
@@ -118,21 +213,14 @@ impl Weights {
         if !self.names.contains(name) {
             bail!("tensor `{name}` is missing from the checkpoint");
         }
-        let view = self
-            .files
-            .get(name)
-            .with_context(|| format!("reading tensor `{name}`"))?;
-        if view.shape() != shape.dims() {
+        let stored = self.files.shape(name).unwrap_or_default();
+        if stored != shape.dims() {
             bail!(
-                "tensor `{name}` has shape {:?}, expected {:?}",
-                view.shape(),
+                "tensor `{name}` has shape {stored:?}, expected {:?}",
                 shape.dims()
             );
         }
-        let raw = self
-            .files
-            .load(name, &Device::Cpu)
-            .with_context(|| format!("loading tensor `{name}`"))?;
+        let raw = self.files.take(name)?;
         let merged = match delta {
             Some(delta) => {
                 if delta.dims() != shape.dims() {
