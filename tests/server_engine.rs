@@ -258,7 +258,9 @@ async fn dead_jobs_free_their_place_at_once() {
 
     // Its client leaves: once the server has dropped its handler, no place is held.
     let leaving = send("leaving", 60_000);
-    wait_until(|| engine.queue_occupancy() == 1).await;
+    // Queued, not only reserved: a client that leaves while its frame is still being decoded
+    // never reaches the queue.
+    wait_until(|| engine.queue_depth() == 1).await;
     leaving.abort();
     let _ = leaving.await;
     wait_until(|| s.server.state.metrics.in_flight.get() == 1).await;
