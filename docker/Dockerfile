@@ -45,8 +45,9 @@ EXPOSE 8080
 # first, then the listener closes, accepted work finishes, and what cannot is answered 503.
 STOPSIGNAL SIGTERM
 # The binary probes itself: the slim image has no curl. Model loading takes a while with a
-# real pack, hence the start period.
-HEALTHCHECK --interval=10s --timeout=3s --start-period=120s --retries=3 \
+# real pack (a 3B one: 12-22 s from a local disk, minutes from a slow volume), hence the start
+# period.
+HEALTHCHECK --interval=10s --timeout=3s --start-period=180s --retries=3 \
     CMD ["lkalert", "healthcheck", "--url", "http://127.0.0.1:8080/healthz"]
 ENTRYPOINT ["lkalert"]
 CMD ["serve"]

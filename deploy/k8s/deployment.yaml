@@ -52,27 +52,35 @@ spec:
                   key: keys
                   optional: true
           resources:
-            # Sized for one worker with 4 compute threads and a 3B pack in f32 on CPU; match
-            # LKALERT_THREADS_PER_WORKER to the CPU request.
+            # One worker with 4 compute threads and a Qwen2.5-VL-3B pack in bf16 on the CPU
+            # (match LKALERT_THREADS_PER_WORKER to the CPU request). Measured on that pack
+            # (BENCHMARKS.md, "A real-size pack on the CPU"): 7.6 GB resident when ready and
+            # when idle, 8.0 GB at the peak of batches of one; the limit leaves 2 GiB for the
+            # activations of larger batches. A pack in f32 needs twice the weights' memory.
+            # On a CPU such a pack takes minutes per sample (160 s on 2 cores), beyond every
+            # deadline LKALERT_MAX_DEADLINE_MS allows: requests are answered by the CAN rule at
+            # once (`degraded`), and the model answers only on a GPU.
             requests:
               cpu: "4"
-              memory: 16Gi
+              memory: 8Gi
             limits:
               cpu: "4"
-              memory: 20Gi
+              memory: 10Gi
           volumeMounts:
             - name: model-packs
               mountPath: /models
               readOnly: true
             - name: tmp
               mountPath: /tmp
-          # Loading a real pack takes a while: liveness only starts once this has passed.
+          # Loading a real pack takes a while: liveness only starts once this has passed. The
+          # 3B pack was ready in 12-22 s from a local disk; reading its 7.5 GB from a network
+          # volume at 50 MB/s takes 150 s, so the probe allows 180 s.
           startupProbe:
             httpGet:
               path: /healthz
               port: http
             periodSeconds: 5
-            failureThreshold: 60
+            failureThreshold: 36
           livenessProbe:
             httpGet:
               path: /healthz
