@@ -1,6 +1,9 @@
 //! The `openlka` style against the dataset itself: every binary and instance figure in the
-//! OpenLKA sample is recovered to its 512x256 content, drawn again by our renderer and compared
-//! with the original file (mean absolute error inside and outside the axes box).
+//! OpenLKA sample is recovered to its 512x256 content (`guidance::teacher`, PIL's
+//! `transform((512, 256), EXTENT, (80, 118.4, 576, 366.4), BILINEAR)`), drawn again by our
+//! renderer and compared with the original file (mean absolute error inside and outside the
+//! axes box). Both directions are checked at once: the renderer, and the recovery the
+//! distillation's labels and the LaneNet scores are made with.
 
 use std::path::{Path, PathBuf};
 
@@ -8,6 +11,7 @@ use image::RgbImage;
 use lkalert::guidance::render::{
     binary_image, encode_jpeg_q75, instance_image, openlka_figure, render, Style,
 };
+use lkalert::guidance::teacher::{recover_binary, recover_image};
 use lkalert::guidance::{Guidance, LaneSummary};
 
 const DATA: &str = "../shared/data/openlka-failure-sample";
@@ -26,30 +30,6 @@ fn figures(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
             out.push(path);
         }
     }
-}
-
-/// PIL `transform((512, 256), EXTENT, (80, 118.4, 576, 366.4), BILINEAR)`: the axes box back
-/// to 512x256 (pixel centres at +0.5, clamped at the edges).
-fn recover(fig: &RgbImage) -> RgbImage {
-    let (w, h) = (fig.width() as f64, fig.height() as f64);
-    let sample = |x: f64, y: f64, c: usize| {
-        let (x, y) = ((x - 0.5).clamp(0.0, w - 1.0), (y - 0.5).clamp(0.0, h - 1.0));
-        let (x0, y0) = (x.floor(), y.floor());
-        let (x1, y1) = ((x0 + 1.0).min(w - 1.0), (y0 + 1.0).min(h - 1.0));
-        let (fx, fy) = (x - x0, y - y0);
-        let p = |x: f64, y: f64| fig.get_pixel(x as u32, y as u32)[c] as f64;
-        let top = p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx;
-        let bottom = p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx;
-        top * (1.0 - fy) + bottom * fy
-    };
-    let scale = 496.0 / 512.0;
-    RgbImage::from_fn(512, 256, |u, v| {
-        let (x, y) = (
-            80.0 + (u as f64 + 0.5) * scale,
-            118.4 + (v as f64 + 0.5) * scale,
-        );
-        image::Rgb([0, 1, 2].map(|c| sample(x, y, c).round() as u8))
-    })
 }
 
 /// Sums of absolute differences and pixel counts, inside and outside the box.
@@ -95,7 +75,7 @@ fn check(prefix: &str, draw: impl Fn(&RgbImage) -> RgbImage) {
     for path in &files {
         let theirs = image::open(path).unwrap().to_rgb8();
         assert_eq!(theirs.dimensions(), (640, 480), "{}", path.display());
-        let ours = openlka_figure(&draw(&recover(&theirs))).unwrap();
+        let ours = openlka_figure(&draw(&theirs)).unwrap();
         let mut one = Error::default();
         one.add(&ours, &theirs);
         if one.mae().0 > worst.0 {
@@ -123,21 +103,14 @@ fn check(prefix: &str, draw: impl Fn(&RgbImage) -> RgbImage) {
 
 #[test]
 fn binary_figures_match_the_dataset() {
-    check("binary_", |content| {
-        let mask: Vec<u8> = content
-            .pixels()
-            .map(|p| {
-                let luma = (p[0] as u32 * 299 + p[1] as u32 * 587 + p[2] as u32 * 114) / 1000;
-                (luma > 127) as u8
-            })
-            .collect();
-        binary_image(&mask).unwrap()
+    check("binary_", |figure| {
+        binary_image(&recover_binary(figure).unwrap()).unwrap()
     });
 }
 
 #[test]
 fn instance_figures_match_the_dataset() {
-    check("instance_", |content| content.clone());
+    check("instance_", |figure| recover_image(figure).unwrap());
 }
 
 #[test]

@@ -8,6 +8,7 @@ pub mod device;
 pub mod eval;
 pub mod guidance;
 pub mod healthcheck;
+pub mod lanenet;
 pub mod replay;
 pub mod serve;
 pub mod vlm;
@@ -30,6 +31,9 @@ pub enum Command {
     Vlm(vlm::VlmCommand),
     /// Compute LaneNet guidance images for frames.
     Guidance(guidance::GuidanceArgs),
+    /// LaneNet training data from the public LaneNet's masks, and scores against them.
+    #[command(subcommand)]
+    Lanenet(lanenet::LanenetCommand),
     /// Serve POST /predict.
     Serve(Box<serve::ServeArgs>),
     /// Evaluate a model pack on a labelled set with the paper's metrics.
@@ -48,6 +52,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Vlm(cmd) => vlm::run(cmd),
         Command::Guidance(args) => guidance::run(args),
+        Command::Lanenet(cmd) => lanenet::run(cmd),
         Command::Serve(args) => serve::run(*args),
         Command::Eval(args) => eval::run(*args),
         Command::Dataset(cmd) => dataset::run(cmd),

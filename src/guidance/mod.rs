@@ -23,6 +23,7 @@ pub mod ops;
 pub mod postprocess;
 pub mod preprocess;
 pub mod render;
+pub mod teacher;
 pub mod weights;
 
 use std::path::Path;

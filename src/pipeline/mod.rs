@@ -289,6 +289,11 @@ impl GuidanceImages {
         Ok(load_lanenet(pack, &files, device)?.map(|lanenet| Self { lanenet }))
     }
 
+    /// The LaneNet itself (to score it, or run it without rendering).
+    pub fn into_lanenet(self) -> LaneNet {
+        self.lanenet
+    }
+
     /// `(binary, instance)` per frame, in order.
     pub fn render_batch(&self, frames: &[RgbImage]) -> Result<Vec<(RgbImage, RgbImage)>> {
         self.lanenet
