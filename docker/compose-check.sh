@@ -105,7 +105,7 @@ replica_args() { # SERVICE
   printf '%s\n' --hostname "$1" --env-file "$compose_dir/lkalert.env" -e "LKALERT_REPLICA_ID=$1" \
     -v "$models_dir:/models:ro" \
     --health-cmd '["lkalert", "healthcheck", "--url", "http://127.0.0.1:8080/healthz"]' \
-    --health-interval 10s --health-timeout 3s --health-start-period 120s --health-retries 3 \
+    --health-interval 10s --health-timeout 3s --health-start-period 180s --health-retries 3 \
     --stop-signal SIGTERM --stop-timeout 40 --restart unless-stopped
 }
 haproxy_args() {

@@ -2304,8 +2304,13 @@ fn the_build_context_holds_what_cargo_build_reads_and_nothing_heavy() {
                 "{} embeds a missing {prefix}",
                 source.display()
             );
+            // A folder of fixtures, or one file.
             let mut files = Vec::new();
-            files_under(&repo(prefix), &mut files);
+            if repo(prefix).is_dir() {
+                files_under(&repo(prefix), &mut files);
+            } else {
+                files.push(repo(prefix));
+            }
             for f in files {
                 let rel = f.strip_prefix(&root).unwrap().to_str().unwrap().to_string();
                 assert!(

@@ -484,7 +484,9 @@ async fn a_long_deadline_answered_in_full_keeps_short_ones_answered_at_once() {
     let sample = &samples(CLIP, 1)[0];
     let short = |name: &str| {
         let mut body = json_body(sample, name);
-        body["deadline_ms"] = json!(1_000);
+        // Long beside the time a request takes to reach the model: the first is cut short
+        // after about 1.98 s, well over the 1.6 s (80 %) admission may use.
+        body["deadline_ms"] = json!(2_000);
         body
     };
     // The first short request on a fresh server runs and is cut short at its deadline.
@@ -496,7 +498,7 @@ async fn a_long_deadline_answered_in_full_keeps_short_ones_answered_at_once() {
     assert_eq!(r.status(), 504, "{}", r.text().await.unwrap());
     // A request that can wait is answered in full, after longer than the cut one had run.
     s.controls.release();
-    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(1_500);
+    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(2_500);
     let mut long = json_body(sample, "long");
     long["deadline_ms"] = json!(60_000);
     let r = s.post_json("/v1/predict", &long).await;
@@ -520,5 +522,5 @@ async fn a_long_deadline_answered_in_full_keeps_short_ones_answered_at_once() {
     );
     let text = s.metrics().await;
     let bound = metric(&text, "lkalert_batch_cost_seconds{bound=\"lower_bound\"}");
-    assert!(bound > 0.5, "{text}");
+    assert!(bound > 1.6, "{text}");
 }

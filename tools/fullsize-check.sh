@@ -64,8 +64,9 @@ cat "$pack"/vlm/*.safetensors > /dev/null
 
 echo "machine: $(lscpu | sed -n 's/^Model name: *//p'), $(nproc) CPUs; uptime: $(uptime | sed 's/.*load/load/')"
 if [[ -z $skip_transformers ]]; then
+  # As many threads as the service's worker uses (its default: every core).
   "$python" tools/bench_fullsize_transformers.py --pack "$pack" --export "$out/export" --dtype "$dtype" \
-    --new-tokens 32 2>"$out/transformers.log" | tee "$out/transformers.json"
+    --new-tokens 32 --threads "$(nproc)" 2>"$out/transformers.log" | tee "$out/transformers.json"
 fi
 
 port=18432

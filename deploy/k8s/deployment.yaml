@@ -56,7 +56,9 @@ spec:
             # (match LKALERT_THREADS_PER_WORKER to the CPU request). Measured on that pack
             # (BENCHMARKS.md, "A real-size pack on the CPU"): 7.6 GB resident when ready and
             # when idle, 8.0 GB at the peak of batches of one; the limit leaves 2 GiB for the
-            # activations of larger batches. A pack in f32 needs twice the weights' memory.
+            # activations of larger batches. This holds for a pack whose manifest says
+            # `dtype = "bf16"`; one without `dtype` computes in f32 and needs twice the
+            # weights' memory (about 16Gi).
             # On a CPU such a pack takes minutes per sample (160 s on 2 cores), beyond every
             # deadline LKALERT_MAX_DEADLINE_MS allows: requests are answered by the CAN rule at
             # once (`degraded`), and the model answers only on a GPU.
@@ -73,8 +75,9 @@ spec:
             - name: tmp
               mountPath: /tmp
           # Loading a real pack takes a while: liveness only starts once this has passed. The
-          # 3B pack was ready in 12-22 s from a local disk; reading its 7.5 GB from a network
-          # volume at 50 MB/s takes 150 s, so the probe allows 180 s.
+          # 3B pack was ready in 11-13 s from a warm page cache and 22 s cold from a local
+          # disk; reading its 7.5 GB from a network volume at 50 MB/s takes 150 s, so the
+          # probe allows 180 s.
           startupProbe:
             httpGet:
               path: /healthz

@@ -7,8 +7,9 @@
 //!   (widths, depths, window attention layers, token ids, mrope sections);
 //! - `vlm/model-0000N-of-0000M.safetensors` + `model.safetensors.index.json`: every tensor the
 //!   hub checkpoint has, in bf16, sharded as the hub does (so the sharded loader is what runs),
-//!   each filled from its own seeded generator (uniform, the std of transformers' initialiser:
-//!   0.02 for weights, 1 for norms, 0 for biases) and streamed to disk, never held in memory;
+//!   each filled as transformers initialises it (weights random with its std of 0.02, here
+//!   uniform from a generator seeded per tensor; norms 1; biases 0) and streamed to disk, never
+//!   held in memory;
 //! - `vlm/tokenizer.json`: the project's small byte-level BPE (the embedded default's), with its
 //!   vocabulary padded by unreachable placeholders to 151643 entries so that Qwen2's special
 //!   tokens get Qwen2's ids (`<|endoftext|>` 151643 … `<|video_pad|>` 151656): the prompt's image
