@@ -91,8 +91,13 @@ impl CostModel {
             return;
         }
         let mut st = self.lock();
+        // A batch of `n` that ended in `elapsed` refutes every bound it falls under (a bound
+        // for at most `n` items) that is longer than it took: the raw time, not the capped one.
+        let took = elapsed.as_secs_f64();
+        st.bounds.retain(|&(m, u)| m > n || u <= took);
+        st.refused_on_bound = 0;
         let n = n as f64;
-        let mut t = elapsed.as_secs_f64();
+        let mut t = took;
         if let Some(expected) = fit(&st.sums, n) {
             t = t.min(OUTLIER_CAP * expected.max(1e-3));
         }
@@ -102,11 +107,6 @@ impl CostModel {
         s.t = DECAY * s.t + t;
         s.nn = DECAY * s.nn + n * n;
         s.nt = DECAY * s.nt + n * t;
-        // A batch of `n` that ended in `elapsed` refutes every bound it falls under (a bound
-        // for at most `n` items) that is longer than it took.
-        let (size, took) = (n as usize, elapsed.as_secs_f64());
-        st.bounds.retain(|&(m, u)| m > size || u <= took);
-        st.refused_on_bound = 0;
     }
 
     /// Records a batch of `n` items cut short after `elapsed`: its cost is at least that.
