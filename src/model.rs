@@ -12,6 +12,7 @@
 //! per-worker mutable state such as KV caches lives in each pipeline (`&mut self`). A worker
 //! replaced after a panic gets a fresh pipeline, so no half-updated cache survives.
 
+pub mod guidance_rule;
 pub mod smoothing;
 
 use std::sync::Arc;
@@ -208,6 +209,13 @@ pub trait Pipeline: Send {
     ) -> Vec<Result<ItemOutput, ItemError>>;
 }
 
+/// LaneNet alone, for the guidance tier: an answer from the masks when the VLM cannot make
+/// the deadline ([`guidance_rule`]). It computes on threads of its own, beside the workers'.
+pub trait GuidanceRunner: Send {
+    /// The guidance numbers of one frame (any size, RGB).
+    fn summarise(&mut self, frame: &RgbImage) -> Result<GuidanceSummary, ItemError>;
+}
+
 /// The loaded model, making a pipeline for each worker.
 pub trait PipelineFactory: Send + Sync + 'static {
     fn info(&self) -> ModelInfo;
@@ -215,6 +223,13 @@ pub trait PipelineFactory: Send + Sync + 'static {
     /// A pipeline for worker `worker`: called for every worker at start (an error stops the
     /// server from starting) and again when a worker is replaced after a panic.
     fn build(&self, worker: usize) -> anyhow::Result<Box<dyn Pipeline>>;
+
+    /// A LaneNet runner sharing the model's weights, computing on `threads` threads of its
+    /// own; `None` when the model has no guidance (an unguided pack).
+    fn guidance_runner(&self, threads: usize) -> Option<anyhow::Result<Box<dyn GuidanceRunner>>> {
+        let _ = threads;
+        None
+    }
 }
 
 /// The parts of an answer text of the form `Yes. <reason>` / `No.`.

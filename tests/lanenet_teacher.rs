@@ -152,3 +152,92 @@ fn a_random_lanenet_scores_far_below_the_teacher() {
     std::fs::remove_dir_all(&data).ok();
     std::fs::remove_file(&frames).ok();
 }
+
+/// `lkalert lanenet rules` with the public LaneNet's masks: every frame with figures scored by
+/// both rules; the guidance rule never below the CAN rule (it adds the masks' risks), and on a
+/// night clip whose CAN signals look calm the masks' missing lines alert from its first frame.
+#[test]
+fn the_guidance_rule_alerts_where_the_masks_show_what_the_can_signals_miss() {
+    let root = dataset("rules", &CLIPS);
+    let frames = scratch("rules-frames").with_extension("jsonl");
+    let out = lkalert(
+        &[
+            "lanenet",
+            "rules",
+            "--data",
+            root.to_str().unwrap(),
+            "--frames-out",
+        ],
+        &[&frames],
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(&frames)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let with_figures: usize = CLIPS
+        .iter()
+        .map(|c| {
+            std::fs::read_dir(Path::new(DATA).join(c))
+                .unwrap()
+                .filter(|e| {
+                    let name = e.as_ref().unwrap().file_name();
+                    let name = name.to_string_lossy();
+                    name.starts_with("binary_") && {
+                        let k = &name["binary_".len()..];
+                        Path::new(DATA)
+                            .join(c)
+                            .join(format!("instance_{k}"))
+                            .exists()
+                    }
+                })
+                .count()
+        })
+        .sum();
+    assert_eq!(rows.len(), with_figures);
+    for row in &rows {
+        let (can, masks) = (
+            row["can_probability"].as_f64().unwrap(),
+            row["guidance_probability"].as_f64().unwrap(),
+        );
+        assert!(masks >= can, "{row}");
+    }
+    let night = rows
+        .iter()
+        .filter(|r| {
+            r["clip"]
+                .as_str()
+                .unwrap()
+                .ends_with("00000011--858b557bc6/1--5")
+        })
+        .collect::<Vec<_>>();
+    assert!(!night.is_empty());
+    for row in &night {
+        assert!(row["can_probability"].as_f64().unwrap() < 0.5, "{row}");
+        assert!(
+            row["guidance_probability"].as_f64().unwrap() >= 0.5,
+            "{row}"
+        );
+        let why = row["guidance_explanation"].as_str().unwrap();
+        assert!(why.contains("LaneNet"), "{why}");
+    }
+    let clips = report["clips"].as_array().unwrap();
+    assert_eq!(clips.len(), CLIPS.len());
+    let clip = clips
+        .iter()
+        .find(|c| {
+            c["clip"]
+                .as_str()
+                .unwrap()
+                .ends_with("00000011--858b557bc6/1--5")
+        })
+        .unwrap();
+    assert_eq!(
+        clip["guidance_rule"]["first_alert_t_s"], clip["first_failure_t_s"],
+        "{clip}"
+    );
+    assert!(clip["can_rule"]["first_alert_t_s"].is_null(), "{clip}");
+    assert_eq!(report["heldout"]["clips"], 1, "{report}");
+    assert_eq!(report["train"]["clips"], 3, "{report}");
+}

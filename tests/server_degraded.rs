@@ -323,3 +323,156 @@ async fn outputs_nobody_receives_are_not_counted_as_samples_or_alerts() {
         assert_eq!(metric(&text, series), n, "{series}");
     }
 }
+
+/// What the test tier's LaneNet "sees": one lane, on the right; none on the left.
+fn left_line_missing() -> lkalert::model::GuidanceSummary {
+    lkalert::model::GuidanceSummary {
+        lane_pixel_fraction: 0.01,
+        lane_count: 1,
+        clustered: true,
+        coverage_left: 0.0,
+        coverage_right: 0.02,
+        nearest_left_offset: None,
+        nearest_right_offset: Some(0.2),
+        mask_width: 512,
+        mask_height: 256,
+    }
+}
+
+/// With a guidance tier, a guided request the model cannot answer in time is answered by the
+/// guidance rule from the tier's masks and its CAN signals (an unguided one, or one asking for
+/// `always`, still by the CAN rule at once); the model failing on an item early leaves the
+/// tier time for it too. `/v1/model` reports the tier's estimate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_guidance_tier_answers_guided_requests_the_model_cannot_in_time() {
+    let tier = left_line_missing();
+    let s = Arc::new(TestServer::start_with_tier(one_worker(), tier.clone()).await);
+    // A calm snapshot: whatever alerts comes from the masks.
+    let real = &samples(CLIP, 1)[0];
+    let mut can = real.can.clone();
+    (
+        can.op_curvature_desired,
+        can.op_lane_left_prob,
+        can.op_lane_right_prob,
+    ) = (1e-4, 0.9, 0.9);
+    (can.LKA_error, can.latOutput) = (Some(0.0), Some(0.0));
+    let sample = &Sample {
+        frame_jpeg: real.frame_jpeg.clone(),
+        can,
+    };
+    assert_eq!(assess(&sample.can).probability, 0.0);
+    // Teach the engine a batch takes 2 s, then hold the worker with two more queued: 6 s of
+    // work ahead of a request due in 4 s, which leaves the tier far more than it needs.
+    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(2000);
+    let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
+    assert_eq!(r.status(), 200);
+    s.controls.hold();
+    let send = |vehicle: &str| {
+        let s = Arc::clone(&s);
+        let body = json_body(sample, vehicle);
+        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
+    };
+    let running = send("running");
+    s.controls.wait_batches_started(2).await;
+    let queued = [send("queued-1"), send("queued-2")];
+    wait_until(|| s.server.state.engine.queue_occupancy() == 2).await;
+
+    let mut body = json_body(sample, "overloaded");
+    body["deadline_ms"] = json!(4000);
+    let r = s.post_json("/v1/predict", &body).await;
+    assert_eq!(r.status(), 200);
+    let answer: Value = r.json().await.unwrap();
+    assert_eq!(answer["answered_by"], "guidance_rule", "{answer}");
+    assert_eq!(answer["degraded"], true);
+    assert_eq!(answer["degraded_reason"], "overloaded");
+    assert_eq!(answer["batch_size"], 0);
+    assert_eq!(answer["guidance"]["lane_count"], 1);
+    assert!(answer["guidance"]["nearest_left_offset"].is_null());
+    let rule = lkalert::model::guidance_rule::assess(&tier, &sample.can);
+    assert_eq!(
+        rule.probability, 0.75,
+        "the missing left line decides: {rule:?}"
+    );
+    let p = answer["probability"].as_f64().unwrap() as f32;
+    assert!((p - rule.probability).abs() < 1e-6, "{p} vs {rule:?}");
+    assert_eq!(answer["alert"], true);
+    assert_eq!(
+        answer["raw_text"],
+        format!("Yes. {}", rule.explanation().unwrap())
+    );
+    assert!(answer["explanation"]
+        .as_str()
+        .unwrap()
+        .contains("no left line near the vehicle"));
+    assert_eq!(s.controls.tier_runs.load(Ordering::SeqCst), 1);
+
+    // Unguided, or asking for `always`: the CAN rule, and the tier never sees the frame.
+    let mut unguided = body.clone();
+    unguided["options"] = json!({"guided": false});
+    expect_degraded(
+        s.post_json("/v1/predict", &unguided).await,
+        sample,
+        "overloaded",
+    )
+    .await;
+    let mut asked = json_body(sample, "asked");
+    asked["options"] = json!({"degraded": "always"});
+    expect_degraded(s.post_json("/v1/predict", &asked).await, sample, "asked").await;
+    assert_eq!(s.controls.tier_runs.load(Ordering::SeqCst), 1);
+    // An invalid frame is still a 422, also on the tier's path.
+    let mut bad_frame = body.clone();
+    bad_frame["frame"] = json!("bm90IGFuIGltYWdl");
+    expect_problem(
+        s.post_json("/v1/predict", &bad_frame).await,
+        422,
+        Some("frame"),
+    )
+    .await;
+
+    let model = s.get_json("/v1/model").await;
+    assert_eq!(model["guidance_tier"]["threads"], 1, "{model}");
+    assert!(model["guidance_tier"]["expected_ms"].as_f64().unwrap() >= 0.0);
+
+    s.controls.release();
+    assert_eq!(running.await.unwrap(), 200);
+    for q in queued {
+        assert_eq!(q.await.unwrap(), 200);
+    }
+    // The model failing on an item early: the tier answers it, with the failure as reason.
+    *s.controls.batch_delay.lock().unwrap() = Duration::ZERO;
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE))
+        .await;
+    let failed: Value = r.json().await.unwrap();
+    assert_eq!(
+        (
+            failed["answered_by"].clone(),
+            failed["degraded_reason"].clone()
+        ),
+        (json!("guidance_rule"), json!("model_failure")),
+        "{failed}"
+    );
+    let text = s.metrics().await;
+    for (series, n) in [
+        ("lkalert_answers_total{path=\"guidance_rule\"}", 2.0),
+        ("lkalert_answers_total{path=\"can_rule\"}", 2.0),
+        (
+            "lkalert_stage_duration_seconds_count{stage=\"guidance_tier\"}",
+            2.0,
+        ),
+    ] {
+        assert_eq!(metric(&text, series), n, "{series}");
+    }
+}
+
+/// Without a tier (the factory has no LaneNet runner), the same request gets the CAN rule.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_a_guidance_tier_the_can_rule_answers() {
+    let s = TestServer::start(one_worker()).await;
+    let sample = &samples(CLIP, 1)[0];
+    let r = s
+        .post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE))
+        .await;
+    expect_degraded(r, sample, "model_failure").await;
+    assert!(s.get_json("/v1/model").await["guidance_tier"].is_null());
+}

@@ -26,31 +26,58 @@ pub struct Risk {
     pub reason: String,
 }
 
-/// What the rule makes of one snapshot.
+/// What a rule makes of one frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Assessment {
     /// The largest risk, 0 to 1.
     pub probability: f32,
     /// The risks at or above one half, largest first.
     pub risks: Vec<Risk>,
+    /// The rule that made it, as the explanation names it.
+    pub by: &'static str,
 }
 
 impl Assessment {
+    /// Keeps the largest risk as the probability, then the risks at or above one half, largest
+    /// first.
+    pub fn from_risks(mut risks: Vec<Risk>, by: &'static str) -> Self {
+        let probability = risks.iter().map(|r| r.level).fold(0.0, f32::max);
+        risks.retain(|r| r.level >= 0.5);
+        risks.sort_by(|a, b| b.level.total_cmp(&a.level));
+        Assessment {
+            probability,
+            risks,
+            by,
+        }
+    }
+
     /// The risks as one sentence, `None` when there is none.
     pub fn explanation(&self) -> Option<String> {
         (!self.risks.is_empty()).then(|| {
             let parts: Vec<&str> = self.risks.iter().map(|r| r.reason.as_str()).collect();
-            format!("{} (CAN rule; the model did not answer).", parts.join("; "))
+            format!(
+                "{} ({}; the model did not answer).",
+                parts.join("; "),
+                self.by
+            )
         })
     }
 }
 
+/// How the CAN rule names itself in its explanations.
+pub const CAN_RULE: &str = "CAN rule";
+
 /// 0 at `zero`, 1 at `one`, linear between (either direction), clamped.
-fn ramp(value: f64, zero: f64, one: f64) -> f32 {
+pub fn ramp(value: f64, zero: f64, one: f64) -> f32 {
     ((value - zero) / (one - zero)).clamp(0.0, 1.0) as f32
 }
 
 pub fn assess(can: &CanSnapshot) -> Assessment {
+    Assessment::from_risks(risks(can), CAN_RULE)
+}
+
+/// Every risk of the table above, whatever its level.
+pub fn risks(can: &CanSnapshot) -> Vec<Risk> {
     let mut risks = Vec::new();
     let lane = can.op_lane_left_prob.min(can.op_lane_right_prob);
     risks.push(Risk {
@@ -81,10 +108,7 @@ pub fn assess(can: &CanSnapshot) -> Assessment {
             reason: format!("Steering near saturation - lateral output {output:.2}"),
         });
     }
-    let probability = risks.iter().map(|r| r.level).fold(0.0, f32::max);
-    risks.retain(|r| r.level >= 0.5);
-    risks.sort_by(|a, b| b.level.total_cmp(&a.level));
-    Assessment { probability, risks }
+    risks
 }
 
 #[cfg(test)]

@@ -31,6 +31,30 @@ pub enum LanenetCommand {
     Teacher(TeacherArgs),
     /// Score a LaneNet against the public LaneNet's masks on the held-out clips.
     Score(ScoreArgs),
+    /// How early the guidance rule (masks and CAN) alerts on each clip against the CAN rule
+    /// alone: with the public LaneNet's masks, or with a LaneNet's.
+    Rules(RulesArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RulesArgs {
+    #[command(flatten)]
+    pub split: SplitArgs,
+    #[command(flatten)]
+    pub device: super::device::DeviceArgs,
+    /// Run these LaneNet weights for the masks; without `--weights` or `--model-pack`, the
+    /// public LaneNet's masks read back from the sample's figures.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Run this model pack's LaneNet for the masks.
+    #[arg(long, conflicts_with = "weights")]
+    pub model_pack: Option<PathBuf>,
+    /// Probability at or above which a rule's answer is an alert (the packs' default).
+    #[arg(long, default_value_t = 0.5)]
+    pub threshold: f32,
+    /// Write one JSON line per frame here.
+    #[arg(long)]
+    pub frames_out: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -90,6 +114,7 @@ pub fn run(cmd: LanenetCommand) -> Result<()> {
     match cmd {
         LanenetCommand::Teacher(args) => teacher(args),
         LanenetCommand::Score(args) => score(args),
+        LanenetCommand::Rules(args) => rules(args),
     }
 }
 
@@ -463,6 +488,158 @@ fn score(args: ScoreArgs) -> Result<()> {
             }),
         );
     }
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+/// One frame under both rules.
+#[derive(Debug, serde::Serialize)]
+struct RuleFrame {
+    id: String,
+    clip: String,
+    heldout: bool,
+    t_s: f64,
+    failure: bool,
+    can_probability: f32,
+    guidance_probability: f32,
+    guidance: crate::model::GuidanceSummary,
+    guidance_explanation: Option<String>,
+}
+
+fn rules(args: RulesArgs) -> Result<()> {
+    use crate::eval::timeline::{LeadTime, TimelineFrame};
+    let lanenet = match (&args.weights, &args.model_pack) {
+        (None, None) => None,
+        (Some(path), _) => Some(LaneNet::load(path, &args.device.device.open()?)?),
+        (None, Some(dir)) => Some(
+            GuidanceImages::load(&ModelPack::open_dir(dir)?, &args.device.device.open()?)?
+                .context("the pack has no LaneNet")?
+                .into_lanenet(),
+        ),
+    };
+    let cfg = PostprocessConfig::default();
+    let frames = teacher_frames(&args.split)?;
+    let mut rows = Vec::with_capacity(frames.len());
+    for chunk in frames.chunks(8) {
+        let guidance: Vec<Guidance> = match &lanenet {
+            Some(net) => net.run_batch(
+                &chunk
+                    .iter()
+                    .map(|f| open_rgb(&f.sample.image))
+                    .collect::<Result<Vec<_>>>()?,
+            )?,
+            None => chunk
+                .iter()
+                .map(|f| {
+                    teacher_guidance(
+                        &open_rgb(&f.binary_figure)?,
+                        &open_rgb(&f.instance_figure)?,
+                        &cfg,
+                    )
+                })
+                .collect::<Result<_>>()?,
+        };
+        for (frame, g) in chunk.iter().zip(guidance) {
+            let summary = crate::pipeline::guidance_summary(&g);
+            let by_masks = crate::model::guidance_rule::assess(&summary, &frame.sample.can);
+            rows.push(RuleFrame {
+                id: frame.sample.id.clone(),
+                clip: frame.sample.clip.clone().unwrap_or_default(),
+                heldout: frame.heldout,
+                t_s: crate::can::FRAME_PERIOD_S * frame.sample.frame.unwrap_or(0) as f64,
+                failure: frame.sample.failure_frame,
+                can_probability: crate::can::risk::assess(&frame.sample.can).probability,
+                guidance_probability: by_masks.probability,
+                guidance_explanation: by_masks.explanation(),
+                guidance: summary,
+            });
+        }
+    }
+    if let Some(path) = &args.frames_out {
+        let mut out =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        for row in &rows {
+            writeln!(out, "{}", serde_json::to_string(row)?)?;
+        }
+    }
+    // Per clip: when each rule first alerts against the first labelled failure frame.
+    let timeline = |clip: &[&RuleFrame], p: fn(&RuleFrame) -> f32| -> LeadTime {
+        let frames: Vec<TimelineFrame> = clip
+            .iter()
+            .map(|r| TimelineFrame {
+                t_s: r.t_s,
+                probability: Some(f64::from(p(r))),
+                smoothed_probability: None,
+                alert: Some(p(r) >= args.threshold),
+                stream_alert: None,
+                degraded: true,
+                failure: r.failure,
+            })
+            .collect();
+        LeadTime::of(&frames)
+    };
+    let mut clips: Vec<&str> = rows.iter().map(|r| r.clip.as_str()).collect();
+    clips.dedup();
+    let mut per_clip = Vec::new();
+    for clip in &clips {
+        let frames: Vec<&RuleFrame> = rows.iter().filter(|r| r.clip == *clip).collect();
+        let can = timeline(&frames, |r| r.can_probability);
+        let guided = timeline(&frames, |r| r.guidance_probability);
+        per_clip.push(json!({
+            "clip": clip, "heldout": frames[0].heldout, "frames": frames.len(),
+            "first_failure_t_s": can.first_failure_t_s,
+            "can_rule": {"first_alert_t_s": can.first_alert_t_s, "lead_time_s": can.lead_time_s},
+            "guidance_rule": {"first_alert_t_s": guided.first_alert_t_s, "lead_time_s": guided.lead_time_s},
+        }));
+    }
+    let mut report = serde_json::Map::new();
+    report.insert(
+        "masks".into(),
+        json!(match (&args.weights, &args.model_pack) {
+            (Some(w), _) => format!("LaneNet weights {}", w.display()),
+            (None, Some(p)) => format!("the LaneNet of pack {}", p.display()),
+            (None, None) => "the public LaneNet's, from the sample's figures".to_string(),
+        }),
+    );
+    for (name, heldout) in [("heldout", true), ("train", false)] {
+        let clips: Vec<&serde_json::Value> = per_clip
+            .iter()
+            .filter(|c| c["heldout"] == heldout)
+            .collect();
+        if clips.is_empty() {
+            continue;
+        }
+        let frames: Vec<&RuleFrame> = rows.iter().filter(|r| r.heldout == heldout).collect();
+        let rule = |key: &str, p: fn(&RuleFrame) -> f32| {
+            let leads: Vec<f64> = clips
+                .iter()
+                .filter_map(|c| c[key]["lead_time_s"].as_f64())
+                .collect();
+            let share = |keep: fn(&RuleFrame) -> bool| {
+                let kept: Vec<&&RuleFrame> = frames.iter().filter(|r| keep(r)).collect();
+                let alerted = kept.iter().filter(|r| p(r) >= args.threshold).count();
+                (kept.len() > 0).then(|| alerted as f64 / kept.len() as f64)
+            };
+            json!({
+                "clips_alerted_by_first_failure": leads.iter().filter(|&&l| l >= 0.0).count(),
+                "clips_first_alert_after_failure": leads.iter().filter(|&&l| l < 0.0).count(),
+                "mean_lead_time_s": (!leads.is_empty()).then(|| leads.iter().sum::<f64>() / leads.len() as f64),
+                "failure_frames_alerted": share(|r| r.failure),
+                "other_frames_alerted": share(|r| !r.failure),
+            })
+        };
+        report.insert(
+            name.into(),
+            json!({
+                "clips": clips.len(),
+                "clips_with_failure": clips.iter().filter(|c| !c["first_failure_t_s"].is_null()).count(),
+                "frames": frames.len(),
+                "can_rule": rule("can_rule", |r| r.can_probability),
+                "guidance_rule": rule("guidance_rule", |r| r.guidance_probability),
+            }),
+        );
+    }
+    report.insert("clips".into(), json!(per_clip));
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }

@@ -22,8 +22,8 @@ use image::{DynamicImage, ImageFormat, RgbImage};
 
 use crate::guidance::{self, Guidance, LaneNet, Style};
 use crate::model::{
-    parse_answer, GuidanceOutput, GuidanceSummary, ItemError, ItemOutput, ModelInfo, Pipeline,
-    PipelineFactory, PreparedItem, StageTimings, Wanted,
+    parse_answer, GuidanceOutput, GuidanceRunner, GuidanceSummary, ItemError, ItemOutput,
+    ModelInfo, Pipeline, PipelineFactory, PreparedItem, StageTimings, Wanted,
 };
 use crate::pack::{LaneNetWeights, ModelPack, PackSource};
 use crate::vlm::config::Family;
@@ -117,6 +117,43 @@ impl PipelineFactory for ModelFactory {
             shared: Arc::clone(&self.shared),
             pool,
         }))
+    }
+
+    fn guidance_runner(&self, threads: usize) -> Option<Result<Box<dyn GuidanceRunner>>> {
+        self.shared.lanenet.as_ref()?;
+        // Normal priority, unlike the workers' threads: the tier answers requests the VLM
+        // cannot, so its LaneNet must not wait behind the VLM's batch for the CPU.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.max(1))
+            .thread_name(|i| format!("lkalert-guidance-{i}"))
+            .build()
+            .context("starting the guidance tier's threads");
+        Some(pool.map(|pool| {
+            Box::new(LaneNetRunner {
+                shared: Arc::clone(&self.shared),
+                pool,
+            }) as Box<dyn GuidanceRunner>
+        }))
+    }
+}
+
+/// The pack's LaneNet alone, for the guidance tier.
+struct LaneNetRunner {
+    shared: Arc<Shared>,
+    pool: rayon::ThreadPool,
+}
+
+impl GuidanceRunner for LaneNetRunner {
+    fn summarise(&mut self, frame: &RgbImage) -> Result<GuidanceSummary, ItemError> {
+        let lanenet = self
+            .shared
+            .lanenet
+            .as_ref()
+            .expect("built only with a LaneNet");
+        let frames = std::slice::from_ref(frame);
+        let run = self.pool.install(|| lanenet.run_batch(frames));
+        run.map(|g| guidance_summary(&g[0]))
+            .map_err(|e| ItemError::Model(format!("LaneNet guidance failed: {e:#}")))
     }
 }
 
@@ -247,7 +284,7 @@ fn guidance_stage(
         let (binary, instance) = vlm_images(&g)?;
         let with_images = batch[i].options.return_guidance;
         let output = GuidanceOutput {
-            summary: summary(&g),
+            summary: guidance_summary(&g),
             binary_png: with_images.then(|| png(&binary)).transpose()?,
             instance_png: with_images.then(|| png(&instance)).transpose()?,
         };
@@ -304,7 +341,8 @@ impl GuidanceImages {
     }
 }
 
-fn summary(g: &Guidance) -> GuidanceSummary {
+/// The numbers an answer reports of a frame's guidance.
+pub fn guidance_summary(g: &Guidance) -> GuidanceSummary {
     let s = &g.summary;
     let pixels = (guidance::INPUT_WIDTH * guidance::INPUT_HEIGHT) as f32;
     GuidanceSummary {

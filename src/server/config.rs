@@ -59,6 +59,10 @@ pub struct ServerConfig {
     pub max_latency_factor: f64,
     /// When a request that does not say may be answered by the CAN rule instead of the model.
     pub degraded: crate::server::degraded::DegradedMode,
+    /// Threads of the guidance tier: LaneNet alone, answering a degraded guided request from
+    /// its masks and the CAN signals when the masks can be had in time (`guidance_tier`); 0
+    /// turns the tier off (degraded answers are the CAN rule's alone).
+    pub guidance_tier_threads: usize,
     /// A vehicle's answers are averaged over this many ms of its frames (unless the pack says).
     pub smoothing_window_ms: u64,
     /// A vehicle's alert turns off this far below where it turns on (unless the pack says).
@@ -106,6 +110,7 @@ impl Default for ServerConfig {
             retry_after_s: 1,
             max_latency_factor: DEFAULT_MAX_LATENCY_FACTOR,
             degraded: Default::default(),
+            guidance_tier_threads: 1,
             smoothing_window_ms: (crate::model::smoothing::DEFAULT_WINDOW_S * 1000.0) as u64,
             alert_off_margin: crate::model::smoothing::DEFAULT_OFF_MARGIN,
             max_vehicles: 100_000,
@@ -304,6 +309,10 @@ pub struct ConfigArgs {
     /// When requests that do not say may get a degraded answer from the CAN rule.
     #[arg(long, env = "LKALERT_DEGRADED", value_enum)]
     pub degraded: Option<crate::server::degraded::DegradedMode>,
+    /// Threads of the guidance tier, which answers degraded guided requests from LaneNet's
+    /// masks and the CAN signals when the masks can be had in time (0: off; default 1).
+    #[arg(long, env = "LKALERT_GUIDANCE_TIER_THREADS")]
+    pub guidance_tier_threads: Option<usize>,
     /// Milliseconds of a vehicle's frames its smoothed probability averages (unless the pack says).
     #[arg(long, env = "LKALERT_SMOOTHING_WINDOW_MS")]
     pub smoothing_window_ms: Option<u64>,
@@ -364,6 +373,7 @@ impl ConfigArgs {
             retry_after_s,
             max_latency_factor,
             degraded,
+            guidance_tier_threads,
             smoothing_window_ms,
             alert_off_margin,
             max_vehicles,

@@ -74,7 +74,7 @@ pub struct Metrics {
     resident_memory: IntGauge,
     /// Vehicles forgotten, by why (idle, capacity).
     pub streams_expired: IntCounterVec,
-    /// Answers by the path that produced them (model, can_rule).
+    /// Answers by the path that produced them (model, guidance_rule, can_rule).
     pub answers: IntCounterVec,
     /// Degraded answers, by why the model's answer was not used.
     pub degraded: IntCounterVec,
@@ -145,7 +145,7 @@ impl Metrics {
         let stage_duration = HistogramVec::new(
             HistogramOpts::new(
                 "stage_duration_seconds",
-                "Latency of each stage: queue, decode, guidance, vision, prefill, generate",
+                "Latency of each stage: queue, decode, guidance, vision, prefill, generate; guidance_tier (LaneNet alone, for the guidance rule)",
             )
             .buckets(latency_buckets()),
             &["stage"],
@@ -237,7 +237,7 @@ impl Metrics {
         let answers = IntCounterVec::new(
             Opts::new(
                 "answers_total",
-                "Answers by the path that produced them: model (the VLM), can_rule (degraded)",
+                "Answers by the path that produced them: model (the VLM), guidance_rule and can_rule (degraded)",
             ),
             &["path"],
         )

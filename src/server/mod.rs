@@ -10,6 +10,7 @@ pub mod api;
 pub mod config;
 pub mod degraded;
 pub mod engine;
+pub mod guidance_tier;
 pub mod metrics;
 pub mod streams;
 pub mod validation;
@@ -44,6 +45,8 @@ pub struct AppState {
     pub body_budget: api::body::BodyBudget,
     /// Per-vehicle streams: newest frame wins, smoothed alerts.
     pub streams: Arc<streams::Streams>,
+    /// LaneNet alone for degraded guided requests; `None` when off or the pack is unguided.
+    pub guidance_tier: Option<guidance_tier::GuidanceTier>,
     /// This replica's name, sent in every answer's `X-Lkalert-Replica` header.
     pub replica: axum::http::HeaderValue,
     draining: AtomicBool,
@@ -64,6 +67,17 @@ impl AppState {
         let policy = BatchPolicy {
             max_batch_size: config.max_batch_size,
             max_wait: Duration::from_millis(config.max_wait_ms),
+        };
+        let guidance_tier = match config.guidance_tier_threads {
+            0 => None,
+            threads => match factory.guidance_runner(threads) {
+                None => None,
+                Some(runner) => Some(guidance_tier::GuidanceTier::start(
+                    runner.context("starting the guidance tier")?,
+                    threads,
+                    Arc::clone(&metrics),
+                )?),
+            },
         };
         let engine = Engine::start(
             factory,
@@ -98,6 +112,7 @@ impl AppState {
         Ok(AppState {
             body_budget,
             streams,
+            guidance_tier,
             replica,
             config,
             engine,

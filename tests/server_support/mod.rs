@@ -12,8 +12,8 @@ use base64::Engine as _;
 use image::{ImageFormat, Luma, RgbImage};
 use lkalert::can::{CanSnapshot, Clip, PromptTemplate};
 use lkalert::model::{
-    GuidanceOutput, GuidanceSummary, ItemError, ItemOutput, ModelInfo, Pipeline, PipelineFactory,
-    PreparedItem, StageTimings, Wanted,
+    GuidanceOutput, GuidanceRunner, GuidanceSummary, ItemError, ItemOutput, ModelInfo, Pipeline,
+    PipelineFactory, PreparedItem, StageTimings, Wanted,
 };
 use lkalert::server::config::ServerConfig;
 use lkalert::server::RunningServer;
@@ -55,6 +55,11 @@ pub struct Controls {
     /// Sizes of the batches run, and the vehicle ids of every item run.
     pub batch_sizes: Mutex<Vec<usize>>,
     pub vehicles_run: Mutex<Vec<Option<String>>>,
+    /// When set before the server starts, the factory gives the guidance tier a runner that
+    /// answers every frame with these numbers.
+    pub tier_summary: Mutex<Option<GuidanceSummary>>,
+    /// Frames the guidance tier's runner ran.
+    pub tier_runs: AtomicUsize,
 }
 
 impl Controls {
@@ -101,7 +106,28 @@ pub struct TestFactory {
     pub controls: Arc<Controls>,
 }
 
+/// The guidance tier's runner of the test factory: [`Controls::tier_summary`] for any frame.
+pub struct TestGuidanceRunner {
+    pub controls: Arc<Controls>,
+    pub summary: GuidanceSummary,
+}
+
+impl GuidanceRunner for TestGuidanceRunner {
+    fn summarise(&mut self, _frame: &RgbImage) -> Result<GuidanceSummary, ItemError> {
+        self.controls.tier_runs.fetch_add(1, Ordering::SeqCst);
+        Ok(self.summary.clone())
+    }
+}
+
 impl PipelineFactory for TestFactory {
+    fn guidance_runner(&self, _threads: usize) -> Option<anyhow::Result<Box<dyn GuidanceRunner>>> {
+        let summary = self.controls.tier_summary.lock().unwrap().clone()?;
+        Some(Ok(Box::new(TestGuidanceRunner {
+            controls: Arc::clone(&self.controls),
+            summary,
+        })))
+    }
+
     fn build(&self, _worker: usize) -> anyhow::Result<Box<dyn Pipeline>> {
         let limit = *self.controls.build_limit.lock().unwrap();
         if limit.is_some_and(|l| self.controls.pipelines_built.load(Ordering::SeqCst) >= l) {
@@ -323,7 +349,18 @@ pub struct TestServer {
 
 impl TestServer {
     pub async fn start(config: ServerConfig) -> Self {
-        let controls = Arc::new(Controls::default());
+        Self::start_with(config, Controls::default()).await
+    }
+
+    /// A server whose factory has a guidance tier answering every frame with `summary`.
+    pub async fn start_with_tier(config: ServerConfig, summary: GuidanceSummary) -> Self {
+        let controls = Controls::default();
+        *controls.tier_summary.lock().unwrap() = Some(summary);
+        Self::start_with(config, controls).await
+    }
+
+    pub async fn start_with(config: ServerConfig, controls: Controls) -> Self {
+        let controls = Arc::new(controls);
         let factory = Arc::new(TestFactory {
             controls: Arc::clone(&controls),
         });

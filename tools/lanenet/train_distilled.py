@@ -13,7 +13,11 @@ average of the weights (its 0.9995 decay needs far more steps than this run make
 augmentation is a horizontal flip and colour jitter (no random crop: the service never crops).
 
     python tools/lanenet/train_distilled.py --data TEACHER_DIR --lanenet-src LANENET_CHECKOUT \
-        --out OUT_DIR [--steps 3000] [--batch 4]
+        --out OUT_DIR [--steps 3000] [--batch 4] [--resume EARLIER_OUT_DIR/lanenet.ckpt]
+
+`--resume` starts from an earlier run's checkpoint (weights and Adam's moments) and runs
+`--steps` more with a fresh poly schedule from `--lr`; training.json then carries the earlier
+run's curve, its steps counted on.
 
 Writes OUT_DIR/lanenet.ckpt* and OUT_DIR/lanenet.safetensors (f16, the converter's layout) and
 OUT_DIR/training.json (the settings, the loss curve, the time).
@@ -69,6 +73,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="TF intra-op threads (0: all cores)")
+    ap.add_argument("--save-every", type=int, default=250, help="write checkpoint and weights every N steps")
+    ap.add_argument("--resume", type=Path, help="an earlier run's lanenet.ckpt to go on from")
     args = ap.parse_args()
     data, out = args.data.resolve(), args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -76,6 +82,10 @@ def main() -> None:
     images, binaries, instances, rows = load_examples(data)
     print(f"{len(rows)} training examples", flush=True)
 
+    # oneDNN's kernels train 1.7x faster here (2.3 against 3.9 s a step, batch 4, on an AVX2 CPU);
+    # tf_lanenet turns them off by default for the bit-stable parity fixtures, which training
+    # does not need.
+    os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "1")
     import tf_lanenet  # noqa: E402  (sets the TF environment before TF loads)
     from tf_lanenet import tf  # noqa: E402
     import convert_checkpoint  # noqa: E402
@@ -95,10 +105,33 @@ def main() -> None:
         train_op = tf.no_op()
     saver = tf.train.Saver(tf.global_variables())
     config = tf.ConfigProto(intra_op_parallelism_threads=args.threads, inter_op_parallelism_threads=1)
-    curve = []
+    curve, done_before, seconds_before = [], 0, 0.0
+    if args.resume:
+        earlier = json.loads((args.resume.parent / "training.json").read_text())
+        curve, done_before, seconds_before = earlier["curve"], earlier["steps"], earlier["seconds"]
     started = time.time()
+    from safetensors.numpy import save_file  # noqa: E402
+
+    def save(sess, step: int) -> None:
+        """The checkpoint (to resume from), the service's f16 weights and training.json, as of now."""
+        ckpt = saver.save(sess, str(out / "lanenet.ckpt"))
+        tensors = convert_checkpoint.convert(ckpt, np.float16)
+        save_file(tensors, str(out / "lanenet.safetensors"))
+        seconds = seconds_before + time.time() - started
+        (out / "training.json").write_text(json.dumps({
+            "examples": len(rows), "steps": done_before + step, "batch": b, "lr": args.lr,
+            "seed": args.seed, "resumed_after": done_before or None, "optimizer": "adam",
+            "schedule": "poly 0.9", "onednn": os.environ.get("TF_ENABLE_ONEDNN_OPTS"),
+            "seconds": round(seconds, 1), "tensors": len(tensors), "curve": curve,
+        }, indent=2) + "\n")
+        print(f"wrote {out / 'lanenet.safetensors'} ({len(tensors)} tensors) at step "
+              f"{done_before + step}, after {seconds:.0f} s", flush=True)
+
     with tf.Session(config=config) as sess:
         sess.run(tf.global_variables_initializer())
+        if args.resume:
+            saver.restore(sess, str(args.resume))
+            print(f"resumed from {args.resume} after {done_before} steps", flush=True)
         order: list[int] = []
         for step in range(1, args.steps + 1):
             batch = []
@@ -115,22 +148,12 @@ def main() -> None:
             _, total, bce, disc = sess.run(
                 [train_op, losses["total_loss"], losses["binary_seg_loss"], losses["discriminative_loss"]], feed)
             if step % 25 == 0 or step == 1:
-                elapsed = time.time() - started
-                curve.append({"step": step, "total": float(total), "binary": float(bce),
+                elapsed = seconds_before + time.time() - started
+                curve.append({"step": done_before + step, "total": float(total), "binary": float(bce),
                               "discriminative": float(disc), "seconds": round(elapsed, 1)})
                 print(json.dumps(curve[-1]), flush=True)
-        ckpt = saver.save(sess, str(out / "lanenet.ckpt"))
-    seconds = time.time() - started
-    tensors = convert_checkpoint.convert(ckpt, np.float16)
-    from safetensors.numpy import save_file  # noqa: E402
-
-    save_file(tensors, str(out / "lanenet.safetensors"))
-    (out / "training.json").write_text(json.dumps({
-        "examples": len(rows), "steps": args.steps, "batch": b, "lr": args.lr, "seed": args.seed,
-        "optimizer": "adam", "schedule": "poly 0.9", "seconds": round(seconds, 1),
-        "tensors": len(tensors), "curve": curve,
-    }, indent=2) + "\n")
-    print(f"wrote {out / 'lanenet.safetensors'} ({len(tensors)} tensors) after {seconds:.0f} s", flush=True)
+            if step == args.steps or (args.save_every and step % args.save_every == 0):
+                save(sess, step)
 
 
 if __name__ == "__main__":

@@ -12,8 +12,8 @@ use axum::{Extension, Json};
 
 use super::middleware::RequestId;
 use super::predict::{
-    body_kind, degrade_now, degraded_reason, fail, prepare_blocking, read_json_body, reserve,
-    respond, submit, vehicle_header, with_vehicle_header, within_body_timeout, BodyKind, Echo,
+    body_kind, degrade_unqueued, degraded_reason, fail, prepare_blocking, read_json_body, reserve,
+    respond, submit, vehicle_header, with_vehicle_header, within_body_timeout, BodyKind,
 };
 use super::problem::{ApiError, Problem};
 use super::types::*;
@@ -337,24 +337,23 @@ async fn predict_many(
     })
 }
 
-/// An item answered by the CAN rule now: its fields are checked (the frame's header too) as
-/// the single route checks a degraded request's.
+/// An item answered by a rule without queueing it: its fields are checked (the frame's
+/// header too) as the single route checks a degraded request's; the guidance tier answers it
+/// when it can have the frame's masks in time, else the CAN rule at once.
 fn degrade_item(
     state: &Arc<AppState>,
     raw: RawItem,
     reason: DegradedReason,
     received: Instant,
 ) -> Result<(uuid::Uuid, Pending), ApiError> {
-    state.validator.check(&raw)?;
-    let echo = Echo {
-        request_id: uuid::Uuid::new_v4(),
-        vehicle_id: raw.vehicle_id.clone(),
-        timestamp: raw.timestamp,
+    let rid = uuid::Uuid::new_v4();
+    let state = Arc::clone(state);
+    let answered = async move {
+        let (echo, answered, decode_ms) =
+            degrade_unqueued(&state, raw, rid, reason, received).await?;
+        Ok(respond(&state, echo, answered, decode_ms, received))
     };
-    let answered = degrade_now(state, &echo, &raw.can, reason, 0.0)?;
-    let rid = echo.request_id;
-    let response = respond(state, echo, answered, 0.0, received);
-    Ok((rid, Box::pin(std::future::ready(Ok(response)))))
+    Ok((rid, Box::pin(answered)))
 }
 
 fn item_result(

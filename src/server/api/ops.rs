@@ -107,6 +107,11 @@ pub async fn model(State(state): AppStateRef) -> Json<ModelReport> {
         model: state.model.clone(),
         limits: state.limits(),
         streams: state.stream_settings(),
+        guidance_tier: state.guidance_tier.as_ref().map(|t| GuidanceTierReport {
+            threads: t.threads(),
+            queue_capacity: crate::server::guidance_tier::QUEUE_CAPACITY,
+            expected_ms: t.expected_ms(),
+        }),
     })
 }
 

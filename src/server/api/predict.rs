@@ -22,6 +22,7 @@ use crate::can::risk::Assessment;
 use crate::can::CanSnapshot;
 use crate::server::degraded::{DegradedMode, DegradedReason};
 use crate::server::engine::{ms_between, JobOutput, JobResult, Limit, Refused, Slot};
+use crate::server::guidance_tier::Guided;
 use crate::server::streams::StreamFrame;
 use crate::server::validation::{
     parse_json, raw_from_json, raw_from_multipart, unix_now, Fields, Prepared, RawItem,
@@ -169,15 +170,10 @@ async fn predict_one(
     let mut slot = match admitted {
         Ok(slot) => slot,
         Err(reason) => {
-            state.validator.check(&raw)?;
+            let (echo, answered, decode_ms) =
+                degrade_unqueued(state, raw, id.0, reason, received).await?;
             drop(body);
-            let echo = Echo {
-                request_id: id.0,
-                vehicle_id: raw.vehicle_id.clone(),
-                timestamp: raw.timestamp,
-            };
-            let answered = degrade_now(state, &echo, &raw.can, reason, 0.0)?;
-            return Ok(respond(state, echo, answered, 0.0, received));
+            return Ok(respond(state, echo, answered, decode_ms, received));
         }
     };
     let decode_started = Instant::now();
@@ -255,11 +251,13 @@ impl Echo {
 /// Who answered.
 pub(super) enum Answer {
     Model(JobOutput),
-    /// The CAN rule, after `waited_ms` waiting for the model.
+    /// A rule, after `waited_ms` waiting for the model: the guidance rule when `guided` holds
+    /// LaneNet's numbers for the frame, else the CAN rule.
     Degraded {
         reason: DegradedReason,
         assessment: Assessment,
         waited_ms: f64,
+        guided: Option<Guided>,
     },
 }
 
@@ -269,6 +267,16 @@ impl Answer {
             reason,
             assessment: crate::can::risk::assess(can),
             waited_ms,
+            guided: None,
+        }
+    }
+
+    fn guided(reason: DegradedReason, can: &CanSnapshot, guided: Guided, waited_ms: f64) -> Self {
+        Answer::Degraded {
+            reason,
+            assessment: crate::model::guidance_rule::assess(&guided.summary, can),
+            waited_ms,
+            guided: Some(guided),
         }
     }
 
@@ -320,6 +328,94 @@ pub(super) fn degrade_now(
     Ok(Answered { answer, stream })
 }
 
+/// When a request the model will not answer gives up waiting for a rule: its margin before
+/// its deadline (the rule's answer still has to be written).
+fn give_up_time(received: Instant, budget: Duration) -> Instant {
+    let margin = crate::server::degraded::margin(budget);
+    (received + budget).checked_sub(margin).unwrap_or(received)
+}
+
+/// A rule's answer for a frame the model will not answer: the guidance rule's when the
+/// guidance tier has the frame's masks by `give_up`, else the CAN rule's (at once when the
+/// tier cannot take the frame, or `frame` is `None`: the request is unguided).
+async fn rule_answer(
+    state: &AppState,
+    frame: Option<Arc<image::RgbImage>>,
+    can: &CanSnapshot,
+    reason: DegradedReason,
+    give_up: Instant,
+    received: Instant,
+) -> Answer {
+    let waited = || ms_between(received, Instant::now());
+    let tier = state.guidance_tier.as_ref();
+    if let Some(masks) = frame
+        .zip(tier)
+        .and_then(|(f, tier)| tier.submit(f, give_up))
+    {
+        tokio::select! {
+            got = masks => match got {
+                Ok(Ok(guided)) => return Answer::guided(reason, can, guided, waited()),
+                Ok(Err(e)) => tracing::warn!(error = %e, "the guidance tier failed on a frame"),
+                // The tier stopped (shutdown) before it ran the frame.
+                Err(_) => {}
+            },
+            // Dropping the receiver tells the tier nobody waits for the frame any more.
+            () = tokio::time::sleep_until(give_up.into()) => {}
+        }
+    }
+    Answer::degraded(reason, can, waited())
+}
+
+/// A degraded answer for a request that was never queued (refused by the engine, or asking
+/// for `always`): the guidance rule's when the request is guided and the guidance tier can
+/// have its masks in time (only then is its frame decoded), else the CAN rule's now. The
+/// frame counts in its vehicle's stream either way. Returns the time spent decoding, ms.
+pub(super) async fn degrade_unqueued(
+    state: &Arc<AppState>,
+    raw: RawItem,
+    request_id: uuid::Uuid,
+    reason: DegradedReason,
+    received: Instant,
+) -> Result<(Echo, Answered, f64), ApiError> {
+    let (budget, options) = state.validator.check_fields(&raw)?;
+    let give_up = give_up_time(received, budget);
+    let echo = Echo {
+        request_id,
+        vehicle_id: raw.vehicle_id.clone(),
+        timestamp: raw.timestamp,
+    };
+    // `always` asks for an answer at once, which the tier's tenth of a second is not.
+    let tier_may_take = reason != DegradedReason::Asked
+        && options.guided
+        && (state.guidance_tier.as_ref()).is_some_and(|t| t.can_take(give_up));
+    if !tier_may_take {
+        state.validator.check(&raw)?;
+        let answered = degrade_now(state, &echo, &raw.can, reason, 0.0)?;
+        return Ok((echo, answered, 0.0));
+    }
+    let decode_started = Instant::now();
+    let prepared = prepare_blocking(state, vec![(raw, request_id)])
+        .await?
+        .remove(0)?;
+    let decode_ms = ms_between(decode_started, Instant::now());
+    let ticket = match echo.stream_frame() {
+        None => None,
+        Some(frame) => Some(state.streams.enter(frame, &state.engine, |_, _| ())?.1),
+    };
+    let item = prepared.item;
+    let answer = rule_answer(
+        state,
+        Some(item.frame),
+        &item.can,
+        reason,
+        give_up,
+        received,
+    )
+    .await;
+    let stream = ticket.and_then(|t| stream_report(t, answer.probability()));
+    Ok((echo, Answered { answer, stream }, decode_ms))
+}
+
 /// Queues a prepared item (through its vehicle's stream when it names one: 409 when a newer
 /// frame of the vehicle makes it worthless); the returned future resolves to its answer or to
 /// 504 at its deadline (dropping the receiver, which cancels the item if no worker has
@@ -351,6 +447,9 @@ pub(super) fn submit(
         Err(degrade_now(state, &echo, can, DegradedReason::Asked, 0.0)?)
     } else {
         let can = prepared.item.can.clone();
+        // What the guidance tier would need, should the model fail on the item.
+        let frame = (prepared.item.options.guided).then(|| Arc::clone(&prepared.item.frame));
+        let can = (can, frame);
         let item = prepared.item;
         Ok(match echo.stream_frame() {
             None => (
@@ -369,23 +468,27 @@ pub(super) fn submit(
     };
     let state = Arc::clone(state);
     let answered = async move {
-        let ((mut receiver, settle), ticket, can) = match queued {
+        let ((mut receiver, settle), ticket, (can, frame)) = match queued {
             Ok(queued) => queued,
             Err(answered) => return Ok(answered),
         };
         let waited = || ms_between(received, Instant::now());
         let result = if mode == DegradedMode::WhenNeeded {
             // Give up on the model just before the deadline, leaving time to write the answer.
-            let margin = crate::server::degraded::margin(prepared.deadline);
-            let give_up = deadline.checked_sub(margin).unwrap_or(received);
+            let give_up = give_up_time(received, prepared.deadline);
             tokio::select! {
                 answered = wait_for(&state, &mut receiver, deadline) => match answered {
                     Ok(job) => Ok(Answer::Model(job)),
+                    // The model failed early, or no worker is left: the guidance tier may
+                    // still have time for the frame.
                     Err(e) => match model_miss(&e) {
-                        Some(reason) => Ok(Answer::degraded(reason, &can, waited())),
+                        Some(reason) => {
+                            Ok(rule_answer(&state, frame, &can, reason, give_up, received).await)
+                        }
                         None => Err(e),
                     },
                 },
+                // No time is left for LaneNet either.
                 () = tokio::time::sleep_until(give_up.into()) => {
                     Ok(Answer::degraded(DegradedReason::Late, &can, waited()))
                 }
@@ -456,8 +559,20 @@ pub(super) fn respond(
             reason,
             assessment,
             waited_ms,
+            guided,
         } => {
-            state.metrics.answers.with_label_values(&["can_rule"]).inc();
+            let path = match guided {
+                Some(_) => AnswerPath::GuidanceRule,
+                None => AnswerPath::CanRule,
+            };
+            let label = match path {
+                AnswerPath::GuidanceRule => "guidance_rule",
+                _ => "can_rule",
+            };
+            state.metrics.answers.with_label_values(&[label]).inc();
+            if decode_ms > 0.0 {
+                state.metrics.observe_stage("decode", decode_ms);
+            }
             state
                 .metrics
                 .degraded
@@ -478,15 +593,20 @@ pub(super) fn respond(
                 probability: assessment.probability,
                 explanation,
                 raw_text,
-                guidance: None,
+                guidance: guided.as_ref().map(|g| GuidanceReport {
+                    summary: g.summary.clone(),
+                    binary_png: None,
+                    instance_png: None,
+                }),
                 model: ModelRef::from(&state.model),
-                answered_by: AnswerPath::CanRule,
+                answered_by: path,
                 degraded: true,
                 degraded_reason: Some(reason),
                 batch_size: 0,
                 timings_ms: TimingsMs {
-                    queue: waited_ms,
+                    queue: (waited_ms - guided.as_ref().map_or(0.0, |g| g.ms)).max(0.0),
                     decode: decode_ms,
+                    guidance: guided.as_ref().map_or(0.0, |g| g.ms),
                     total,
                     ..TimingsMs::default()
                 },

@@ -155,6 +155,10 @@ pub enum AnswerPath {
     Model,
     /// The CAN rule alone: a degraded answer.
     CanRule,
+    /// The guidance rule, LaneNet's masks and the CAN signals together: a degraded answer
+    /// from the guidance tier, when the masks could be had by the deadline but the VLM's
+    /// answer could not.
+    GuidanceRule,
 }
 
 /// The vehicle's stream after this frame (requests with a `vehicle_id`).
@@ -208,10 +212,13 @@ pub struct PredictResponse {
     /// `null` when the frame ran unguided.
     pub guidance: Option<GuidanceReport>,
     pub model: ModelRef,
-    /// `model`: the VLM answered. `can_rule`: the CAN rule did (see `degraded`).
+    /// `model`: the VLM answered. `can_rule`: the CAN rule did; `guidance_rule`: the guidance
+    /// rule did, from LaneNet's masks (reported in `guidance`) and the CAN signals (see
+    /// `degraded`).
     pub answered_by: AnswerPath,
-    /// True when the model did not answer and the CAN rule did, from the CAN signals alone
-    /// (no guidance, `batch_size` 0; `raw_text` is the rule's answer in the model's form). See
+    /// True when the VLM did not answer and a rule did: the guidance rule where the guidance
+    /// tier had the frame's masks in time, else the CAN rule (`batch_size` 0; `raw_text` is
+    /// the rule's answer in the model's form; `guidance` is null for the CAN rule). See
     /// `degraded_reason` and the README's "Degraded answers".
     pub degraded: bool,
     pub degraded_reason: Option<crate::server::degraded::DegradedReason>,
@@ -300,12 +307,26 @@ pub struct Limits {
                "max_image_pixels": 8847360, "max_batch_items": 32, "default_max_new_tokens": 48,
                "max_latency_factor": 2.0, "degraded": "when_needed"},
     "streams": {"smoothing_window_s": 1.5, "alert_on": 0.5, "alert_off": 0.4,
-                "max_vehicles": 100000, "vehicle_idle_s": 300}
+                "max_vehicles": 100000, "vehicle_idle_s": 300},
+    "guidance_tier": {"threads": 1, "queue_capacity": 8, "expected_ms": 96.5}
 }))]
 pub struct ModelReport {
     pub model: ModelInfo,
     pub limits: Limits,
     pub streams: StreamSettings,
+    /// The guidance tier; null when it is off or the pack has no LaneNet.
+    pub guidance_tier: Option<GuidanceTierReport>,
+}
+
+/// LaneNet alone, answering degraded guided requests by the guidance rule.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct GuidanceTierReport {
+    pub threads: usize,
+    /// Frames waiting or running at most.
+    pub queue_capacity: usize,
+    /// LaneNet's mean time per frame so far, ms; null before its first frame. A frame is
+    /// taken only when the frames ahead of it and it, at this mean, end before its deadline.
+    pub expected_ms: Option<f64>,
 }
 
 /// How vehicle streams are smoothed and bounded (the pack's values over the server's).

@@ -123,7 +123,7 @@ impl Validator {
     }
 
     /// The fields other than the frame; the deadline and the model options they give.
-    fn check_fields(&self, raw: &RawItem) -> Result<(Duration, ItemOptions), ApiError> {
+    pub fn check_fields(&self, raw: &RawItem) -> Result<(Duration, ItemOptions), ApiError> {
         self.check_request_fields(Fields {
             can: &raw.can,
             vehicle_id: raw.vehicle_id.as_deref(),
