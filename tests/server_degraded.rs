@@ -404,7 +404,7 @@ async fn the_guidance_tier_answers_guided_requests_the_model_cannot_in_time() {
         .as_str()
         .unwrap()
         .contains("no left line near the vehicle"));
-    assert_eq!(s.controls.tier_runs.load(Ordering::SeqCst), 1);
+    assert_eq!(s.controls.tier_runs.load(Ordering::SeqCst), 2, "the warm-up and the frame");
 
     // Unguided, or asking for `always`: the CAN rule, and the tier never sees the frame.
     let mut unguided = body.clone();
@@ -418,7 +418,7 @@ async fn the_guidance_tier_answers_guided_requests_the_model_cannot_in_time() {
     let mut asked = json_body(sample, "asked");
     asked["options"] = json!({"degraded": "always"});
     expect_degraded(s.post_json("/v1/predict", &asked).await, sample, "asked").await;
-    assert_eq!(s.controls.tier_runs.load(Ordering::SeqCst), 1);
+    assert_eq!(s.controls.tier_runs.load(Ordering::SeqCst), 2);
     // An invalid frame is still a 422, also on the tier's path.
     let mut bad_frame = body.clone();
     bad_frame["frame"] = json!("bm90IGFuIGltYWdl");

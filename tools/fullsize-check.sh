@@ -13,6 +13,8 @@
 #      c) the sample at the default deadline again: now answered at once (degraded);
 #      d) the sample with a long deadline whose client leaves after --abandon-s seconds, then at
 #         once (e) another long one: its queue time is how long the abandoned batch held the worker;
+#      f) 20 sequential requests at the default deadline: who answered each (the guidance tier's
+#         LaneNet, or the CAN rule) and the client's seconds;
 #      then RSS after a few idle seconds, the cost estimate from /metrics, SIGTERM's exit status.
 # Both halves see a warm page cache (the shards are read once before either starts).
 #
@@ -114,6 +116,11 @@ echo "   /healthz while the model ran: $(sort -g "$out/healthz-times.txt" | awk 
 echo "c) default deadline again:         $(predict c-default '') s $(summary c-default)"
 echo "d) client leaves after $abandon_s s:      $(predict d-abandoned 3600000 --max-time "$abandon_s") s"
 echo "e) long deadline, right after:     $(predict e-model 3600000) s $(summary e-model)"
+for i in $(seq -w 1 20); do
+  echo "$(predict "f-$i" '') $(jq -r '.answered_by + " " + (.timings_ms.guidance | tostring)' "$out/f-$i.json" 2>/dev/null)"
+done > "$out/f-times.txt"
+echo "f) 20 at the default deadline:     $(awk '{n[$2]++} END {for (k in n) printf "%s %d, ", k, n[k]}' "$out/f-times.txt")$(sort -g "$out/f-times.txt" | awk '{a[NR]=$1} END {printf "client median %.3f s, slowest %.3f s", a[int((NR+1)/2)], a[NR]}')"
+curl -s "$url/v1/model" | jq -c '{guidance_tier}'
 sleep 5
 echo "lkalert: peak RSS $(gb "$(status_kb VmHWM)") GB, RSS after 5 s idle $(gb "$(status_kb VmRSS)") GB"
 curl -s "$url/metrics" | grep -E '^lkalert_(batch_cost_seconds|dropped_while_running_total|samples_processed_total|degraded_total)' || true

@@ -6,9 +6,10 @@
 //! LaneNet runs here on threads of its own, beside the model workers, with a short queue of
 //! its own. A frame is taken only when the work ahead of it, at the mean time LaneNet has
 //! taken so far, ends before the request gives up on it; else the CAN rule answers at once,
-//! without decoding the frame. Before LaneNet has run once, the tier takes one frame at a
-//! time (its first run is the probe that teaches the mean). A task whose requester left, or
-//! whose give-up time passed while it waited, is skipped, never run.
+//! without decoding the frame. The tier's thread first runs a blank frame to learn the mean
+//! (no request pays for that probe; while it runs, the CAN rule answers); without a mean it
+//! takes one frame at a time. A task whose requester left, or whose give-up time passed while
+//! it waited, is skipped, never run.
 
 use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -93,21 +94,26 @@ pub struct GuidanceTier {
 }
 
 impl GuidanceTier {
-    /// Starts the tier's thread around `runner` (which computes on `threads` threads).
+    /// Starts the tier's thread around `runner` (which computes on `threads` threads); it
+    /// first runs `warm_up`, if given, to learn LaneNet's time.
     pub fn start(
         runner: Box<dyn GuidanceRunner>,
         threads: usize,
         metrics: Arc<Metrics>,
+        warm_up: Option<RgbImage>,
     ) -> anyhow::Result<Self> {
         let shared = Arc::new(Shared {
-            state: Mutex::new(State::default()),
+            state: Mutex::new(State {
+                running: warm_up.is_some(),
+                ..State::default()
+            }),
             wake: Condvar::new(),
         });
         let thread = std::thread::Builder::new()
             .name("lkalert-guidance-tier".into())
             .spawn({
                 let shared = Arc::clone(&shared);
-                move || serve(&shared, runner, &metrics)
+                move || serve(&shared, runner, &metrics, warm_up)
             })?;
         Ok(GuidanceTier {
             shared,
@@ -171,8 +177,48 @@ impl Drop for GuidanceTier {
     }
 }
 
-/// The tier's thread: runs waiting frames in arrival order until the tier is dropped.
-fn serve(shared: &Shared, mut runner: Box<dyn GuidanceRunner>, metrics: &Metrics) {
+/// The frame the tier learns LaneNet's time on before any request: blank, at LaneNet's input
+/// size (the network's time does not depend on what the frame shows).
+pub fn warm_up_frame() -> RgbImage {
+    RgbImage::new(512, 256)
+}
+
+/// Runs `runner` on `frame`, a panic becoming the frame's error; returns its time too, ms.
+fn run(runner: &mut dyn GuidanceRunner, frame: &RgbImage) -> (GuidedResult, f64) {
+    let started = Instant::now();
+    let result = catch_unwind(AssertUnwindSafe(|| runner.summarise(frame)))
+        .unwrap_or_else(|_| Err(ItemError::Model("LaneNet panicked on the frame".into())));
+    let ms = started.elapsed().as_secs_f64() * 1e3;
+    (result.map(|summary| Guided { summary, ms }), ms)
+}
+
+/// Ends a run: nothing runs any more, and a successful run's time joins the mean.
+fn finish(shared: &Shared, ok: bool, ms: f64) {
+    let mut state = shared.lock();
+    state.running = false;
+    if ok {
+        state.mean_ms = Some(match state.mean_ms {
+            None => ms,
+            Some(mean) => mean + MEAN_WEIGHT * (ms - mean),
+        });
+    }
+}
+
+/// The tier's thread: the warm-up, then waiting frames in arrival order until the tier is
+/// dropped.
+fn serve(
+    shared: &Shared,
+    mut runner: Box<dyn GuidanceRunner>,
+    metrics: &Metrics,
+    warm_up: Option<RgbImage>,
+) {
+    if let Some(frame) = warm_up {
+        let (result, ms) = run(runner.as_mut(), &frame);
+        if let Err(e) = &result {
+            tracing::warn!(error = %e, "the guidance tier's warm-up failed");
+        }
+        finish(shared, result.is_ok(), ms);
+    }
     loop {
         let task = {
             let mut state = shared.lock();
@@ -183,32 +229,20 @@ fn serve(shared: &Shared, mut runner: Box<dyn GuidanceRunner>, metrics: &Metrics
                 match state.waiting.pop_front() {
                     // Nobody waits for it, or it would come too late: skipped, not run.
                     Some(t) if t.reply.is_closed() || Instant::now() >= t.give_up => continue,
-                    Some(t) => break t,
+                    Some(t) => {
+                        state.running = true;
+                        break t;
+                    }
                     None => {
                         state = shared.wake.wait(state).unwrap_or_else(|e| e.into_inner());
                     }
                 }
             }
         };
-        shared.lock().running = true;
-        let started = Instant::now();
-        let result = catch_unwind(AssertUnwindSafe(|| runner.summarise(&task.frame)))
-            .unwrap_or_else(|_| Err(ItemError::Model("LaneNet panicked on the frame".into())));
-        let ms = started.elapsed().as_secs_f64() * 1e3;
-        {
-            let mut state = shared.lock();
-            state.running = false;
-            if result.is_ok() {
-                state.mean_ms = Some(match state.mean_ms {
-                    None => ms,
-                    Some(mean) => mean + MEAN_WEIGHT * (ms - mean),
-                });
-            }
-        }
+        let (result, ms) = run(runner.as_mut(), &task.frame);
+        finish(shared, result.is_ok(), ms);
         metrics.observe_stage("guidance_tier", ms);
-        let _ = task
-            .reply
-            .send(result.map(|summary| Guided { summary, ms }));
+        let _ = task.reply.send(result);
     }
 }
 
@@ -263,6 +297,10 @@ mod tests {
 
     impl Harness {
         fn new(open: bool, panic_on: Option<u32>) -> Self {
+            Self::with_warm_up(open, panic_on, None)
+        }
+
+        fn with_warm_up(open: bool, panic_on: Option<u32>, warm_up: Option<RgbImage>) -> Self {
             let gate = Arc::new((Mutex::new(open), Condvar::new()));
             let ran = Arc::new(AtomicUsize::new(0));
             let runner = Gated {
@@ -272,7 +310,7 @@ mod tests {
             };
             let metrics = Arc::new(Metrics::new(1));
             Harness {
-                tier: GuidanceTier::start(Box::new(runner), 1, metrics).unwrap(),
+                tier: GuidanceTier::start(Box::new(runner), 1, metrics, warm_up).unwrap(),
                 open: gate,
                 ran,
             }
@@ -308,6 +346,21 @@ mod tests {
         assert_eq!(got.summary, summary());
         assert!(h.tier.expected_ms().is_some());
         assert_eq!(h.ran.load(Ordering::SeqCst), 1);
+    }
+
+    #[test]
+    fn the_warm_up_teaches_the_mean_before_any_frame_and_takes_none_meanwhile() {
+        let h = Harness::with_warm_up(false, None, Some(warm_up_frame()));
+        assert!(h.tier.submit(frame(4), far()).is_none(), "the warm-up runs");
+        h.open();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while h.tier.expected_ms().is_none() {
+            assert!(Instant::now() < deadline, "the warm-up never ended");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert_eq!(h.ran.load(Ordering::SeqCst), 1);
+        let r = h.tier.submit(frame(4), far()).expect("a known, short mean");
+        assert!(r.blocking_recv().unwrap().is_ok());
     }
 
     #[test]

@@ -76,6 +76,7 @@ impl AppState {
                     runner.context("starting the guidance tier")?,
                     threads,
                     Arc::clone(&metrics),
+                    Some(guidance_tier::warm_up_frame()),
                 )?),
             },
         };
