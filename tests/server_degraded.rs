@@ -404,7 +404,11 @@ async fn the_guidance_tier_answers_guided_requests_the_model_cannot_in_time() {
         .as_str()
         .unwrap()
         .contains("no left line near the vehicle"));
-    assert_eq!(s.controls.tier_runs.load(Ordering::SeqCst), 2, "the warm-up and the frame");
+    assert_eq!(
+        s.controls.tier_runs.load(Ordering::SeqCst),
+        2,
+        "the warm-up and the frame"
+    );
 
     // Unguided, or asking for `always`: the CAN rule, and the tier never sees the frame.
     let mut unguided = body.clone();
@@ -475,4 +479,45 @@ async fn without_a_guidance_tier_the_can_rule_answers() {
         .await;
     expect_degraded(r, sample, "model_failure").await;
     assert!(s.get_json("/v1/model").await["guidance_tier"].is_null());
+}
+
+/// A guided request the model still holds when only the guidance tier's time is left before
+/// its deadline is given to the tier as well, and answered by the guidance rule (reason
+/// `late`) before the deadline; the model's batch then drops it. The tier here takes 1.5 s a
+/// frame (learnt from its warm-up), so the hedge starts about 3 s before the give-up and has
+/// 1.5 s to spare.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_late_model_is_stood_in_for_by_the_guidance_rule() {
+    let controls = Controls::default();
+    *controls.tier_summary.lock().unwrap() = Some(left_line_missing());
+    *controls.tier_delay.lock().unwrap() = Duration::from_millis(1500);
+    let s = TestServer::start_with(one_worker(), controls).await;
+    wait_until(|| {
+        s.server
+            .state
+            .guidance_tier
+            .as_ref()
+            .unwrap()
+            .expected_ms()
+            .is_some()
+    })
+    .await;
+    let sample = &samples(CLIP, 1)[0];
+    s.controls.drop_unwanted.store(true, Ordering::SeqCst);
+    s.controls.hold();
+    let mut body = json_body(sample, "late");
+    body["deadline_ms"] = json!(8000);
+    let r = s.post_json("/v1/predict", &body).await;
+    let answer: Value = r.json().await.unwrap();
+    assert_eq!(answer["answered_by"], "guidance_rule", "{answer}");
+    assert_eq!(answer["degraded_reason"], "late");
+    assert!(answer["timings_ms"]["total"].as_f64().unwrap() < 8000.0);
+    assert!(answer["timings_ms"]["guidance"].as_f64().unwrap() >= 1500.0);
+    assert_eq!(
+        s.controls.tier_runs.load(Ordering::SeqCst),
+        2,
+        "warm-up and the hedge"
+    );
+    wait_until(|| s.controls.items_dropped.load(Ordering::SeqCst) == 1).await;
+    s.controls.release();
 }

@@ -19,7 +19,8 @@
 # Both halves see a warm page cache (the shards are read once before either starts).
 #
 #   tools/fullsize-check.sh [--pack DIR] [--out DIR] [--python PY] [--dtype bf16|f32]
-#                           [--abandon-s S] [--skip-transformers]
+#                           [--abandon-s S] [--skip-transformers] [--degraded-only]
+# --degraded-only: steps a, c and f alone (no model answer is waited for: about a minute).
 # Build first: cargo build --release --locked --bin lkalert --bin make_random_pack
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -29,6 +30,7 @@ python=python3
 dtype=bf16
 abandon_s=20
 skip_transformers=
+degraded_only=
 data=../shared/data/openlka-failure-sample
 while (($#)); do
   case $1 in
@@ -38,6 +40,7 @@ while (($#)); do
     --dtype) dtype=$2; shift 2 ;;
     --abandon-s) abandon_s=$2; shift 2 ;;
     --skip-transformers) skip_transformers=1; shift ;;
+    --degraded-only) degraded_only=1; skip_transformers=1; shift ;;
     *) echo "fullsize-check: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -106,6 +109,7 @@ curl -s "$url/v1/model" | jq -c '.model | {dtype, bf16_kernels}'
 
 echo "a) default deadline, fresh server: $(predict a-default '') s $(summary a-default)"
 # While the model computes (b), the probes: their slowest answer sizes the probes' timeouts.
+if [[ -z $degraded_only ]]; then
 (while kill -0 "$server" 2>/dev/null; do
    curl -s -o /dev/null -w '%{time_total}\n' "$url/healthz"; sleep 1
  done > "$out/healthz-times.txt") 2>/dev/null &
@@ -113,9 +117,12 @@ prober=$!
 echo "b) long deadline, 32 tokens:       $(predict b-model 3600000) s $(summary b-model)"
 kill "$prober" 2>/dev/null || true; wait "$prober" 2>/dev/null || true
 echo "   /healthz while the model ran: $(sort -g "$out/healthz-times.txt" | awk '{a[NR]=$1} END {printf "%d probes, median %.4f s, slowest %.4f s", NR, a[int((NR+1)/2)], a[NR]}')"
+fi
 echo "c) default deadline again:         $(predict c-default '') s $(summary c-default)"
-echo "d) client leaves after $abandon_s s:      $(predict d-abandoned 3600000 --max-time "$abandon_s") s"
-echo "e) long deadline, right after:     $(predict e-model 3600000) s $(summary e-model)"
+if [[ -z $degraded_only ]]; then
+  echo "d) client leaves after $abandon_s s:      $(predict d-abandoned 3600000 --max-time "$abandon_s") s"
+  echo "e) long deadline, right after:     $(predict e-model 3600000) s $(summary e-model)"
+fi
 for i in $(seq -w 1 20); do
   echo "$(predict "f-$i" '') $(jq -r '.answered_by + " " + (.timings_ms.guidance | tostring)' "$out/f-$i.json" 2>/dev/null)"
 done > "$out/f-times.txt"

@@ -60,6 +60,8 @@ pub struct Controls {
     pub tier_summary: Mutex<Option<GuidanceSummary>>,
     /// Frames the guidance tier's runner ran.
     pub tier_runs: AtomicUsize,
+    /// Time the guidance tier's runner takes per frame.
+    pub tier_delay: Mutex<Duration>,
 }
 
 impl Controls {
@@ -114,6 +116,7 @@ pub struct TestGuidanceRunner {
 
 impl GuidanceRunner for TestGuidanceRunner {
     fn summarise(&mut self, _frame: &RgbImage) -> Result<GuidanceSummary, ItemError> {
+        std::thread::sleep(*self.controls.tier_delay.lock().unwrap());
         self.controls.tier_runs.fetch_add(1, Ordering::SeqCst);
         Ok(self.summary.clone())
     }

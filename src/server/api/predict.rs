@@ -476,21 +476,47 @@ pub(super) fn submit(
         let result = if mode == DegradedMode::WhenNeeded {
             // Give up on the model just before the deadline, leaving time to write the answer.
             let give_up = give_up_time(received, prepared.deadline);
-            tokio::select! {
-                answered = wait_for(&state, &mut receiver, deadline) => match answered {
-                    Ok(job) => Ok(Answer::Model(job)),
-                    // The model failed early, or no worker is left: the guidance tier may
-                    // still have time for the frame.
-                    Err(e) => match model_miss(&e) {
-                        Some(reason) => {
-                            Ok(rule_answer(&state, frame, &can, reason, give_up, received).await)
-                        }
-                        None => Err(e),
+            // A guided frame still unanswered when only the guidance tier's time (twice its
+            // mean, for its noise, and a little for the hand-over) is left before the give-up
+            // goes to the tier as well, so a late model is stood in for by the guidance rule
+            // rather than the CAN rule.
+            let hedge = frame.as_ref().and_then(|_| {
+                let tier_ms = state.guidance_tier.as_ref()?.expected_ms()?;
+                give_up.checked_sub(Duration::from_secs_f64((2.0 * tier_ms + 20.0) / 1e3))
+            });
+            let mut masks = None;
+            let model = wait_for(&state, &mut receiver, deadline);
+            tokio::pin!(model);
+            loop {
+                tokio::select! {
+                    answered = &mut model => break match answered {
+                        Ok(job) => Ok(Answer::Model(job)),
+                        // The model failed early, or no worker is left: the guidance tier may
+                        // still have time for the frame.
+                        Err(e) => match model_miss(&e) {
+                            Some(reason) => Ok(
+                                rule_answer(&state, frame, &can, reason, give_up, received).await,
+                            ),
+                            None => Err(e),
+                        },
                     },
-                },
-                // No time is left for LaneNet either.
-                () = tokio::time::sleep_until(give_up.into()) => {
-                    Ok(Answer::degraded(DegradedReason::Late, &can, waited()))
+                    () = sleep_until_some(hedge), if masks.is_none() && hedge.is_some() => {
+                        let tier = state.guidance_tier.as_ref().expect("a hedge needs the tier");
+                        let frame = frame.clone().expect("a hedge needs the frame");
+                        // `Some(None)`: the tier could not take it; the model may still answer.
+                        masks = Some(tier.submit(frame, give_up));
+                    }
+                    got = recv_some(&mut masks) => match got {
+                        Ok(Ok(guided)) => {
+                            break Ok(Answer::guided(DegradedReason::Late, &can, guided, waited()))
+                        }
+                        // The tier failed on it or stopped: the model or the CAN rule, then.
+                        _ => masks = Some(None),
+                    },
+                    // No time is left for LaneNet either.
+                    () = tokio::time::sleep_until(give_up.into()) => {
+                        break Ok(Answer::degraded(DegradedReason::Late, &can, waited()))
+                    }
                 }
             }
         } else {
@@ -512,6 +538,24 @@ pub(super) fn submit(
         Ok(Answered { answer, stream })
     };
     Ok((echo, answered))
+}
+
+/// Sleeps until `at`; forever when `None`.
+async fn sleep_until_some(at: Option<Instant>) {
+    match at {
+        Some(at) => tokio::time::sleep_until(at.into()).await,
+        None => std::future::pending().await,
+    }
+}
+
+/// The guidance tier's answer for a frame given to it; pending forever when none was.
+async fn recv_some(
+    masks: &mut Option<Option<oneshot::Receiver<crate::server::guidance_tier::GuidedResult>>>,
+) -> Result<crate::server::guidance_tier::GuidedResult, oneshot::error::RecvError> {
+    match masks {
+        Some(Some(receiver)) => receiver.await,
+        _ => std::future::pending().await,
+    }
 }
 
 /// Why the model's answer did not come, when a degraded one can stand in for it.
