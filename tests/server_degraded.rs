@@ -331,7 +331,7 @@ fn left_line_missing() -> lkalert::model::GuidanceSummary {
         lane_count: 1,
         clustered: true,
         coverage_left: 0.0,
-        coverage_right: 0.02,
+        coverage_right: 0.05,
         nearest_left_offset: None,
         nearest_right_offset: Some(0.2),
         mask_width: 512,

@@ -6,7 +6,7 @@
 //! | risk | from the masks | 0 at | 1 at |
 //! |---|---|---|---|
 //! | lane line missing | no lane on a side of the near half (`nearest_*_offset` absent) | — | 0.75 for one side, 1 for both |
-//! | faint line | lane pixels' share of that half (`coverage_*`), where a lane was found | 0.004 | 0.001 |
+//! | faint line | lane pixels' share of that half (`coverage_*`), where a lane was found | 0.02 | 0.005 |
 //! | close to a line | the nearest lane's distance from the centre column (`nearest_*_offset`), fraction of the width | 0.10 | 0.03 |
 //!
 //! As in the CAN rule, the probability is the largest risk, and the explanation names every
@@ -17,10 +17,14 @@
 //! Why these signals: the LKAlert paper's failure reasons are mostly about the lane lines
 //! (faded or missing markings, lines the system loses in curves, drifting towards a line),
 //! which the masks show and the CAN signals only hint at through openpilot's own lane-line
-//! confidence. The bounds are set on the OpenLKA sample's figures (the public LaneNet's own
-//! masks): on them a 512x256 mask's lane line covers 0.5–2 % of its half, a worn one a
-//! tenth of that, and in the lower half the ego lane's lines sit 0.15–0.3 of the width from
-//! the centre (`lkalert lanenet rules` reports how early each rule alerts on those clips).
+//! confidence. The bounds were chosen before the rule was first scored, from what the public
+//! LaneNet's masks of the OpenLKA sample show (`lkalert lanenet rules --frames-out`): where its
+//! post-process finds a lane on a side, that lane covers 4–8 % of its half of the 512x256 mask
+//! (10th to 90th percentile) and sits 0.24–0.48 of the width from the centre, so a found line
+//! covering under 2 % is thin, and one within a tenth of the width of the centre is under the
+//! vehicle. On about half of those frames the post-process (DBSCAN, `min_samples` 1000) finds
+//! no lane at all; the explanation then gives the share of the mask LaneNet marked, so a
+//! reader can tell an empty mask from scattered marks.
 
 use crate::can::risk::{self, ramp, Assessment, Risk};
 use crate::can::CanSnapshot;
@@ -31,7 +35,7 @@ use super::GuidanceSummary;
 pub const GUIDANCE_RULE: &str = "guidance rule: LaneNet masks and CAN signals";
 
 /// Coverage of a half at which a found line counts as faint (risk 0), and as all but gone (1).
-const FAINT_AT: (f64, f64) = (0.004, 0.001);
+const FAINT_AT: (f64, f64) = (0.02, 0.005);
 /// Distance of the nearest lane from the centre column, fraction of the width: risk 0, risk 1.
 const CLOSE_AT: (f64, f64) = (0.10, 0.03);
 
@@ -117,8 +121,8 @@ mod tests {
             lane_pixel_fraction: 0.02,
             lane_count: 2,
             clustered: true,
-            coverage_left: 0.012,
-            coverage_right: 0.015,
+            coverage_left: 0.05,
+            coverage_right: 0.06,
             nearest_left_offset: Some(0.22),
             nearest_right_offset: Some(0.2),
             mask_width: 512,
@@ -169,11 +173,11 @@ mod tests {
             ),
             (
                 GuidanceSummary {
-                    coverage_right: 0.0025,
+                    coverage_right: 0.0125,
                     ..base.clone()
                 },
                 0.5,
-                "the right line covers 0.25 % of its half",
+                "the right line covers 1.25 % of its half",
             ),
             (
                 GuidanceSummary {
