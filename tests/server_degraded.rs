@@ -492,16 +492,9 @@ async fn a_late_model_is_stood_in_for_by_the_guidance_rule() {
     *controls.tier_summary.lock().unwrap() = Some(left_line_missing());
     *controls.tier_delay.lock().unwrap() = Duration::from_millis(1500);
     let s = TestServer::start_with(one_worker(), controls).await;
-    wait_until(|| {
-        s.server
-            .state
-            .guidance_tier
-            .as_ref()
-            .unwrap()
-            .expected_ms()
-            .is_some()
-    })
-    .await;
+    // Learnt from the warm-up before the server started.
+    let tier = s.server.state.guidance_tier.as_ref().unwrap();
+    assert!(tier.expected_ms().unwrap() >= 1500.0);
     let sample = &samples(CLIP, 1)[0];
     s.controls.drop_unwanted.store(true, Ordering::SeqCst);
     s.controls.hold();

@@ -6,9 +6,9 @@
 //! LaneNet runs here on threads of its own, beside the model workers, with a short queue of
 //! its own. A frame is taken only when the work ahead of it, at the mean time LaneNet has
 //! taken so far, ends before the request gives up on it; else the CAN rule answers at once,
-//! without decoding the frame. The tier's thread first runs a blank frame to learn the mean
-//! (no request pays for that probe; while it runs, the CAN rule answers); without a mean it
-//! takes one frame at a time. A task whose requester left, or whose give-up time passed while
+//! without decoding the frame. The tier learns the mean on a blank frame as the server starts
+//! (no request pays for that probe); without a mean (its warm-up failed) it takes one frame
+//! at a time. A task whose requester left, or whose give-up time passed while
 //! it waited, is skipped, never run.
 
 use std::collections::VecDeque;
@@ -94,26 +94,31 @@ pub struct GuidanceTier {
 }
 
 impl GuidanceTier {
-    /// Starts the tier's thread around `runner` (which computes on `threads` threads); it
-    /// first runs `warm_up`, if given, to learn LaneNet's time.
+    /// Starts the tier's thread around `runner` (which computes on `threads` threads). With
+    /// `warm_up`, the runner first runs that frame here, before this returns, so the tier
+    /// knows LaneNet's time before the server takes its first request.
     pub fn start(
-        runner: Box<dyn GuidanceRunner>,
+        mut runner: Box<dyn GuidanceRunner>,
         threads: usize,
         metrics: Arc<Metrics>,
         warm_up: Option<RgbImage>,
     ) -> anyhow::Result<Self> {
         let shared = Arc::new(Shared {
-            state: Mutex::new(State {
-                running: warm_up.is_some(),
-                ..State::default()
-            }),
+            state: Mutex::new(State::default()),
             wake: Condvar::new(),
         });
+        if let Some(frame) = warm_up {
+            let (result, ms) = run(runner.as_mut(), &frame);
+            if let Err(e) = &result {
+                tracing::warn!(error = %e, "the guidance tier's warm-up failed");
+            }
+            finish(&shared, result.is_ok(), ms);
+        }
         let thread = std::thread::Builder::new()
             .name("lkalert-guidance-tier".into())
             .spawn({
                 let shared = Arc::clone(&shared);
-                move || serve(&shared, runner, &metrics, warm_up)
+                move || serve(&shared, runner, &metrics)
             })?;
         Ok(GuidanceTier {
             shared,
@@ -204,21 +209,8 @@ fn finish(shared: &Shared, ok: bool, ms: f64) {
     }
 }
 
-/// The tier's thread: the warm-up, then waiting frames in arrival order until the tier is
-/// dropped.
-fn serve(
-    shared: &Shared,
-    mut runner: Box<dyn GuidanceRunner>,
-    metrics: &Metrics,
-    warm_up: Option<RgbImage>,
-) {
-    if let Some(frame) = warm_up {
-        let (result, ms) = run(runner.as_mut(), &frame);
-        if let Err(e) = &result {
-            tracing::warn!(error = %e, "the guidance tier's warm-up failed");
-        }
-        finish(shared, result.is_ok(), ms);
-    }
+/// The tier's thread: waiting frames in arrival order until the tier is dropped.
+fn serve(shared: &Shared, mut runner: Box<dyn GuidanceRunner>, metrics: &Metrics) {
     loop {
         let task = {
             let mut state = shared.lock();
@@ -349,15 +341,12 @@ mod tests {
     }
 
     #[test]
-    fn the_warm_up_teaches_the_mean_before_any_frame_and_takes_none_meanwhile() {
-        let h = Harness::with_warm_up(false, None, Some(warm_up_frame()));
-        assert!(h.tier.submit(frame(4), far()).is_none(), "the warm-up runs");
-        h.open();
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while h.tier.expected_ms().is_none() {
-            assert!(Instant::now() < deadline, "the warm-up never ended");
-            std::thread::sleep(Duration::from_millis(1));
-        }
+    fn the_warm_up_teaches_the_mean_before_the_tier_takes_any_frame() {
+        let h = Harness::with_warm_up(true, None, Some(warm_up_frame()));
+        assert!(
+            h.tier.expected_ms().is_some(),
+            "learnt before start returned"
+        );
         assert_eq!(h.ran.load(Ordering::SeqCst), 1);
         let r = h.tier.submit(frame(4), far()).expect("a known, short mean");
         assert!(r.blocking_recv().unwrap().is_ok());
