@@ -21,7 +21,12 @@ fn the_tier_runner_reports_what_the_pipeline_lanenet_computes() {
         .unwrap()
         .unwrap()
         .into_lanenet();
-    let want = guidance_summary(&lanenet.run_batch(&[frame]).unwrap()[0]);
+    // On a pool of one thread as the runner's, so every sum is made in the same order.
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let want = one.install(|| guidance_summary(&lanenet.run_batch(&[frame]).unwrap()[0]));
     assert_eq!(got, want);
     assert_eq!((got.mask_width, got.mask_height), (512, 256));
 }

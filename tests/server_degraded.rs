@@ -433,6 +433,22 @@ async fn the_guidance_tier_answers_guided_requests_the_model_cannot_in_time() {
     )
     .await;
 
+    // A batch call the queue cannot take: each item through the tier as a single request,
+    // a bad item's error naming its place in the call.
+    let mut bad = body.clone();
+    bad["frame"] = json!("bm90IGFuIGltYWdl");
+    let r = s
+        .post_json("/v1/predict/batch", &json!({"items": [body.clone(), bad]}))
+        .await;
+    let batch: Value = r.json().await.unwrap();
+    let results = batch["results"].as_array().unwrap();
+    assert_eq!(
+        results[0]["prediction"]["answered_by"], "guidance_rule",
+        "{batch}"
+    );
+    assert_eq!(results[1]["status"], 422, "{batch}");
+    assert_eq!(results[1]["error"]["field"], "items[1].frame", "{batch}");
+
     let model = s.get_json("/v1/model").await;
     assert_eq!(model["guidance_tier"]["threads"], 1, "{model}");
     assert!(model["guidance_tier"]["expected_ms"].as_f64().unwrap() >= 0.0);
@@ -458,11 +474,11 @@ async fn the_guidance_tier_answers_guided_requests_the_model_cannot_in_time() {
     );
     let text = s.metrics().await;
     for (series, n) in [
-        ("lkalert_answers_total{path=\"guidance_rule\"}", 2.0),
+        ("lkalert_answers_total{path=\"guidance_rule\"}", 3.0),
         ("lkalert_answers_total{path=\"can_rule\"}", 2.0),
         (
             "lkalert_stage_duration_seconds_count{stage=\"guidance_tier\"}",
-            2.0,
+            3.0,
         ),
     ] {
         assert_eq!(metric(&text, series), n, "{series}");

@@ -239,6 +239,12 @@ async fn real_frames_through_the_embedded_default_pack() {
         .unwrap();
     assert_eq!(model["model"]["untrained"], true, "{model}");
     assert_eq!(model["model"]["guided"], true, "{model}");
+    // Its LaneNet is random: the guidance tier stays off unless asked for (`auto`).
+    assert!(model["model"]["guidance"]
+        .as_str()
+        .unwrap()
+        .starts_with("random:"));
+    assert!(model["guidance_tier"].is_null(), "{model}");
     assert!(model["model"]["backbone"]
         .as_str()
         .unwrap()

@@ -97,7 +97,9 @@ summary() {
 }
 
 start=$(date +%s.%N)
-"$bin" serve --bind "127.0.0.1:$port" --model-pack "$pack" --max-deadline-ms 3600000 >"$out/serve.log" 2>&1 &
+# The tier runs although the pack's LaneNet is random (its default, auto, would leave it off):
+# LaneNet's time does not depend on its weights.
+"$bin" serve --bind "127.0.0.1:$port" --model-pack "$pack" --max-deadline-ms 3600000 --guidance-tier-threads 1 >"$out/serve.log" 2>&1 &
 server=$!
 until curl -fs "$url/readyz" >/dev/null 2>&1; do
   kill -0 "$server" 2>/dev/null || { cat "$out/serve.log" >&2; exit 1; }

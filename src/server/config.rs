@@ -60,9 +60,8 @@ pub struct ServerConfig {
     /// When a request that does not say may be answered by the CAN rule instead of the model.
     pub degraded: crate::server::degraded::DegradedMode,
     /// Threads of the guidance tier: LaneNet alone, answering a degraded guided request from
-    /// its masks and the CAN signals when the masks can be had in time (`guidance_tier`); 0
-    /// turns the tier off (degraded answers are the CAN rule's alone).
-    pub guidance_tier_threads: usize,
+    /// its masks and the CAN signals when the masks can be had in time (`guidance_tier`).
+    pub guidance_tier_threads: TierThreads,
     /// A vehicle's answers are averaged over this many ms of its frames (unless the pack says).
     pub smoothing_window_ms: u64,
     /// A vehicle's alert turns off this far below where it turns on (unless the pack says).
@@ -77,6 +76,55 @@ pub struct ServerConfig {
     /// name), so a client behind a balancer can tell which replica answered.
     pub replica_id: Option<String>,
     pub log_json: bool,
+}
+
+/// Threads of the guidance tier (`--guidance-tier-threads`): `auto` or a number.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TierThreads {
+    /// One thread, or none when the pack's LaneNet is random (its masks would only mislead).
+    #[default]
+    Auto,
+    /// This many (0: off).
+    Count(usize),
+}
+
+impl TierThreads {
+    /// The threads to start for a pack whose LaneNet is (or is not) random.
+    pub fn resolve(self, random_lanenet: bool) -> usize {
+        match self {
+            TierThreads::Auto => usize::from(!random_lanenet),
+            TierThreads::Count(n) => n,
+        }
+    }
+}
+
+impl std::str::FromStr for TierThreads {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "auto" => Ok(TierThreads::Auto),
+            n => n
+                .parse()
+                .map(TierThreads::Count)
+                .map_err(|_| format!("{s:?}: expected `auto` or a number of threads (0: off)")),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for TierThreads {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Count(usize),
+            Word(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Count(n) => Ok(TierThreads::Count(n)),
+            Raw::Word(w) => w.parse().map_err(serde::de::Error::custom),
+        }
+    }
 }
 
 /// The default latency factor: accepted answers within about twice an idle service's time
@@ -110,7 +158,7 @@ impl Default for ServerConfig {
             retry_after_s: 1,
             max_latency_factor: DEFAULT_MAX_LATENCY_FACTOR,
             degraded: Default::default(),
-            guidance_tier_threads: 1,
+            guidance_tier_threads: TierThreads::Auto,
             smoothing_window_ms: (crate::model::smoothing::DEFAULT_WINDOW_S * 1000.0) as u64,
             alert_off_margin: crate::model::smoothing::DEFAULT_OFF_MARGIN,
             max_vehicles: 100_000,
@@ -310,9 +358,11 @@ pub struct ConfigArgs {
     #[arg(long, env = "LKALERT_DEGRADED", value_enum)]
     pub degraded: Option<crate::server::degraded::DegradedMode>,
     /// Threads of the guidance tier, which answers degraded guided requests from LaneNet's
-    /// masks and the CAN signals when the masks can be had in time (0: off; default 1).
+    /// masks and the CAN signals when the masks can be had in time: a number (0: off), or
+    /// `auto` (the default: 1, or off when the pack's LaneNet is random, whose masks mean
+    /// nothing).
     #[arg(long, env = "LKALERT_GUIDANCE_TIER_THREADS")]
-    pub guidance_tier_threads: Option<usize>,
+    pub guidance_tier_threads: Option<TierThreads>,
     /// Milliseconds of a vehicle's frames its smoothed probability averages (unless the pack says).
     #[arg(long, env = "LKALERT_SMOOTHING_WINDOW_MS")]
     pub smoothing_window_ms: Option<u64>,
@@ -421,6 +471,21 @@ mod tests {
         let err = format!("{:#}", cli.args.resolve().unwrap_err());
         assert!(err.contains("wrokers"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_guidance_tier_threads_are_auto_or_a_number() {
+        let cli = Cli::parse_from(["x", "--guidance-tier-threads", "auto"]);
+        let auto = cli.args.resolve().unwrap().guidance_tier_threads;
+        assert_eq!((auto.resolve(false), auto.resolve(true)), (1, 0));
+        let cli = Cli::parse_from(["x", "--guidance-tier-threads", "2"]);
+        let two = cli.args.resolve().unwrap().guidance_tier_threads;
+        assert_eq!((two.resolve(false), two.resolve(true)), (2, 2));
+        assert!(Cli::try_parse_from(["x", "--guidance-tier-threads", "many"]).is_err());
+        let file: ServerConfig = toml::from_str("guidance_tier_threads = 0").unwrap();
+        assert_eq!(file.guidance_tier_threads, TierThreads::Count(0));
+        let file: ServerConfig = toml::from_str("guidance_tier_threads = \"auto\"").unwrap();
+        assert_eq!(file.guidance_tier_threads, TierThreads::Auto);
     }
 
     #[test]

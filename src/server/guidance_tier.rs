@@ -49,6 +49,8 @@ struct Task {
 struct State {
     waiting: VecDeque<Task>,
     running: bool,
+    /// Places held by requests still decoding their frame ([`TierPlace`]).
+    reserved: usize,
     /// Mean LaneNet time per frame, ms; `None` before the first run.
     mean_ms: Option<f64>,
     closed: bool,
@@ -57,7 +59,7 @@ struct State {
 impl State {
     /// Whether a frame queued now would be done by `give_up`, and there is room for it.
     fn can_take(&self, now: Instant, give_up: Instant) -> bool {
-        let ahead = self.waiting.len() + usize::from(self.running);
+        let ahead = self.waiting.len() + usize::from(self.running) + self.reserved;
         if self.closed || ahead >= QUEUE_CAPACITY {
             return false;
         }
@@ -127,10 +129,20 @@ impl GuidanceTier {
         })
     }
 
-    /// Whether a frame given now would be done by `give_up` (asked before its frame is
-    /// decoded; [`Self::submit`] decides again).
-    pub fn can_take(&self, give_up: Instant) -> bool {
-        self.shared.lock().can_take(Instant::now(), give_up)
+    /// A place for a frame due by `give_up`, taken before the frame is decoded (so a burst
+    /// of requests cannot all decode frames the tier will not take); `None` when it could not
+    /// be done in time.
+    pub fn reserve(&self, give_up: Instant) -> Option<TierPlace> {
+        let mut state = self.shared.lock();
+        if !state.can_take(Instant::now(), give_up) {
+            return None;
+        }
+        state.reserved += 1;
+        Some(TierPlace {
+            shared: Arc::clone(&self.shared),
+            give_up,
+            held: true,
+        })
     }
 
     /// Queues `frame` when it can be done by `give_up`; the receiver gets its numbers.
@@ -140,19 +152,7 @@ impl GuidanceTier {
         frame: Arc<RgbImage>,
         give_up: Instant,
     ) -> Option<oneshot::Receiver<GuidedResult>> {
-        let mut state = self.shared.lock();
-        if !state.can_take(Instant::now(), give_up) {
-            return None;
-        }
-        let (reply, answer) = oneshot::channel();
-        state.waiting.push_back(Task {
-            frame,
-            give_up,
-            reply,
-        });
-        drop(state);
-        self.shared.wake.notify_one();
-        Some(answer)
+        Some(self.reserve(give_up)?.submit(frame))
     }
 
     /// LaneNet's mean time per frame so far, ms (`None` before its first run).
@@ -162,6 +162,43 @@ impl GuidanceTier {
 
     pub fn threads(&self) -> usize {
         self.threads
+    }
+}
+
+/// A place in the tier's queue, held while the request decodes its frame; dropped unused, it
+/// is freed.
+pub struct TierPlace {
+    shared: Arc<Shared>,
+    give_up: Instant,
+    held: bool,
+}
+
+impl TierPlace {
+    /// Queues the frame in this place; the receiver gets its numbers (or closes, when the
+    /// tier stopped meanwhile).
+    pub fn submit(mut self, frame: Arc<RgbImage>) -> oneshot::Receiver<GuidedResult> {
+        let (reply, answer) = oneshot::channel();
+        let mut state = self.shared.lock();
+        state.reserved -= 1;
+        self.held = false;
+        if !state.closed {
+            state.waiting.push_back(Task {
+                frame,
+                give_up: self.give_up,
+                reply,
+            });
+        }
+        drop(state);
+        self.shared.wake.notify_one();
+        answer
+    }
+}
+
+impl Drop for TierPlace {
+    fn drop(&mut self) {
+        if self.held {
+            self.shared.lock().reserved -= 1;
+        }
     }
 }
 
@@ -182,10 +219,12 @@ impl Drop for GuidanceTier {
     }
 }
 
-/// The frame the tier learns LaneNet's time on before any request: blank, at LaneNet's input
-/// size (the network's time does not depend on what the frame shows).
+/// The frame the tier learns LaneNet's time on before any request: blank, at a common
+/// dash-cam size, so the resize to LaneNet's input is counted (the network's time does not
+/// depend on what the frame shows; the post-process's DBSCAN, a few ms on a lane image, is not
+/// counted until real frames come).
 pub fn warm_up_frame() -> RgbImage {
-    RgbImage::new(512, 256)
+    RgbImage::new(1280, 720)
 }
 
 /// Runs `runner` on `frame`, a panic becoming the frame's error; returns its time too, ms.
@@ -364,8 +403,8 @@ mod tests {
         // Now the mean is known (microseconds): a give-up time already past is refused, a
         // far one taken.
         assert!(h.tier.submit(frame(4), Instant::now()).is_none());
-        assert!(!h.tier.can_take(Instant::now()));
-        assert!(h.tier.can_take(far()));
+        assert!(h.tier.reserve(Instant::now()).is_none());
+        assert!(h.tier.reserve(far()).is_some());
         // A mean of a minute refuses a give-up time a second away.
         h.tier.shared.lock().mean_ms = Some(60_000.0);
         assert!(h
@@ -390,6 +429,22 @@ mod tests {
         for r in taken {
             assert!(r.blocking_recv().unwrap().is_ok());
         }
+    }
+
+    #[test]
+    fn a_place_held_while_decoding_counts_ahead_and_is_freed_when_dropped() {
+        let h = Harness::new(true, None);
+        h.tier.shared.lock().mean_ms = Some(1000.0);
+        let soon = || Instant::now() + Duration::from_millis(1500);
+        let place = h.tier.reserve(soon()).expect("one second of work fits");
+        assert!(
+            h.tier.reserve(soon()).is_none(),
+            "a second would end after 2 s"
+        );
+        drop(place);
+        let place = h.tier.reserve(soon()).expect("the place was freed");
+        assert!(place.submit(frame(4)).blocking_recv().unwrap().is_ok());
+        assert_eq!(h.tier.shared.lock().reserved, 0);
     }
 
     #[test]

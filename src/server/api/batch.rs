@@ -316,7 +316,7 @@ async fn predict_many(
             }
             Plan::Degrade(reason) => {
                 let raw = raw.expect("a degraded item keeps its raw fields");
-                degrade_item(state, raw, reason, received).map_err(|e| e.in_item(i))
+                degrade_item(state, raw, i, reason, received)
             }
         });
     }
@@ -343,14 +343,16 @@ async fn predict_many(
 fn degrade_item(
     state: &Arc<AppState>,
     raw: RawItem,
+    index: usize,
     reason: DegradedReason,
     received: Instant,
 ) -> Result<(uuid::Uuid, Pending), ApiError> {
     let rid = uuid::Uuid::new_v4();
     let state = Arc::clone(state);
     let answered = async move {
-        let (echo, answered, decode_ms) =
-            degrade_unqueued(&state, raw, rid, reason, received).await?;
+        let (echo, answered, decode_ms) = degrade_unqueued(&state, raw, rid, reason, received, ())
+            .await
+            .map_err(|e| e.in_item(index))?;
         Ok(respond(&state, echo, answered, decode_ms, received))
     };
     Ok((rid, Box::pin(answered)))

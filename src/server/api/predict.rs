@@ -171,8 +171,7 @@ async fn predict_one(
         Ok(slot) => slot,
         Err(reason) => {
             let (echo, answered, decode_ms) =
-                degrade_unqueued(state, raw, id.0, reason, received).await?;
-            drop(body);
+                degrade_unqueued(state, raw, id.0, reason, received, body).await?;
             return Ok(respond(state, echo, answered, decode_ms, received));
         }
     };
@@ -335,12 +334,16 @@ fn give_up_time(received: Instant, budget: Duration) -> Instant {
     (received + budget).checked_sub(margin).unwrap_or(received)
 }
 
+type Masks = oneshot::Receiver<crate::server::guidance_tier::GuidedResult>;
+
 /// A rule's answer for a frame the model will not answer: the guidance rule's when the
-/// guidance tier has the frame's masks by `give_up`, else the CAN rule's (at once when the
-/// tier cannot take the frame, or `frame` is `None`: the request is unguided).
+/// guidance tier has the frame's masks by `give_up` (`pending`, when the tier has the frame
+/// already; else the frame is given to it now, if it can take it), else the CAN rule's (at
+/// once when the tier cannot take the frame, or `frame` is `None`: the request is unguided).
 async fn rule_answer(
     state: &AppState,
     frame: Option<Arc<image::RgbImage>>,
+    pending: Option<Masks>,
     can: &CanSnapshot,
     reason: DegradedReason,
     give_up: Instant,
@@ -348,15 +351,18 @@ async fn rule_answer(
 ) -> Answer {
     let waited = || ms_between(received, Instant::now());
     let tier = state.guidance_tier.as_ref();
-    if let Some(masks) = frame
-        .zip(tier)
-        .and_then(|(f, tier)| tier.submit(f, give_up))
-    {
+    let masks = pending.or_else(|| {
+        frame
+            .zip(tier)
+            .and_then(|(f, tier)| tier.submit(f, give_up))
+    });
+    if let Some(masks) = masks {
         tokio::select! {
             got = masks => match got {
                 Ok(Ok(guided)) => return Answer::guided(reason, can, guided, waited()),
                 Ok(Err(e)) => tracing::warn!(error = %e, "the guidance tier failed on a frame"),
-                // The tier stopped (shutdown) before it ran the frame.
+                // The tier skipped the frame (its give-up time passed while it waited) or
+                // stopped (shutdown) before it ran it.
                 Err(_) => {}
             },
             // Dropping the receiver tells the tier nobody waits for the frame any more.
@@ -367,15 +373,17 @@ async fn rule_answer(
 }
 
 /// A degraded answer for a request that was never queued (refused by the engine, or asking
-/// for `always`): the guidance rule's when the request is guided and the guidance tier can
-/// have its masks in time (only then is its frame decoded), else the CAN rule's now. The
-/// frame counts in its vehicle's stream either way. Returns the time spent decoding, ms.
-pub(super) async fn degrade_unqueued(
+/// for `always`): the guidance rule's when the request is guided and the guidance tier has a
+/// place for it in time (only then is its frame decoded, and `body`, the request body's
+/// permit, is released once it is), else the CAN rule's now. The frame counts in its
+/// vehicle's stream either way. Returns the time spent decoding, ms.
+pub(super) async fn degrade_unqueued<B>(
     state: &Arc<AppState>,
     raw: RawItem,
     request_id: uuid::Uuid,
     reason: DegradedReason,
     received: Instant,
+    body: B,
 ) -> Result<(Echo, Answered, f64), ApiError> {
     let (budget, options) = state.validator.check_fields(&raw)?;
     let give_up = give_up_time(received, budget);
@@ -384,28 +392,35 @@ pub(super) async fn degrade_unqueued(
         vehicle_id: raw.vehicle_id.clone(),
         timestamp: raw.timestamp,
     };
-    // `always` asks for an answer at once, which the tier's tenth of a second is not.
-    let tier_may_take = reason != DegradedReason::Asked
-        && options.guided
-        && (state.guidance_tier.as_ref()).is_some_and(|t| t.can_take(give_up));
-    if !tier_may_take {
+    // `always` asks for an answer at once, which the tier's few tenths of a second are not.
+    let place = (reason != DegradedReason::Asked && options.guided)
+        .then(|| state.guidance_tier.as_ref()?.reserve(give_up))
+        .flatten();
+    let Some(place) = place else {
         state.validator.check(&raw)?;
+        drop(body);
         let answered = degrade_now(state, &echo, &raw.can, reason, 0.0)?;
         return Ok((echo, answered, 0.0));
-    }
+    };
     let decode_started = Instant::now();
     let prepared = prepare_blocking(state, vec![(raw, request_id)])
         .await?
         .remove(0)?;
+    drop(body);
     let decode_ms = ms_between(decode_started, Instant::now());
+    // Entered as a frame answered at once would be: a newer frame of the vehicle arriving
+    // while LaneNet runs does not supersede this one (there is nothing queued to withdraw);
+    // both are answered, and the stream takes each by its timestamp.
     let ticket = match echo.stream_frame() {
         None => None,
         Some(frame) => Some(state.streams.enter(frame, &state.engine, |_, _| ())?.1),
     };
     let item = prepared.item;
+    let masks = place.submit(Arc::clone(&item.frame));
     let answer = rule_answer(
         state,
-        Some(item.frame),
+        None,
+        Some(masks),
         &item.can,
         reason,
         give_up,
@@ -484,39 +499,52 @@ pub(super) fn submit(
                 let tier_ms = state.guidance_tier.as_ref()?.expected_ms()?;
                 give_up.checked_sub(Duration::from_secs_f64((2.0 * tier_ms + 20.0) / 1e3))
             });
-            let mut masks = None;
+            // The tier's frame: `None` not given, `Some(None)` refused or failed, `Some(Some)`
+            // being computed; its numbers, once they came.
+            let mut masks: Option<Option<Masks>> = None;
+            let mut ready = None;
             let model = wait_for(&state, &mut receiver, deadline);
             tokio::pin!(model);
             loop {
                 tokio::select! {
                     answered = &mut model => break match answered {
                         Ok(job) => Ok(Answer::Model(job)),
-                        // The model failed early, or no worker is left: the guidance tier may
-                        // still have time for the frame.
+                        // The model failed early, or no worker is left: the masks, if they
+                        // came; else the guidance tier may still have time for the frame.
                         Err(e) => match model_miss(&e) {
-                            Some(reason) => Ok(
-                                rule_answer(&state, frame, &can, reason, give_up, received).await,
-                            ),
+                            Some(reason) => Ok(match ready.take() {
+                                Some(g) => Answer::guided(reason, &can, g, waited()),
+                                None => {
+                                    let pending = masks.flatten();
+                                    rule_answer(&state, frame, pending, &can, reason, give_up, received)
+                                        .await
+                                }
+                            }),
                             None => Err(e),
                         },
                     },
                     () = sleep_until_some(hedge), if masks.is_none() && hedge.is_some() => {
                         let tier = state.guidance_tier.as_ref().expect("a hedge needs the tier");
                         let frame = frame.clone().expect("a hedge needs the frame");
-                        // `Some(None)`: the tier could not take it; the model may still answer.
                         masks = Some(tier.submit(frame, give_up));
                     }
-                    got = recv_some(&mut masks) => match got {
-                        Ok(Ok(guided)) => {
-                            break Ok(Answer::guided(DegradedReason::Late, &can, guided, waited()))
+                    // Kept, not answered: the model may still answer before the give-up.
+                    got = recv_some(&mut masks) => {
+                        masks = Some(None);
+                        match got {
+                            Ok(Ok(guided)) => ready = Some(guided),
+                            Ok(Err(e)) => {
+                                tracing::warn!(error = %e, "the guidance tier failed on a frame")
+                            }
+                            Err(_) => {}
                         }
-                        // The tier failed on it or stopped: the model or the CAN rule, then.
-                        _ => masks = Some(None),
-                    },
-                    // No time is left for LaneNet either.
-                    () = tokio::time::sleep_until(give_up.into()) => {
-                        break Ok(Answer::degraded(DegradedReason::Late, &can, waited()))
                     }
+                    // The model did not answer in time: the masks if they came, else the CAN
+                    // rule (no time is left for LaneNet).
+                    () = tokio::time::sleep_until(give_up.into()) => break Ok(match ready.take() {
+                        Some(g) => Answer::guided(DegradedReason::Late, &can, g, waited()),
+                        None => Answer::degraded(DegradedReason::Late, &can, waited()),
+                    }),
                 }
             }
         } else {
@@ -550,7 +578,7 @@ async fn sleep_until_some(at: Option<Instant>) {
 
 /// The guidance tier's answer for a frame given to it; pending forever when none was.
 async fn recv_some(
-    masks: &mut Option<Option<oneshot::Receiver<crate::server::guidance_tier::GuidedResult>>>,
+    masks: &mut Option<Option<Masks>>,
 ) -> Result<crate::server::guidance_tier::GuidedResult, oneshot::error::RecvError> {
     match masks {
         Some(Some(receiver)) => receiver.await,
@@ -659,7 +687,8 @@ pub(super) fn respond(
         }
     };
     state.metrics.model_answered(job.output.alert);
-    // Only frames that were decoded: a degraded answer's frame never is.
+    // Only frames that were decoded: a CAN rule's answer's frame never is (the guidance
+    // rule's frames are counted above).
     state.metrics.observe_stage("decode", decode_ms);
     let out = job.output;
     let b64 =

@@ -324,8 +324,9 @@ pub struct GuidanceTierReport {
     pub threads: usize,
     /// Frames waiting or running at most.
     pub queue_capacity: usize,
-    /// LaneNet's mean time per frame so far, ms; null before its first frame. A frame is
-    /// taken only when the frames ahead of it and it, at this mean, end before its deadline.
+    /// LaneNet's mean time per frame so far, ms (learnt first on a blank frame as the server
+    /// starts). A frame is taken only when the frames ahead of it and it, at this mean, end
+    /// before the request gives up on them, just before its deadline.
     pub expected_ms: Option<f64>,
 }
 
