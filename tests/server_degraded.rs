@@ -64,7 +64,16 @@ type Status = tokio::task::JoinHandle<u16>;
 /// holds the worker on one request with two more queued: 1.2 s of work ahead of the next.
 /// Returns the running request and the queued ones.
 async fn busy_for_1200_ms(s: &Arc<TestServer>, sample: &Sample) -> (Status, [Status; 2]) {
-    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(400);
+    busy_for_three_batches(s, sample, Duration::from_millis(400)).await
+}
+
+/// [`busy_for_1200_ms`] with batches of `batch`: three of them ahead of the next request.
+async fn busy_for_three_batches(
+    s: &Arc<TestServer>,
+    sample: &Sample,
+    batch: Duration,
+) -> (Status, [Status; 2]) {
+    *s.controls.batch_delay.lock().unwrap() = batch;
     let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
     assert_eq!(r.status(), 200);
     let warm: Value = r.json().await.unwrap();
@@ -183,6 +192,9 @@ async fn a_model_failure_is_answered_degraded_instead_of_500() {
         .post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE))
         .await;
     expect_degraded(r, sample, "model_failure").await;
+    // The CAN rule's, since this factory has no guidance tier (`the_guidance_tier_answers_…`
+    // has one).
+    assert!(s.get_json("/v1/model").await["guidance_tier"].is_null());
     // The next request is the model's again.
     let r = s
         .post_json("/v1/predict", &json_body(sample, "after"))
@@ -361,21 +373,9 @@ async fn the_guidance_tier_answers_guided_requests_the_model_cannot_in_time() {
         can,
     };
     assert_eq!(assess(&sample.can).probability, 0.0);
-    // Teach the engine a batch takes 2 s, then hold the worker with two more queued: 6 s of
-    // work ahead of a request due in 4 s, which leaves the tier far more than it needs.
-    *s.controls.batch_delay.lock().unwrap() = Duration::from_millis(2000);
-    let r = s.post_json("/v1/predict", &json_body(sample, "warm")).await;
-    assert_eq!(r.status(), 200);
-    s.controls.hold();
-    let send = |vehicle: &str| {
-        let s = Arc::clone(&s);
-        let body = json_body(sample, vehicle);
-        tokio::spawn(async move { s.post_json("/v1/predict", &body).await.status().as_u16() })
-    };
-    let running = send("running");
-    s.controls.wait_batches_started(2).await;
-    let queued = [send("queued-1"), send("queued-2")];
-    wait_until(|| s.server.state.engine.queue_occupancy() == 2).await;
+    // Batches of 2 s, one running and two queued: 6 s of work ahead of a request due in 4 s,
+    // which leaves the tier far more than it needs.
+    let (running, queued) = busy_for_three_batches(&s, sample, Duration::from_millis(2000)).await;
 
     let mut body = json_body(sample, "overloaded");
     body["deadline_ms"] = json!(4000);
@@ -483,18 +483,6 @@ async fn the_guidance_tier_answers_guided_requests_the_model_cannot_in_time() {
     ] {
         assert_eq!(metric(&text, series), n, "{series}");
     }
-}
-
-/// Without a tier (the factory has no LaneNet runner), the same request gets the CAN rule.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn without_a_guidance_tier_the_can_rule_answers() {
-    let s = TestServer::start(one_worker()).await;
-    let sample = &samples(CLIP, 1)[0];
-    let r = s
-        .post_json("/v1/predict", &json_body(sample, PANIC_VEHICLE))
-        .await;
-    expect_degraded(r, sample, "model_failure").await;
-    assert!(s.get_json("/v1/model").await["guidance_tier"].is_null());
 }
 
 /// A guided request the model still holds when only the guidance tier's time is left before

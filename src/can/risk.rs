@@ -111,20 +111,26 @@ pub fn risks(can: &CanSnapshot) -> Vec<Risk> {
     risks
 }
 
+/// A snapshot no rule finds a risk in (for tests of the rules).
+#[cfg(test)]
+pub(crate) fn calm_snapshot() -> CanSnapshot {
+    CanSnapshot {
+        vEgo: 20.0,
+        op_lane_left_prob: 0.95,
+        op_lane_right_prob: 0.9,
+        op_curvature_desired: 0.0005,
+        LKA_error: Some(0.05),
+        latOutput: Some(0.1),
+        ..CanSnapshot::example()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn calm() -> CanSnapshot {
-        CanSnapshot {
-            vEgo: 20.0,
-            op_lane_left_prob: 0.95,
-            op_lane_right_prob: 0.9,
-            op_curvature_desired: 0.0005,
-            LKA_error: Some(0.05),
-            latOutput: Some(0.1),
-            ..CanSnapshot::example()
-        }
+        calm_snapshot()
     }
 
     #[test]

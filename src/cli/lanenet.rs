@@ -618,7 +618,7 @@ fn rules(args: RulesArgs) -> Result<()> {
             let share = |keep: fn(&RuleFrame) -> bool| {
                 let kept: Vec<&&RuleFrame> = frames.iter().filter(|r| keep(r)).collect();
                 let alerted = kept.iter().filter(|r| p(r) >= args.threshold).count();
-                (kept.len() > 0).then(|| alerted as f64 / kept.len() as f64)
+                (!kept.is_empty()).then(|| alerted as f64 / kept.len() as f64)
             };
             json!({
                 "clips_alerted_by_first_failure": leads.iter().filter(|&&l| l >= 0.0).count(),

@@ -128,16 +128,7 @@ mod tests {
             mask_width: 512,
             mask_height: 256,
         };
-        let can = CanSnapshot {
-            vEgo: 20.0,
-            op_lane_left_prob: 0.95,
-            op_lane_right_prob: 0.9,
-            op_curvature_desired: 0.0005,
-            LKA_error: Some(0.05),
-            latOutput: Some(0.1),
-            ..CanSnapshot::example()
-        };
-        (summary, can)
+        (summary, crate::can::risk::calm_snapshot())
     }
 
     #[test]
