@@ -2,10 +2,12 @@
 //! `model.safetensors.index.json`), both tensor-name conventions, shape checks that name the
 //! tensor, and LoRA deltas merged in as the decoder weights are read.
 //!
-//! Each tensor is copied out of the mapping once, into the model's own buffers, and its pages of
-//! the mapping are then released (`MADV_DONTNEED`): otherwise a mapped page stays resident until
-//! the whole checkpoint is unmapped, and loading a model peaks at twice its size (a 3B bf16
-//! checkpoint: 15 GB instead of 7.5).
+//! Each float tensor is read once with `pread`, straight into the model's own buffer: the
+//! kernel copies from the page cache, where reading through the mapping costs a page fault per
+//! few KiB, and no mapped page becomes resident (a mapped page stays so until the whole
+//! checkpoint is unmapped, and loading a model would peak at twice its size: a 3B bf16
+//! checkpoint 15 GB instead of 7.5). Other dtypes are copied out of the mapping, whose pages
+//! are then released (`MADV_DONTNEED`). The mapping serves the headers.
 
 use std::collections::{BTreeSet, HashMap, HashSet};
 use std::fs::File;
@@ -57,6 +59,8 @@ impl NameLayout {
 /// The mapped safetensors files and where each tensor lies in them.
 struct MappedFiles {
     maps: Vec<Mmap>,
+    /// The same files, for `pread`.
+    handles: Vec<File>,
     /// Tensor name → (file, its entry in the header, where the file's data starts).
     index: HashMap<String, (usize, TensorInfo, usize)>,
 }
@@ -65,6 +69,7 @@ impl MappedFiles {
     /// Maps every file and reads its header.
     fn open(paths: &[PathBuf]) -> Result<Self> {
         let mut maps = Vec::with_capacity(paths.len());
+        let mut handles = Vec::with_capacity(paths.len());
         let mut index = HashMap::new();
         for (i, path) in paths.iter().enumerate() {
             let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
@@ -88,8 +93,13 @@ impl MappedFiles {
                 }
             }
             maps.push(map);
+            handles.push(file);
         }
-        Ok(Self { maps, index })
+        Ok(Self {
+            maps,
+            handles,
+            index,
+        })
     }
 
     fn names(&self) -> HashSet<String> {
@@ -102,8 +112,8 @@ impl MappedFiles {
             .map(|(_, info, _)| info.shape.as_slice())
     }
 
-    /// A copy of tensor `name` on the CPU, in its stored dtype; the mapping's pages that hold
-    /// only this tensor are released afterwards.
+    /// A copy of tensor `name` on the CPU, in its stored dtype: read from the file (floats),
+    /// or copied from the mapping, whose pages that hold only this tensor are released after.
     fn take(&self, name: &str) -> Result<Tensor> {
         let (file, info, data_start) = self
             .index
@@ -114,6 +124,11 @@ impl MappedFiles {
             data_start + info.data_offsets.0,
             data_start + info.data_offsets.1,
         );
+        if let Some(tensor) = read_floats(&self.handles[*file], info, start, end)
+            .with_context(|| format!("reading tensor `{name}`"))?
+        {
+            return Ok(tensor);
+        }
         let view = TensorView::new(info.dtype, info.shape.clone(), &map[start..end])
             .with_context(|| format!("reading tensor `{name}`"))?;
         let tensor = view
@@ -122,6 +137,41 @@ impl MappedFiles {
         release_pages(map, start, end);
         Ok(tensor)
     }
+}
+
+/// A float tensor's bytes `start..end` of `file` read into a buffer of its dtype; `None` for
+/// other dtypes (and on a big-endian host: safetensors stores little-endian values).
+fn read_floats(file: &File, info: &TensorInfo, start: usize, end: usize) -> Result<Option<Tensor>> {
+    fn read_as<T: candle_core::WithDType + Default>(
+        file: &File,
+        shape: &[usize],
+        start: usize,
+        end: usize,
+    ) -> Result<Tensor> {
+        use std::os::unix::fs::FileExt;
+        let n: usize = shape.iter().product();
+        if n * std::mem::size_of::<T>() != end - start {
+            bail!("its {} bytes do not hold a {shape:?} tensor", end - start);
+        }
+        let mut values = vec![T::default(); n];
+        // SAFETY: `T` is a plain float type (every bit pattern is a value) and the slice covers
+        // exactly the vector's initialised elements.
+        let bytes = unsafe {
+            std::slice::from_raw_parts_mut(values.as_mut_ptr().cast::<u8>(), end - start)
+        };
+        file.read_exact_at(bytes, start as u64)?;
+        Ok(Tensor::from_vec(values, shape, &Device::Cpu)?)
+    }
+    if cfg!(target_endian = "big") {
+        return Ok(None);
+    }
+    let shape = info.shape.as_slice();
+    Ok(Some(match info.dtype {
+        safetensors::Dtype::BF16 => read_as::<half::bf16>(file, shape, start, end)?,
+        safetensors::Dtype::F16 => read_as::<half::f16>(file, shape, start, end)?,
+        safetensors::Dtype::F32 => read_as::<f32>(file, shape, start, end)?,
+        _ => return Ok(None),
+    }))
 }
 
 /// Drops the whole pages of `map[start..end]` from the process's resident memory (the file's
@@ -301,6 +351,64 @@ mod tests {
 
     fn names(list: &[&str]) -> HashSet<String> {
         list.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn every_stored_dtype_reads_back_its_values() {
+        use half::{bf16, f16};
+        let dir = std::env::temp_dir().join(format!("lkalert-weights-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("model.safetensors");
+        let values: Vec<f32> = (0..7).map(|i| i as f32 * 0.5 - 1.0).collect();
+        let le = |bytes: Vec<[u8; 2]>| bytes.concat();
+        let tensors = [
+            // An odd element count first, so the tensors after it start at unaligned offsets.
+            (
+                "a.bf16",
+                safetensors::Dtype::BF16,
+                le(values
+                    .iter()
+                    .map(|&v| bf16::from_f32(v).to_le_bytes())
+                    .collect()),
+            ),
+            (
+                "b.f16",
+                safetensors::Dtype::F16,
+                le(values
+                    .iter()
+                    .map(|&v| f16::from_f32(v).to_le_bytes())
+                    .collect()),
+            ),
+            (
+                "c.f32",
+                safetensors::Dtype::F32,
+                values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ),
+            (
+                "d.i64",
+                safetensors::Dtype::I64,
+                (0..7i64).flat_map(|v| v.to_le_bytes()).collect(),
+            ),
+        ];
+        let views: Vec<(&str, TensorView)> = tensors
+            .iter()
+            .map(|(name, dtype, bytes)| (*name, TensorView::new(*dtype, vec![7], bytes).unwrap()))
+            .collect();
+        safetensors::serialize_to_file(views, None, &path).unwrap();
+        let files = MappedFiles::open(&[path]).unwrap();
+        for name in ["a.bf16", "b.f16", "c.f32"] {
+            let got: Vec<f32> = files
+                .take(name)
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            assert_eq!(got, values, "{name}");
+        }
+        let ints: Vec<i64> = files.take("d.i64").unwrap().to_vec1().unwrap();
+        assert_eq!(ints, (0..7).collect::<Vec<_>>());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
