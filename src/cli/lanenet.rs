@@ -508,6 +508,9 @@ struct RuleFrame {
 
 fn rules(args: RulesArgs) -> Result<()> {
     use crate::eval::timeline::{LeadTime, TimelineFrame};
+    if !(0.0..=1.0).contains(&args.threshold) {
+        bail!("--threshold {} is outside 0 to 1", args.threshold);
+    }
     let lanenet = match (&args.weights, &args.model_pack) {
         (None, None) => None,
         (Some(path), _) => Some(LaneNet::load(path, &args.device.device.open()?)?),

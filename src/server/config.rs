@@ -226,6 +226,11 @@ impl ServerConfig {
                 self.alert_off_margin
             );
         }
+        if let TierThreads::Count(n) = self.guidance_tier_threads {
+            if n > 64 {
+                bail!("config `guidance_tier_threads` = {n} must be `auto` or 0 to 64");
+            }
+        }
         if self.grace_period_s == 0 {
             bail!("config `grace_period_s` must be at least 1");
         }
@@ -482,6 +487,9 @@ mod tests {
         let two = cli.args.resolve().unwrap().guidance_tier_threads;
         assert_eq!((two.resolve(false), two.resolve(true)), (2, 2));
         assert!(Cli::try_parse_from(["x", "--guidance-tier-threads", "many"]).is_err());
+        let cli = Cli::parse_from(["x", "--guidance-tier-threads", "1000"]);
+        let err = cli.args.resolve().unwrap_err().to_string();
+        assert!(err.contains("guidance_tier_threads"), "{err}");
         let file: ServerConfig = toml::from_str("guidance_tier_threads = 0").unwrap();
         assert_eq!(file.guidance_tier_threads, TierThreads::Count(0));
         let file: ServerConfig = toml::from_str("guidance_tier_threads = \"auto\"").unwrap();

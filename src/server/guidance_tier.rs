@@ -57,8 +57,10 @@ struct State {
 }
 
 impl State {
-    /// Whether a frame queued now would be done by `give_up`, and there is room for it.
-    fn can_take(&self, now: Instant, give_up: Instant) -> bool {
+    /// Whether a frame queued now would be done by `give_up`, and there is room for it. Frames
+    /// nobody waits for any more are dropped first: they will not run, so they are not ahead.
+    fn can_take(&mut self, now: Instant, give_up: Instant) -> bool {
+        self.waiting.retain(|t| !t.reply.is_closed());
         let ahead = self.waiting.len() + usize::from(self.running) + self.reserved;
         if self.closed || ahead >= QUEUE_CAPACITY {
             return false;
@@ -445,6 +447,32 @@ mod tests {
         let place = h.tier.reserve(soon()).expect("the place was freed");
         assert!(place.submit(frame(4)).blocking_recv().unwrap().is_ok());
         assert_eq!(h.tier.shared.lock().reserved, 0);
+    }
+
+    #[test]
+    fn frames_nobody_waits_for_are_not_counted_ahead() {
+        let mut state = State {
+            mean_ms: Some(1000.0),
+            ..State::default()
+        };
+        let mut receivers = Vec::new();
+        for _ in 0..3 {
+            let (reply, answer) = oneshot::channel();
+            state.waiting.push_back(Task {
+                frame: frame(4),
+                give_up: far(),
+                reply,
+            });
+            receivers.push(answer);
+        }
+        let now = Instant::now();
+        let give_up = now + Duration::from_millis(3500);
+        // Three ahead and the new one: 4 s, past the give-up.
+        assert!(!state.can_take(now, give_up));
+        // One of them abandoned: 3 s, in time, and the abandoned one is gone from the queue.
+        drop(receivers.remove(1));
+        assert!(state.can_take(now, give_up));
+        assert_eq!(state.waiting.len(), 2);
     }
 
     #[test]
