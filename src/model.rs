@@ -186,6 +186,15 @@ pub struct ModelInfo {
     pub max_new_tokens_limit: usize,
 }
 
+impl ModelInfo {
+    /// The LaneNet's weights are random (`guidance` = `random:<seed>`): its masks mean nothing.
+    pub fn lanenet_is_random(&self) -> bool {
+        self.guidance
+            .as_deref()
+            .is_some_and(|g| g.starts_with("random:"))
+    }
+}
+
 /// A pack's settings for smoothing a vehicle's alerts (each optional).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, ToSchema)]
 pub struct AlertSmoothing {
@@ -226,8 +235,7 @@ pub trait PipelineFactory: Send + Sync + 'static {
 
     /// A LaneNet runner sharing the model's weights, computing on `threads` threads of its
     /// own; `None` when the model has no guidance (an unguided pack).
-    fn guidance_runner(&self, threads: usize) -> Option<anyhow::Result<Box<dyn GuidanceRunner>>> {
-        let _ = threads;
+    fn guidance_runner(&self, _threads: usize) -> Option<anyhow::Result<Box<dyn GuidanceRunner>>> {
         None
     }
 }

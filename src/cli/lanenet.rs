@@ -176,6 +176,33 @@ fn open_rgb(path: &Path) -> Result<RgbImage> {
     Ok(crate::decode::open_image(path)?.to_rgb8())
 }
 
+impl TeacherFrame {
+    /// The public LaneNet's guidance for this frame, read back from its two figures.
+    fn teacher(&self, cfg: &PostprocessConfig) -> Result<Guidance> {
+        teacher_guidance(
+            &open_rgb(&self.binary_figure)?,
+            &open_rgb(&self.instance_figure)?,
+            cfg,
+        )
+    }
+}
+
+/// `lanenet`'s guidance for the frames of `chunk`, in one batch.
+fn run_on(lanenet: &LaneNet, chunk: &[TeacherFrame]) -> Result<Vec<Guidance>> {
+    let images = chunk
+        .iter()
+        .map(|f| open_rgb(&f.sample.image))
+        .collect::<Result<Vec<_>>>()?;
+    lanenet.run_batch(&images)
+}
+
+/// The LaneNet of the pack in `dir`.
+fn pack_lanenet(dir: &Path, device: &candle_core::Device) -> Result<LaneNet> {
+    Ok(GuidanceImages::load(&ModelPack::open_dir(dir)?, device)?
+        .context("the pack has no LaneNet")?
+        .into_lanenet())
+}
+
 fn bgr_to_rgb_image(bgr: Vec<u8>) -> RgbImage {
     let mut rgb = bgr;
     rgb.chunks_exact_mut(3).for_each(|p| p.swap(0, 2));
@@ -197,12 +224,7 @@ fn instance_labels(
     cfg: &PostprocessConfig,
 ) -> Result<(Vec<u8>, usize)> {
     let clustering = cluster_lanes(binary, colours, 3, INPUT_WIDTH, INPUT_HEIGHT, cfg)?;
-    let n = clustering
-        .labels
-        .iter()
-        .copied()
-        .max()
-        .map_or(0, |m| (m + 1).max(0) as usize);
+    let n = clustering.lane_count();
     let mut sums = vec![[0f64; 4]; n];
     for (i, &l) in clustering.labels.iter().enumerate() {
         if l >= 0 {
@@ -387,15 +409,12 @@ fn score(args: ScoreArgs) -> Result<()> {
     let lanenet = match (&args.weights, args.random_seed) {
         (Some(path), _) => LaneNet::load(path, &device)?,
         (None, Some(seed)) => LaneNet::random(seed, &device)?,
-        (None, None) => {
-            let pack = match &args.model_pack {
-                Some(dir) => ModelPack::open_dir(dir)?,
-                None => crate::pack::default_pack()?,
-            };
-            GuidanceImages::load(&pack, &device)?
+        (None, None) => match &args.model_pack {
+            Some(dir) => pack_lanenet(dir, &device)?,
+            None => GuidanceImages::load(&crate::pack::default_pack()?, &device)?
                 .context("the pack has no LaneNet")?
-                .into_lanenet()
-        }
+                .into_lanenet(),
+        },
     };
     let cfg = PostprocessConfig::default();
     let frames: Vec<TeacherFrame> = teacher_frames(&args.split)?
@@ -418,16 +437,8 @@ fn score(args: ScoreArgs) -> Result<()> {
         None => None,
     };
     for chunk in frames.chunks(8) {
-        let images = chunk
-            .iter()
-            .map(|f| open_rgb(&f.sample.image))
-            .collect::<Result<Vec<_>>>()?;
-        for (frame, student) in chunk.iter().zip(lanenet.run_batch(&images)?) {
-            let teacher = teacher_guidance(
-                &open_rgb(&frame.binary_figure)?,
-                &open_rgb(&frame.instance_figure)?,
-                &cfg,
-            )?;
+        for (frame, student) in chunk.iter().zip(run_on(&lanenet, chunk)?) {
+            let teacher = frame.teacher(&cfg)?;
             let s = lane_f1(
                 &student.binary,
                 &teacher.binary,
@@ -514,32 +525,17 @@ fn rules(args: RulesArgs) -> Result<()> {
     let lanenet = match (&args.weights, &args.model_pack) {
         (None, None) => None,
         (Some(path), _) => Some(LaneNet::load(path, &args.device.device.open()?)?),
-        (None, Some(dir)) => Some(
-            GuidanceImages::load(&ModelPack::open_dir(dir)?, &args.device.device.open()?)?
-                .context("the pack has no LaneNet")?
-                .into_lanenet(),
-        ),
+        (None, Some(dir)) => Some(pack_lanenet(dir, &args.device.device.open()?)?),
     };
     let cfg = PostprocessConfig::default();
     let frames = teacher_frames(&args.split)?;
     let mut rows = Vec::with_capacity(frames.len());
     for chunk in frames.chunks(8) {
         let guidance: Vec<Guidance> = match &lanenet {
-            Some(net) => net.run_batch(
-                &chunk
-                    .iter()
-                    .map(|f| open_rgb(&f.sample.image))
-                    .collect::<Result<Vec<_>>>()?,
-            )?,
+            Some(net) => run_on(net, chunk)?,
             None => chunk
                 .iter()
-                .map(|f| {
-                    teacher_guidance(
-                        &open_rgb(&f.binary_figure)?,
-                        &open_rgb(&f.instance_figure)?,
-                        &cfg,
-                    )
-                })
+                .map(|f| f.teacher(&cfg))
                 .collect::<Result<_>>()?,
         };
         for (frame, g) in chunk.iter().zip(guidance) {

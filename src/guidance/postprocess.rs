@@ -680,6 +680,17 @@ pub struct Clustering {
     pub skipped: bool,
 }
 
+impl Clustering {
+    /// Lanes found: clusters `0..n` in [`Self::labels`].
+    pub fn lane_count(&self) -> usize {
+        self.labels
+            .iter()
+            .copied()
+            .max()
+            .map_or(0, |m| (m + 1).max(0) as usize)
+    }
+}
+
 /// Not a lane pixel, in [`Clustering::labels`].
 pub const BACKGROUND: i32 = -2;
 
@@ -736,12 +747,7 @@ pub fn cluster_lanes(
 /// Lane count and per-side numbers from a clustering.
 pub fn summarise(clustering: &Clustering, width: usize, height: usize) -> LaneSummary {
     let half = width / 2;
-    let n_clusters = clustering
-        .labels
-        .iter()
-        .copied()
-        .max()
-        .map_or(0, |m| (m + 1).max(0) as usize);
+    let n_clusters = clustering.lane_count();
     let mut pixels = vec![0usize; n_clusters];
     let mut near = vec![(0f64, 0usize); n_clusters];
     let (mut left, mut right, mut noise) = (0usize, 0usize, 0usize);

@@ -1,5 +1,6 @@
 //! The guidance tier: when the VLM's answer cannot be had by the deadline but LaneNet's masks
-//! can (about a tenth of a second on a CPU, against minutes for a full-size VLM there), a
+//! can (0.2-0.3 s a frame on one thread of a 2-core CPU, against minutes for a full-size VLM
+//! there), a
 //! degraded request is answered by the guidance rule ([`crate::model::guidance_rule`]: the
 //! masks and the CAN signals together) instead of the CAN rule alone.
 //!
@@ -349,6 +350,16 @@ mod tests {
             }
         }
 
+        /// The tier's answer for a frame `width` pixels wide, due far ahead.
+        fn answer(&self, width: u32) -> GuidedResult {
+            let frame = frame(width);
+            self.tier
+                .submit(frame, far())
+                .unwrap()
+                .blocking_recv()
+                .unwrap()
+        }
+
         fn open(&self) {
             *self.open.0.lock().unwrap() = true;
             self.open.1.notify_all();
@@ -396,12 +407,7 @@ mod tests {
     #[test]
     fn a_frame_that_cannot_be_done_by_its_give_up_time_is_not_taken() {
         let h = Harness::new(true, None);
-        h.tier
-            .submit(frame(4), far())
-            .unwrap()
-            .blocking_recv()
-            .unwrap()
-            .unwrap();
+        h.answer(4).unwrap();
         // Now the mean is known (microseconds): a give-up time already past is refused, a
         // far one taken.
         assert!(h.tier.submit(frame(4), Instant::now()).is_none());
@@ -492,20 +498,9 @@ mod tests {
     #[test]
     fn a_panic_is_an_error_for_that_frame_and_the_tier_goes_on() {
         let h = Harness::new(true, Some(7));
-        let bad = h
-            .tier
-            .submit(frame(7), far())
-            .unwrap()
-            .blocking_recv()
-            .unwrap();
+        let bad = h.answer(7);
         assert!(matches!(bad, Err(ItemError::Model(_))), "{bad:?}");
-        let good = h
-            .tier
-            .submit(frame(4), far())
-            .unwrap()
-            .blocking_recv()
-            .unwrap();
-        assert!(good.is_ok());
+        assert!(h.answer(4).is_ok());
     }
 
     #[test]

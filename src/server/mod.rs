@@ -68,8 +68,10 @@ impl AppState {
             max_batch_size: config.max_batch_size,
             max_wait: Duration::from_millis(config.max_wait_ms),
         };
-        let random_lanenet = (model.guidance.as_deref()).is_some_and(|g| g.starts_with("random:"));
-        let guidance_tier = match config.guidance_tier_threads.resolve(random_lanenet) {
+        let guidance_tier = match config
+            .guidance_tier_threads
+            .resolve(model.lanenet_is_random())
+        {
             0 => None,
             threads => match factory.guidance_runner(threads) {
                 None => None,

@@ -360,24 +360,19 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("model.safetensors");
         let values: Vec<f32> = (0..7).map(|i| i as f32 * 0.5 - 1.0).collect();
-        let le = |bytes: Vec<[u8; 2]>| bytes.concat();
+        let halves =
+            |to: fn(f32) -> [u8; 2]| -> Vec<u8> { values.iter().flat_map(|&v| to(v)).collect() };
         let tensors = [
             // An odd element count first, so the tensors after it start at unaligned offsets.
             (
                 "a.bf16",
                 safetensors::Dtype::BF16,
-                le(values
-                    .iter()
-                    .map(|&v| bf16::from_f32(v).to_le_bytes())
-                    .collect()),
+                halves(|v| bf16::from_f32(v).to_le_bytes()),
             ),
             (
                 "b.f16",
                 safetensors::Dtype::F16,
-                le(values
-                    .iter()
-                    .map(|&v| f16::from_f32(v).to_le_bytes())
-                    .collect()),
+                halves(|v| f16::from_f32(v).to_le_bytes()),
             ),
             (
                 "c.f32",

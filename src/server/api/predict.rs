@@ -336,6 +336,21 @@ fn give_up_time(received: Instant, budget: Duration) -> Instant {
 
 type Masks = oneshot::Receiver<crate::server::guidance_tier::GuidedResult>;
 
+/// The numbers the tier sent for a frame; `None` (the failure logged) when it failed on it,
+/// skipped it (its give-up passed while it waited) or stopped (shutdown) before running it.
+fn masks_of(
+    got: Result<crate::server::guidance_tier::GuidedResult, oneshot::error::RecvError>,
+) -> Option<Guided> {
+    match got {
+        Ok(Ok(guided)) => Some(guided),
+        Ok(Err(e)) => {
+            tracing::warn!(error = %e, "the guidance tier failed on a frame");
+            None
+        }
+        Err(_) => None,
+    }
+}
+
 /// A rule's answer for a frame the model will not answer: the guidance rule's when the
 /// guidance tier has the frame's masks by `give_up` (`pending`, when the tier has the frame
 /// already; else the frame is given to it now, if it can take it), else the CAN rule's (at
@@ -358,12 +373,8 @@ async fn rule_answer(
     });
     if let Some(masks) = masks {
         tokio::select! {
-            got = masks => match got {
-                Ok(Ok(guided)) => return Answer::guided(reason, can, guided, waited()),
-                Ok(Err(e)) => tracing::warn!(error = %e, "the guidance tier failed on a frame"),
-                // The tier skipped the frame (its give-up time passed while it waited) or
-                // stopped (shutdown) before it ran it.
-                Err(_) => {}
+            got = masks => if let Some(guided) = masks_of(got) {
+                return Answer::guided(reason, can, guided, waited());
             },
             // Dropping the receiver tells the tier nobody waits for the frame any more.
             () = tokio::time::sleep_until(give_up.into()) => {}
@@ -531,13 +542,7 @@ pub(super) fn submit(
                     // Kept, not answered: the model may still answer before the give-up.
                     got = recv_some(&mut masks) => {
                         masks = Some(None);
-                        match got {
-                            Ok(Ok(guided)) => ready = Some(guided),
-                            Ok(Err(e)) => {
-                                tracing::warn!(error = %e, "the guidance tier failed on a frame")
-                            }
-                            Err(_) => {}
-                        }
+                        ready = masks_of(got);
                     }
                     // The model did not answer in time: the masks if they came, else the CAN
                     // rule (no time is left for LaneNet).
@@ -637,11 +642,11 @@ pub(super) fn respond(
                 Some(_) => AnswerPath::GuidanceRule,
                 None => AnswerPath::CanRule,
             };
-            let label = match path {
-                AnswerPath::GuidanceRule => "guidance_rule",
-                _ => "can_rule",
-            };
-            state.metrics.answers.with_label_values(&[label]).inc();
+            state
+                .metrics
+                .answers
+                .with_label_values(&[path.label()])
+                .inc();
             if decode_ms > 0.0 {
                 state.metrics.observe_stage("decode", decode_ms);
             }

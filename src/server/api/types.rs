@@ -161,6 +161,17 @@ pub enum AnswerPath {
     GuidanceRule,
 }
 
+impl AnswerPath {
+    /// As the answers say it, and as `lkalert_answers_total{path}` counts it.
+    pub fn label(self) -> &'static str {
+        match self {
+            AnswerPath::Model => "model",
+            AnswerPath::CanRule => "can_rule",
+            AnswerPath::GuidanceRule => "guidance_rule",
+        }
+    }
+}
+
 /// The vehicle's stream after this frame (requests with a `vehicle_id`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
 pub struct StreamReport {
