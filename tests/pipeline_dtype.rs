@@ -69,15 +69,23 @@ fn f32_is_computed_as_asked() {
 }
 
 /// On an x86-64 CPU with AVX2+FMA bf16 is always computed in bf16 (MKL's kernels or ours), so
-/// the CI's machines, whichever CPU they have, exercise the bf16 path.
+/// the CI's machines, whichever CPU they have, exercise the bf16 path; which kernels follows
+/// the CPU.
 #[test]
 fn bf16_kernels_exist_on_every_avx2_cpu() {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         let plan = lkalert::vlm::bf16::plan().expect("bf16 kernels on an AVX2+FMA CPU");
+        use lkalert::vlm::bf16::{DecodeKernel, PromptKernel};
         if !lkalert::vlm::mkl::cpu_has_bf16() {
-            assert_eq!(plan.prompt, lkalert::vlm::bf16::PromptKernel::Widened);
-            assert!(!plan.packs_weights);
+            assert_eq!(plan.prompt, PromptKernel::Widened);
+            assert!(!plan.packs_weights());
+        } else if lkalert::vlm::dpbf16::available() && !lkalert::vlm::bf16::cpu_has_amx_bf16() {
+            // AVX512_BF16 without AMX (AMD Zen 4): our vdpbf16ps kernels for both.
+            assert_eq!(
+                (plan.prompt, plan.decode),
+                (PromptKernel::Dpbf16, DecodeKernel::Dpbf16)
+            );
         }
     }
 }

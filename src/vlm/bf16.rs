@@ -7,13 +7,16 @@
 //!
 //! Two kinds of products, two choices, made once per process ([`plan`]):
 //! - **Decoding** (a few activation rows against every weight, memory-bound): our own
-//!   matrix-vector kernel ([`gemv_tile`]) streams each bf16 weight once, widening it in
-//!   registers, on every CPU with AVX2+FMA. Only on CPUs with AMX tiles are the decoder's
-//!   weights instead packed for MKL's packed bf16 GEMM ([`super::packed`], measured at
-//!   16–19 GB/s on Sapphire Rapids); without AMX MKL's packed products with one row ran at
-//!   about 1 GB/s of weights (AMD Zen 4), against the 20+ GB/s a plain GEMV streams.
-//! - **Prompts** (thousands of rows, compute-bound): MKL's native bf16 GEMM where the CPU has
-//!   bf16 instructions (AVX512_BF16) and MKL loads; elsewhere the weight's column slices are
+//!   matrix-vector kernels stream each bf16 weight once — by `vdpbf16ps` on CPUs with
+//!   AVX512_BF16 ([`super::dpbf16::gemv_tile`]: 26 GB/s of the LM head at four rows on AMD
+//!   Zen 4, against 11 GB/s widening), else widening it in registers ([`gemv_tile`], AVX2+FMA).
+//!   Only on CPUs with AMX tiles are the decoder's weights instead packed for MKL's packed
+//!   bf16 GEMM ([`super::packed`], measured at 16–19 GB/s on Sapphire Rapids); without AMX
+//!   MKL's packed products with one row ran at about 1 GB/s of weights (AMD Zen 4).
+//! - **Prompts** (thousands of rows, compute-bound): on CPUs with AMX, MKL's native bf16 GEMM
+//!   (measured at PyTorch's speed on Sapphire Rapids); on CPUs with AVX512_BF16 but no AMX
+//!   (AMD Zen 4), our `vdpbf16ps` GEMM ([`super::dpbf16`]: 0.75–1.03× PyTorch's bf16 GEMM
+//!   throughput on two Zen 4 cores, about 2× MKL's native bf16 GEMM there); elsewhere the weight's column slices are
 //!   widened to f32 in cache-sized tiles and multiplied by an f32 GEMM (MKL's when it loads,
 //!   else the `gemm` crate's), so a CPU without bf16 instructions computes a prompt at its
 //!   f32 speed while keeping bf16 weights (half the memory, half the bytes per decoding step).
@@ -47,17 +50,28 @@ const WIDE_SLICE_VALUES: usize = 1 << 20;
 pub enum PromptKernel {
     /// MKL's native bf16 GEMM (AVX512_BF16 or AMX).
     MklNative,
+    /// Our `vdpbf16ps` GEMM (AVX512_BF16).
+    Dpbf16,
     /// Operands widened to f32 in tiles, multiplied by an f32 GEMM.
     Widened,
+}
+
+/// The kernels a decoding step's few rows go to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DecodeKernel {
+    /// The decoder's large weights packed at load for MKL's packed bf16 GEMM (AMX).
+    MklPacked,
+    /// Our `vdpbf16ps` matrix-vector kernel ([`super::dpbf16::gemv_tile`], AVX512_BF16).
+    Dpbf16,
+    /// Our matrix-vector kernel widening the weights in registers ([`gemv_tile`], AVX2+FMA).
+    Widening,
 }
 
 /// How this process computes bf16 products on the CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Plan {
     pub prompt: PromptKernel,
-    /// Whether the decoder's large weights are packed for MKL's packed GEMM at load; when not,
-    /// decoding rows go to [`gemv_tile`].
-    pub packs_weights: bool,
+    pub decode: DecodeKernel,
 }
 
 impl Plan {
@@ -66,6 +80,7 @@ impl Plan {
         let prompt =
             match self.prompt {
                 PromptKernel::MklNative => "prompts by MKL's native bf16 GEMM".to_string(),
+                PromptKernel::Dpbf16 => "prompts by lkalert's AVX512_BF16 GEMM".to_string(),
                 PromptKernel::Widened => {
                     format!(
                 "prompts by {} f32 GEMM on weights widened in tiles (no native bf16 products \
@@ -74,12 +89,18 @@ impl Plan {
             )
                 }
             };
-        let decode = if self.packs_weights {
-            "decoding on weights packed for MKL (AMX)"
-        } else {
-            "decoding by lkalert's bf16 matrix-vector kernel"
+        let decode = match self.decode {
+            DecodeKernel::MklPacked => "decoding on weights packed for MKL (AMX)",
+            DecodeKernel::Dpbf16 => "decoding by lkalert's AVX512_BF16 matrix-vector kernel",
+            DecodeKernel::Widening => "decoding by lkalert's bf16 matrix-vector kernel",
         };
         format!("bf16 weights; {prompt}; {decode}")
+    }
+
+    /// Whether the decoder's large weights are packed for MKL's packed GEMM at load; when not,
+    /// decoding rows go to our matrix-vector kernels.
+    pub fn packs_weights(&self) -> bool {
+        self.decode == DecodeKernel::MklPacked
     }
 }
 
@@ -105,9 +126,12 @@ pub fn plan() -> Result<Plan, &'static str> {
         let choice = std::env::var("LKALERT_BF16_KERNELS").unwrap_or_default();
         decide(
             choice.as_str(),
-            mkl::bf16().is_ok(),
-            cpu_has_amx_bf16(),
-            kernels::fast(),
+            Cpu {
+                mkl_native: mkl::bf16().is_ok(),
+                amx: cpu_has_amx_bf16(),
+                dpbf16: super::dpbf16::available(),
+                own_fast: kernels::fast(),
+            },
         )
     })
     .as_ref()
@@ -115,22 +139,47 @@ pub fn plan() -> Result<Plan, &'static str> {
     .map_err(|e| e.as_str())
 }
 
-/// [`plan`] from its inputs: the override, whether MKL's native bf16 GEMM is usable here,
-/// whether the CPU has AMX, and whether our kernels run at full speed (AVX2+FMA).
-fn decide(choice: &str, native: bool, amx: bool, own_fast: bool) -> Result<Plan, String> {
-    let own = Plan {
-        prompt: PromptKernel::Widened,
-        packs_weights: false,
+/// What [`plan`] chooses from.
+#[derive(Debug, Clone, Copy)]
+struct Cpu {
+    /// MKL's native bf16 GEMM is usable here (MKL loads, the CPU has bf16 instructions).
+    mkl_native: bool,
+    /// The CPU has AMX tiles.
+    amx: bool,
+    /// The CPU runs `vdpbf16ps` (AVX512_BF16).
+    dpbf16: bool,
+    /// Our matrix-vector kernel runs at full speed (AVX2+FMA).
+    own_fast: bool,
+}
+
+/// [`plan`] from the override and the CPU.
+fn decide(choice: &str, cpu: Cpu) -> Result<Plan, String> {
+    let own = if cpu.dpbf16 {
+        Plan {
+            prompt: PromptKernel::Dpbf16,
+            decode: DecodeKernel::Dpbf16,
+        }
+    } else {
+        Plan {
+            prompt: PromptKernel::Widened,
+            decode: DecodeKernel::Widening,
+        }
     };
-    let native_plan = |packs| Plan {
+    let native_plan = |packs: bool| Plan {
         prompt: PromptKernel::MklNative,
-        packs_weights: packs,
+        decode: if packs {
+            DecodeKernel::MklPacked
+        } else {
+            DecodeKernel::Widening
+        },
     };
     match choice {
-        "" | "auto" => Ok(if native {
-            native_plan(amx)
-        } else if own_fast {
+        "" | "auto" => Ok(if cpu.amx && cpu.mkl_native {
+            native_plan(true)
+        } else if cpu.dpbf16 || cpu.own_fast {
             own
+        } else if cpu.mkl_native {
+            native_plan(false)
         } else {
             return Err(
                 "neither bf16 instructions with MKL nor AVX2+FMA for lkalert's own \
@@ -138,8 +187,13 @@ fn decide(choice: &str, native: bool, amx: bool, own_fast: bool) -> Result<Plan,
                     .into(),
             );
         }),
-        "own" => Ok(own),
-        "mkl" if native => Ok(native_plan(true)),
+        "own" if cpu.dpbf16 || cpu.own_fast => Ok(own),
+        "own" => Err(
+            "LKALERT_BF16_KERNELS=own, but this CPU has neither AVX512_BF16 nor \
+                      AVX2+FMA for lkalert's bf16 kernels"
+                .into(),
+        ),
+        "mkl" if cpu.mkl_native => Ok(native_plan(true)),
         "mkl" => Err(
             "LKALERT_BF16_KERNELS=mkl, but MKL's native bf16 GEMM is not usable here \
                       (no AVX512_BF16, or MKL not loaded)"
@@ -165,10 +219,24 @@ pub fn product(
     if m <= GEMV_MAX_ROWS && b.transposed {
         return gemv((m, n, k), a, b, bias, out);
     }
-    match plan.prompt {
+    product_by(plan.prompt, (m, n, k), a, b, bias, out)
+}
+
+/// [`product`] by the prompt kernel given, whatever the plan (for benchmarks); panics where
+/// that kernel cannot run here.
+pub fn product_by(
+    kernel: PromptKernel,
+    (m, n, k): (usize, usize, usize),
+    a: Operand<bf16>,
+    b: Operand<bf16>,
+    bias: Option<&[f32]>,
+    out: &mut [bf16],
+) {
+    match kernel {
         PromptKernel::MklNative => mkl::bf16()
-            .expect("the plan chose MKL's native bf16 GEMM")
+            .expect("MKL's native bf16 GEMM is not usable here")
             .gemm_bf16((m, n, k), a, b, bias, out),
+        PromptKernel::Dpbf16 => super::dpbf16::product((m, n, k), a, b, bias, out),
         PromptKernel::Widened => widened((m, n, k), a, b, bias, out),
     }
 }
@@ -227,8 +295,38 @@ fn gemv(
         b.transposed,
         "the matrix-vector path reads columns of b as rows"
     );
-    let x = widen_rows(m, k, a);
     let tasks = column_tasks(n, GEMV_COLS_PER_TASK);
+    if plan().is_ok_and(|p| p.decode == DecodeKernel::Dpbf16) {
+        // bf16 rows as they are (copied only when stored otherwise than as k-long rows).
+        let x: std::borrow::Cow<[bf16]> = if !a.transposed && a.ld == k {
+            std::borrow::Cow::Borrowed(&a.data[..m * k])
+        } else {
+            std::borrow::Cow::Owned(
+                (0..m * k)
+                    .map(|i| {
+                        let (r, p) = (i / k, i % k);
+                        if a.transposed {
+                            a.data[p * a.ld + r]
+                        } else {
+                            a.data[r * a.ld + p]
+                        }
+                    })
+                    .collect(),
+            )
+        };
+        return tiles::bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
+            let (c0, cols) = tasks[task];
+            super::dpbf16::gemv_tile(
+                &b.data[c0 * b.ld..],
+                b.ld,
+                cols,
+                k,
+                &x[r0 * k..][..rows * k],
+                tile,
+            );
+        });
+    }
+    let x = widen_rows(m, k, a);
     tiles::bf16_tiles((m, n, k), &tasks, bias, out, |task, r0, rows, tile| {
         let (c0, cols) = tasks[task];
         gemv_tile(
@@ -612,33 +710,38 @@ mod tests {
 
     #[test]
     fn the_plan_follows_the_cpu_and_the_override() {
-        let own = Plan {
-            prompt: PromptKernel::Widened,
-            packs_weights: false,
+        let cpu = |mkl_native, amx, dpbf16| Cpu {
+            mkl_native,
+            amx,
+            dpbf16,
+            own_fast: true,
         };
-        // No bf16 instructions (AVX2 machines, AMD Zen 3): our kernels.
-        assert_eq!(decide("", false, false, true), Ok(own));
-        // AVX512_BF16 without AMX (AMD Zen 4): MKL for prompts, our GEMV for decoding.
-        assert_eq!(
-            decide("auto", true, false, true),
-            Ok(Plan {
-                prompt: PromptKernel::MklNative,
-                packs_weights: false
-            })
+        let plan = |prompt, decode| Plan { prompt, decode };
+        let (widened, dp, mkl) = (
+            plan(PromptKernel::Widened, DecodeKernel::Widening),
+            plan(PromptKernel::Dpbf16, DecodeKernel::Dpbf16),
+            plan(PromptKernel::MklNative, DecodeKernel::MklPacked),
         );
-        // AMX (Sapphire Rapids): MKL for both, weights packed.
-        assert_eq!(
-            decide("", true, true, true),
-            Ok(Plan {
-                prompt: PromptKernel::MklNative,
-                packs_weights: true
-            })
-        );
-        assert_eq!(decide("own", true, true, true), Ok(own));
-        assert!(decide("mkl", false, false, true).is_err());
-        assert!(decide("fast", true, true, true)
+        // No bf16 instructions (AVX2 machines, AMD Zen 3): our widened tiles and GEMV.
+        assert_eq!(decide("", cpu(false, false, false)), Ok(widened));
+        // AVX512_BF16 without AMX (AMD Zen 4): our vdpbf16ps GEMM and GEMV, with or without MKL.
+        for mkl_native in [true, false] {
+            assert_eq!(decide("auto", cpu(mkl_native, false, true)), Ok(dp));
+        }
+        // AMX (Sapphire Rapids) with MKL: MKL for both, weights packed; without MKL our own.
+        assert_eq!(decide("", cpu(true, true, true)), Ok(mkl));
+        assert_eq!(decide("", cpu(false, true, true)), Ok(dp));
+        assert_eq!(decide("own", cpu(true, true, true)), Ok(dp));
+        assert_eq!(decide("mkl", cpu(true, false, true)), Ok(mkl));
+        assert!(decide("mkl", cpu(false, false, true)).is_err());
+        assert!(decide("fast", cpu(true, true, true))
             .unwrap_err()
             .contains("fast"));
-        assert!(decide("", false, false, false).is_err());
+        let slow = Cpu {
+            own_fast: false,
+            ..cpu(false, false, false)
+        };
+        assert!(decide("", slow).is_err());
+        assert!(decide("own", slow).is_err());
     }
 }

@@ -5,6 +5,7 @@
 //! - [`bf16`]: which kernels make bf16 products on the CPU, and our own (decoding, and prompts
 //!   on CPUs without bf16 instructions).
 //! - [`products`]: the model's matrix products on the CPU, routed to the kernels below.
+//! - [`dpbf16`]: prompt products by AVX512_BF16's `vdpbf16ps` (AMD Zen 4 and later).
 //! - [`mkl`]: Intel MKL's GEMMs (f32, native bf16), loaded at run time.
 //! - [`packed`]: bf16 weights packed once at load for MKL's bf16 GEMM (CPUs with AMX).
 //! - `tiles`: what those kernels share: operands, column tasks, bf16 results from f32 tiles.
@@ -25,6 +26,7 @@ mod attention;
 pub mod bf16;
 pub mod cancel;
 pub mod config;
+pub mod dpbf16;
 pub mod dtype;
 pub mod generate;
 pub mod image_processor;
@@ -48,3 +50,4 @@ pub use config::{Family, VlmConfig};
 pub use generate::{greedy_batch, DecodeTokens, GreedyOutput, StageTimings};
 pub use model::{PromptInput, Qwen2Vl};
 pub use pipeline::{Generation, Request, Vlm};
+pub use tiles::Operand;

@@ -90,7 +90,7 @@ impl PackedBf16 {
     pub fn pack(weight: &Tensor) -> candle_core::Result<Option<Self>> {
         // Packed only where the plan says so (CPUs with AMX; elsewhere our matrix-vector kernel
         // streams plain weights faster), or everywhere on request.
-        let planned = super::bf16::plan().is_ok_and(|p| p.packs_weights);
+        let planned = super::bf16::plan().is_ok_and(|p| p.packs_weights());
         if !products::handles_bf16(weight) || !(planned || PACK_EVERY_WEIGHT.get()) {
             return Ok(None);
         }
@@ -302,7 +302,9 @@ mod tests {
         let w = Tensor::from_vec(values(n * k, 1), (n, k), &dev)?;
         let bias: Vec<f32> = values(n, 2).iter().map(|v| v.to_f32()).collect();
         let bias_t = Tensor::from_slice(&bias, n, &dev)?;
-        let packed = PackedBf16::pack(&w)?.expect("packed");
+        // Packed whatever the plan (which packs only on CPUs with AMX): the path
+        // LKALERT_BF16_KERNELS=mkl takes on any CPU with bf16 instructions.
+        let packed = with_every_weight_packed(|| PackedBf16::pack(&w))?.expect("packed");
         assert_eq!((packed.out_features(), packed.in_features()), (n, k));
         let threads = rayon::current_num_threads();
         assert_eq!(
@@ -361,7 +363,7 @@ mod tests {
         }
         let dev = Device::Cpu;
         let w = Tensor::from_vec(values(MIN_COLUMNS * 16, 4), (MIN_COLUMNS, 16), &dev)?;
-        let packed = PackedBf16::pack(&w)?.expect("packed");
+        let packed = with_every_weight_packed(|| PackedBf16::pack(&w))?.expect("packed");
         let short = Tensor::zeros((2, 15), DType::BF16, &dev)?;
         assert!(packed.linear(&short, None).is_err());
         let f32_rows = Tensor::zeros((2, 16), DType::F32, &dev)?;
