@@ -19,6 +19,11 @@ use candle_core::Device;
 use lkalert::guidance::render::{render, Style};
 use lkalert::guidance::{Graph, Guidance, LaneNet, PostprocessConfig, INPUT_HEIGHT, INPUT_WIDTH};
 
+/// The service's allocator, so that the benchmark measures what it runs.
+#[global_allocator]
+static ALLOCATOR: lkalert::cli::allocator::TensorAllocator =
+    lkalert::cli::allocator::TensorAllocator;
+
 const DATA: &str = "../shared/data";
 
 fn flag(args: &[String], name: &str) -> Option<String> {
@@ -73,6 +78,7 @@ fn timed<T>(f: impl FnOnce() -> Result<T>) -> Result<(T, f64)> {
 }
 
 fn main() -> Result<()> {
+    lkalert::cli::allocator::tune_for_tensors();
     let args: Vec<String> = std::env::args().collect();
     let iters: usize = flag(&args, "--iters").map_or(Ok(5), |v| v.parse())?;
     let max_frames: usize = flag(&args, "--frames").map_or(Ok(32), |v| v.parse())?;

@@ -95,8 +95,10 @@ fn depthwise_bn(
     Ok(Depthwise::new(&w, c_in, multiplier, 3, stride, &bn))
 }
 
-fn chain(layers: &[Conv], x: Act) -> Act {
-    layers.iter().fold(x, |x, l| l.forward(&x))
+/// `layers` one after the other (at least one), reading `x` in place.
+fn chain(layers: &[Conv], x: &Act) -> Act {
+    let (first, rest) = layers.split_first().expect("a chain of at least one layer");
+    rest.iter().fold(first.forward(x), |x, l| l.forward(&x))
 }
 
 /// Detail branch: three stages of 3x3 conv blocks to 1/8 resolution, 128 channels.
@@ -148,7 +150,7 @@ impl Stem {
 
     fn forward(&self, x: &Act) -> Act {
         let x = self.conv.forward(x);
-        let left = chain(&self.left, x.clone());
+        let left = chain(&self.left, &x);
         let right = pool_same(&x, 3, 2, true);
         self.fuse.forward(&concat_channels(&left, &right))
     }
@@ -208,10 +210,12 @@ impl GatherExpansion {
     }
 
     fn forward(&self, x: &Act) -> Act {
-        let (shortcut, main) = match self {
-            Self::Stride1 { conv, dw, project } => {
-                (x.clone(), project.forward(&dw.forward(&conv.forward(x))))
-            }
+        let add_relu = |m: f32, s: f32| (s + m).max(0.0);
+        match self {
+            // The shortcut is the input itself, read in place.
+            Self::Stride1 { conv, dw, project } => project
+                .forward(&dw.forward(&conv.forward(x)))
+                .zip_map(x, add_relu),
             Self::Stride2 {
                 short_dw,
                 short_project,
@@ -219,12 +223,13 @@ impl GatherExpansion {
                 dw1,
                 dw2,
                 project,
-            } => (
-                short_project.forward(&short_dw.forward(x)),
-                project.forward(&dw2.forward(&dw1.forward(&conv.forward(x)))),
-            ),
-        };
-        main.zip_map(&shortcut, |m, s| (s + m).max(0.0))
+            } => {
+                let shortcut = short_project.forward(&short_dw.forward(x));
+                project
+                    .forward(&dw2.forward(&dw1.forward(&conv.forward(x))))
+                    .zip_map(&shortcut, add_relu)
+            }
+        }
     }
 }
 
@@ -391,13 +396,13 @@ impl CpuNetwork {
     pub fn forward(&self, x: &Act) -> CpuOutput {
         let (h, w) = (x.h, x.w);
         let (detail, semantic) = rayon::join(
-            || chain(&self.detail.blocks, x.clone()),
+            || chain(&self.detail.blocks, x),
             || self.semantic.forward(x),
         );
         let features = self.aggregation.forward(&detail, &semantic);
-        let logits = chain(&self.binary_head, features.clone());
+        let logits = chain(&self.binary_head, &features);
         let binary_logits = resize_bilinear_legacy(&logits, h, w);
-        let inst = chain(&self.instance_head, features);
+        let inst = chain(&self.instance_head, &features);
         let embedding = resize_affine_relu_project(&inst, h, w, &self.pix_bn, &self.pix_embedding);
         CpuOutput {
             binary_logits,
