@@ -580,7 +580,9 @@ fn gemm_crate_product(m: usize, n: usize, k: usize, a: &[f32], bt: &[f32], tile:
 mod tests {
     use super::*;
 
-    use crate::vlm::tiles::test_support::{bf16_values as values, exact_product};
+    use crate::vlm::tiles::test_support::{
+        assert_bf16_product, bf16_values as values, exact_product,
+    };
 
     fn check(
         m: usize,
@@ -604,16 +606,7 @@ mod tests {
         let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.01).collect();
         let mut c = vec![bf16::NAN; m * n];
         run(a_op, b_op, &bias, &mut c);
-        let want = exact_product((m, n, k), &a, &b, b_t);
-        for (i, (got, want)) in c.iter().zip(&want).enumerate() {
-            let want = want + bias[i % n] as f64;
-            // One rounding to bf16 of an f32 sum: within one bf16 unit in the last place.
-            let ulp = (bf16::from_f64(want.abs()).to_f64() / 128.0).max(1e-3);
-            assert!(
-                (got.to_f64() - want).abs() <= ulp,
-                "m={m} n={n} k={k} b_t={b_t} at {i}: {got} vs {want}"
-            );
-        }
+        assert_bf16_product((m, n, k), (&a, &b, b_t), &bias, &c, &format!("b_t={b_t}"));
     }
 
     const SHAPES: [(usize, usize, usize); 7] = [

@@ -132,7 +132,7 @@ fn pack_rows(m: usize, k: usize, a: Operand<bf16>) -> Vec<bf16> {
                 if i >= segment_end {
                     break; // the rest stays zero
                 }
-                if !a.transposed && k % 2 == 0 {
+                if !a.transposed && k.is_multiple_of(2) {
                     // Whole pairs at a time: a 32-bit word per pair.
                     let src = &a.data[i * a.ld..][..k];
                     for (q, pair) in src.chunks_exact(2).enumerate() {
@@ -422,7 +422,10 @@ unsafe fn dot_block_n<const J: usize, const R: usize>(
     let step = |acc: &mut [[__m512; R]; J], at: usize, mask: __mmask32| {
         let mut xv = [_mm512_setzero_ps(); R];
         for (r, xv) in xv.iter_mut().enumerate() {
-            *xv = std::mem::transmute(_mm512_maskz_loadu_epi16(mask, xp.add(r * k + at)));
+            *xv = std::mem::transmute::<__m512i, __m512>(_mm512_maskz_loadu_epi16(
+                mask,
+                xp.add(r * k + at),
+            ));
         }
         for (c, acc) in acc.iter_mut().enumerate() {
             let wv: __m512bh =
@@ -450,7 +453,9 @@ unsafe fn dot_block_n<const J: usize, const R: usize>(
 mod tests {
     use super::*;
 
-    use crate::vlm::tiles::test_support::{bf16_values as values, exact_product};
+    use crate::vlm::tiles::test_support::{
+        assert_bf16_product, bf16_values as values, exact_product,
+    };
 
     fn check(m: usize, n: usize, k: usize, a_t: bool, b_t: bool) {
         let a = values(m * k, 1);
@@ -474,16 +479,8 @@ mod tests {
         let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.01).collect();
         let mut c = vec![bf16::NAN; m * n];
         product((m, n, k), a_op, b_op, Some(&bias), &mut c);
-        let want = exact_product((m, n, k), &a, &b, b_t);
-        for (i, (got, want)) in c.iter().zip(&want).enumerate() {
-            let want = want + bias[i % n] as f64;
-            // One rounding to bf16 of an f32 sum: within one bf16 unit in the last place.
-            let ulp = (bf16::from_f64(want.abs()).to_f64() / 128.0).max(1e-3);
-            assert!(
-                (got.to_f64() - want).abs() <= ulp,
-                "m={m} n={n} k={k} a_t={a_t} b_t={b_t} at {i}: {got} vs {want}"
-            );
-        }
+        let what = format!("a_t={a_t} b_t={b_t}");
+        assert_bf16_product((m, n, k), (&a, &b, b_t), &bias, &c, &what);
     }
 
     #[test]

@@ -393,7 +393,7 @@ unsafe fn call_bf16(
 mod tests {
     use super::*;
 
-    use crate::vlm::tiles::test_support::{bf16_values as values, exact_product};
+    use crate::vlm::tiles::test_support::{assert_bf16_product, bf16_values as values};
 
     #[test]
     fn matches_f32_sums_in_every_split_and_layout() {
@@ -429,17 +429,7 @@ mod tests {
                 let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.01).collect();
                 let mut c = vec![bf16::NAN; m * n];
                 mkl.gemm_bf16((m, n, k), a_op, b_op, Some(&bias), &mut c);
-                let want = exact_product((m, n, k), &a, &b, b_t);
-                // Each sum rounded once to bf16: within one unit in the last place of the f32
-                // sum (the summation order differs from the reference's).
-                for (i, (got, want)) in c.iter().zip(&want).enumerate() {
-                    let want = want + bias[i % n] as f64;
-                    let ulp = bf16::from_f64(want.abs()).to_f64() / 128.0;
-                    assert!(
-                        (got.to_f64() - want).abs() <= ulp.max(1e-3),
-                        "m={m} n={n} k={k} b_t={b_t} at {i}: {got} vs {want}"
-                    );
-                }
+                assert_bf16_product((m, n, k), (&a, &b, b_t), &bias, &c, &format!("b_t={b_t}"));
             }
         }
     }

@@ -217,4 +217,25 @@ pub(super) mod test_support {
         }
         c
     }
+
+    /// Asserts that `got`, a bf16 product `a (m, k) · b + bias` (`b` as in [`exact_product`]),
+    /// is within one bf16 unit in the last place of the exact sums: each sum rounded once to
+    /// bf16, whatever the kernel's summation order. `what` names the case in a failure.
+    pub fn assert_bf16_product(
+        (m, n, k): (usize, usize, usize),
+        (a, b, b_t): (&[bf16], &[bf16], bool),
+        bias: &[f32],
+        got: &[bf16],
+        what: &str,
+    ) {
+        let want = exact_product((m, n, k), a, b, b_t);
+        for (i, (got, want)) in got.iter().zip(&want).enumerate() {
+            let want = want + bias[i % n] as f64;
+            let ulp = (bf16::from_f64(want.abs()).to_f64() / 128.0).max(1e-3);
+            assert!(
+                (got.to_f64() - want).abs() <= ulp,
+                "m={m} n={n} k={k} {what} at {i}: {got} vs {want}"
+            );
+        }
+    }
 }
