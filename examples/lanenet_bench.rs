@@ -9,7 +9,7 @@
 //!   synthetic worst cases: empty, all lane, one huge blob, random speckle, stripes.
 //!
 //!     cargo run --release --example lanenet_bench -- [--weights FILE] [--iters N] [--frames N]
-//!         [--network-only] (the CPU graph's network alone, e.g. under a profiler)
+//!       [--network-only] (the CPU graph's network alone, e.g. under a profiler)
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -2,7 +2,8 @@
 //!
 //! A port of the public TensorFlow BiSeNetV2 LaneNet (MaybeShewill-CV/lanenet-lane-detection),
 //! computing what its `tools/test_lanenet.py` computes: [`preprocess`] (OpenCV-exact resize to
-//! 512x256, BGR scaled to [-1, 1]), [`network`] (the test-time graph), then the public
+//! 512x256, BGR scaled to [-1, 1]), [`graph`] (the test-time graph, on the CPU backend [`cpu`]
+//! or the candle one [`network`]), then the public
 //! post-process in [`postprocess`] and the dataset's figure style in [`render`].
 //!
 //! ```no_run
@@ -18,6 +19,7 @@
 //! ```
 
 pub mod cpu;
+pub mod graph;
 pub mod network;
 pub mod ops;
 pub mod postprocess;
@@ -147,7 +149,7 @@ impl LaneNet {
     }
 
     /// The CPU graph's NHWC outputs for frames already resized to 512x256 BGR.
-    fn forward_cpu(net: &cpu::CpuNetwork, frames: &[&[u8]]) -> cpu::CpuOutput {
+    fn forward_cpu(net: &cpu::CpuNetwork, frames: &[&[u8]]) -> Result<cpu::CpuOutput> {
         let input: Vec<f32> = frames
             .iter()
             .flat_map(|f| preprocess::normalise_hwc(f))
@@ -162,7 +164,7 @@ impl LaneNet {
         Self::check_frames(frames)?;
         match &self.network {
             Implementation::Cpu(net) => {
-                let out = Self::forward_cpu(net, frames);
+                let out = Self::forward_cpu(net, frames)?;
                 let nchw = |a: cpu::kernels::Act| -> Result<Tensor> {
                     Ok(
                         Tensor::from_vec(a.data, (a.n, a.h, a.w, a.c), &self.device)?
@@ -196,7 +198,7 @@ impl LaneNet {
         let plane = INPUT_WIDTH * INPUT_HEIGHT;
         let dims = self.config.embedding_dims;
         if let Implementation::Cpu(net) = &self.network {
-            let out = Self::forward_cpu(net, frames);
+            let out = Self::forward_cpu(net, frames)?;
             let classes = out.binary_logits.c;
             return Ok((0..frames.len())
                 .map(|i| {
