@@ -155,12 +155,21 @@ fn decode(rounds: usize) {
             }
             let mut best = vec![f64::MAX; kernels.len()];
             for round in 0..=rounds * 3 {
+                let mut sums = vec![];
                 for (i, &dp) in kernels.iter().enumerate() {
-                    let (s, _) = run(dp);
+                    let (s, sum) = run(dp);
+                    sums.push(sum);
                     if round > 0 {
                         best[i] = best[i].min(s);
                     }
                 }
+                // The kernels must agree (their first outputs per task, summed) or the
+                // timings mean nothing.
+                let spread = sums.iter().fold(0f32, |m, s| m.max((s - sums[0]).abs()));
+                assert!(
+                    spread <= 1e-3 * sums[0].abs().max(1.0),
+                    "decode kernels disagree on {name}: {sums:?}"
+                );
             }
             let gb = (n * k * 2) as f64 / 1e9;
             let figures: Vec<String> = kernels

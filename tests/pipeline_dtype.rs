@@ -80,7 +80,10 @@ fn bf16_kernels_exist_on_every_avx2_cpu() {
         if !lkalert::vlm::mkl::cpu_has_bf16() {
             assert_eq!(plan.prompt, PromptKernel::Widened);
             assert!(!plan.packs_weights());
-        } else if lkalert::vlm::dpbf16::available() && !lkalert::vlm::bf16::cpu_has_amx_bf16() {
+        } else if lkalert::vlm::dpbf16::available()
+            && !lkalert::vlm::bf16::cpu_has_amx_bf16()
+            && std::env::var("LKALERT_BF16_KERNELS").is_err()
+        {
             // AVX512_BF16 without AMX (AMD Zen 4): our vdpbf16ps kernels for both.
             assert_eq!(
                 (plan.prompt, plan.decode),

@@ -144,7 +144,6 @@ impl DepthwiseBn {
     }
 }
 
-/// (output channels, stride, repeats) of one detail-branch block.
 /// The candle backend of [`super::graph::LaneNetGraph`].
 pub struct Candle;
 

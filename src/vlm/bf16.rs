@@ -59,7 +59,8 @@ pub enum PromptKernel {
 /// The kernels a decoding step's few rows go to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DecodeKernel {
-    /// The decoder's large weights packed at load for MKL's packed bf16 GEMM (AMX).
+    /// The decoder's large weights packed at load for MKL's packed bf16 GEMM (AMX); the other
+    /// decoding products by [`super::dpbf16::gemv_tile`].
     MklPacked,
     /// Our `vdpbf16ps` matrix-vector kernel ([`super::dpbf16::gemv_tile`], AVX512_BF16).
     Dpbf16,
@@ -90,7 +91,10 @@ impl Plan {
                 }
             };
         let decode = match self.decode {
-            DecodeKernel::MklPacked => "decoding on weights packed for MKL (AMX)",
+            DecodeKernel::MklPacked => {
+                "decoding on weights packed for MKL (AMX), the other decoding products by \
+                 lkalert's AVX512_BF16 matrix-vector kernel"
+            }
             DecodeKernel::Dpbf16 => "decoding by lkalert's AVX512_BF16 matrix-vector kernel",
             DecodeKernel::Widening => "decoding by lkalert's bf16 matrix-vector kernel",
         };
@@ -296,7 +300,9 @@ fn gemv(
         "the matrix-vector path reads columns of b as rows"
     );
     let tasks = column_tasks(n, GEMV_COLS_PER_TASK);
-    if plan().is_ok_and(|p| p.decode == DecodeKernel::Dpbf16) {
+    // vdpbf16ps wherever the plan does not ask for widening: with weights packed for MKL
+    // (AMX) too, for the products that are not (the attention's, the narrow weights').
+    if plan().is_ok_and(|p| p.decode != DecodeKernel::Widening) && super::dpbf16::available() {
         // bf16 rows as they are (copied only when stored otherwise than as k-long rows).
         let x: std::borrow::Cow<[bf16]> = if !a.transposed && a.ld == k {
             std::borrow::Cow::Borrowed(&a.data[..m * k])

@@ -65,6 +65,9 @@ pub fn product(
         tiles::fits(m, k, a) && tiles::fits(k, n, b),
         "operands out of bounds"
     );
+    if m == 0 || n == 0 {
+        return; // nothing to write
+    }
     let kp = k.next_multiple_of(2);
     let rows = pack_rows(m, k, a);
     let tasks = column_tasks(n, kp, rayon::current_num_threads().max(1));
@@ -80,7 +83,7 @@ pub fn product(
             if r0 == 0 {
                 pack_panels(b, c0, cols, k, panels);
             }
-            let segment = &rows[(r0 / TILE_ROWS) * segment_len(kp)..][..segment_len(kp)];
+            let segment = &rows[(r0 / TILE_ROWS) * segment_len(kp)..][..packed_len(count, kp)];
             // SAFETY: the CPU has the instructions (asserted); `segment` holds the packed rows
             // r0..r0 + count, `panels` cols.div_ceil(NR) panels of kp, `tile` count × cols.
             #[cfg(target_arch = "x86_64")]
@@ -91,9 +94,14 @@ pub fn product(
     });
 }
 
-/// Packed values per segment of [`TILE_ROWS`] rows: its blocks of [`MR`] rows, `kp` each.
+/// Packed values per full segment of [`TILE_ROWS`] rows: its blocks of [`MR`] rows, `kp` each.
 fn segment_len(kp: usize) -> usize {
-    TILE_ROWS.div_ceil(MR) * MR * kp
+    packed_len(TILE_ROWS, kp)
+}
+
+/// Packed values for `rows` rows of one segment: whole blocks of [`MR`] rows.
+fn packed_len(rows: usize, kp: usize) -> usize {
+    rows.div_ceil(MR) * MR * kp
 }
 
 /// `(first column, columns)` tasks over `n`: a multiple of the thread count (none idle while
@@ -114,9 +122,14 @@ fn column_tasks(n: usize, kp: usize, threads: usize) -> Vec<(usize, usize)> {
 /// pairs for one step side by side, and its rows contiguous (rows of a stored matrix lie a
 /// power of two apart as often as not, and so many compete for one first-level cache set).
 /// Zero past `k` and past the rows (0 × NaN would be NaN, so never a neighbour's value).
+/// `m` ≥ 1.
 fn pack_rows(m: usize, k: usize, a: Operand<bf16>) -> Vec<bf16> {
     let kp = k.next_multiple_of(2);
-    let mut packed = vec![bf16::ZERO; m.div_ceil(TILE_ROWS) * segment_len(kp)];
+    // Full segments, then the last one's blocks only (a decoding step's attention multiplies
+    // a few rows: they need a block, not a segment of 516 rows).
+    let full = (m - 1) / TILE_ROWS;
+    let mut packed =
+        vec![bf16::ZERO; full * segment_len(kp) + packed_len(m - full * TILE_ROWS, kp)];
     if kp == 0 {
         return packed;
     }
@@ -196,7 +209,7 @@ fn pack_panels(b: Operand<bf16>, c0: usize, cols: usize, k: usize, panels: &mut 
 ///
 /// # Safety
 /// The CPU has AVX-512F and AVX512_BF16; `rows` ≤ [`TILE_ROWS`]; `segment` holds
-/// [`segment_len`]`(kp)` packed values; `panels` holds `cols.div_ceil(NR)` panels of `NR × kp`;
+/// [`packed_len`]`(rows, kp)` packed values; `panels` holds `cols.div_ceil(NR)` panels of `NR × kp`;
 /// `tile` holds `rows × cols`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16")]
@@ -207,7 +220,7 @@ unsafe fn tile_product(
     panels: &[bf16],
     tile: &mut [f32],
 ) {
-    assert!(rows <= TILE_ROWS && segment.len() >= segment_len(kp));
+    assert!(rows <= TILE_ROWS && segment.len() >= packed_len(rows, kp));
     assert!(tile.len() >= rows * cols && panels.len() >= cols.div_ceil(NR) * NR * kp);
     let cp = tile.as_mut_ptr();
     for k0 in (0..kp).step_by(KC) {
@@ -287,7 +300,8 @@ unsafe fn micro<const R: usize>(t: Block) {
         for r in 0..R {
             let c = t.c.add(r * t.ldc);
             lo[r] = _mm512_maskz_loadu_ps(lo_mask, c);
-            hi[r] = _mm512_maskz_loadu_ps(hi_mask, c.add(16));
+            // `wrapping_add`: past a narrow tile's end the mask is empty and nothing is read.
+            hi[r] = _mm512_maskz_loadu_ps(hi_mask, c.wrapping_add(16));
         }
     }
     for p in 0..t.pairs {
@@ -304,7 +318,7 @@ unsafe fn micro<const R: usize>(t: Block) {
     for r in 0..R {
         let c = t.c.add(r * t.ldc);
         _mm512_mask_storeu_ps(c, lo_mask, lo[r]);
-        _mm512_mask_storeu_ps(c.add(16), hi_mask, hi[r]);
+        _mm512_mask_storeu_ps(c.wrapping_add(16), hi_mask, hi[r]);
     }
 }
 
@@ -489,7 +503,8 @@ mod tests {
             return; // no vdpbf16ps on this CPU: the plan never chooses these kernels
         }
         // Tails of every kind: rows not a multiple of MR, columns not of NR, k odd, k past
-        // one cache block (KC), one row, one column, and k = 0.
+        // one cache block (KC), a second segment of TILE_ROWS cut short, one row, one column,
+        // and no k, no rows, no columns.
         for (m, n, k) in [
             (13, 33, 17),
             (12, 32, 256),
@@ -499,6 +514,8 @@ mod tests {
             (600, 100, 64),
             (7, 1000, 3),
             (30, 40, 0),
+            (0, 5, 7),
+            (5, 0, 7),
         ] {
             for (a_t, b_t) in [(false, true), (false, false), (true, true), (true, false)] {
                 check(m, n, k, a_t, b_t);
