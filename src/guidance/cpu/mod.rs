@@ -68,34 +68,6 @@ fn conv(
     Ok(Conv::new(&w, dims, stride, affine, relu))
 }
 
-/// `_conv_block`: conv (scope `conv`) → BN (scope `bn`) → ReLU if `relu`, as one layer.
-fn conv_block(
-    vb: &Weights,
-    c_in: usize,
-    c_out: usize,
-    kernel: usize,
-    stride: usize,
-    relu: bool,
-) -> Result<Conv> {
-    let bn = batch_norm(&vb.pp("bn"), c_out)?;
-    conv(&vb.pp("conv"), c_in, c_out, kernel, stride, Some(&bn), relu)
-}
-
-/// `depthwise_conv` (variable `depthwise_filter_w`) and the BN of its sibling scope `bn`.
-fn depthwise_bn(
-    vb: &Weights,
-    conv: &str,
-    bn: &str,
-    c_in: usize,
-    multiplier: usize,
-    stride: usize,
-) -> Result<Depthwise> {
-    let cm = c_in * multiplier;
-    let w = host(&vb.pp(conv).get(&[cm, 1, 3, 3], "depthwise_filter_w")?)?;
-    let bn = batch_norm(&vb.pp(bn), cm)?;
-    Ok(Depthwise::new(&w, c_in, multiplier, 3, stride, &bn))
-}
-
 fn sigmoid(v: f32) -> f32 {
     1.0 / (1.0 + (-v).exp())
 }
@@ -125,7 +97,9 @@ impl Backend for Cpu {
         stride: usize,
         relu: bool,
     ) -> Result<Conv> {
-        conv_block(vb, c_in, c_out, kernel, stride, relu)
+        // One layer: the BN and ReLU fused into the convolution.
+        let bn = batch_norm(&vb.pp("bn"), c_out)?;
+        conv(&vb.pp("conv"), c_in, c_out, kernel, stride, Some(&bn), relu)
     }
 
     fn conv(vb: &Weights, c_in: usize, c_out: usize, kernel: usize, stride: usize) -> Result<Conv> {
@@ -140,7 +114,10 @@ impl Backend for Cpu {
         multiplier: usize,
         stride: usize,
     ) -> Result<Depthwise> {
-        depthwise_bn(vb, conv, bn, c_in, multiplier, stride)
+        let cm = c_in * multiplier;
+        let w = host(&vb.pp(conv).get(&[cm, 1, 3, 3], "depthwise_filter_w")?)?;
+        let bn = batch_norm(&vb.pp(bn), cm)?;
+        Ok(Depthwise::new(&w, c_in, multiplier, 3, stride, &bn))
     }
 
     fn norm(vb: &Weights, channels: usize) -> Result<Affine> {
