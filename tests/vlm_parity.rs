@@ -8,6 +8,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 
 use candle_core::{DType, Device, Tensor};
 use lkalert::vlm::generate::greedy_batch_while;
@@ -473,6 +474,71 @@ fn packed_bf16_weights_match_the_plain_ones() {
             max_abs_diff(&batched[row].first_logits, ours) < 1e-3 * spread,
             "row {row}: batched logits off the alone ones"
         );
+    }
+}
+
+/// A bf16 checkpoint computed in bf16 by our kernels is multiplied where it lies in the file's
+/// mapping, with the bits of the same weights copied out of it (at load, or into memory later
+/// while it is served): tokens and logits alike, batched, with and without the (merged, so
+/// copied) LoRA layers, and packed for MKL from the mapping where MKL can pack.
+#[test]
+fn bf16_weights_in_place_give_the_bits_of_copied_ones() {
+    if !matches!(device(), Device::Cpu) || !lkalert::vlm::products::takes_bf16_products() {
+        eprintln!("skipped: no bf16 kernels of ours here");
+        return;
+    }
+    let dir = scratch_checkpoint("bf16_in_place");
+    edit_weights(&dir, |tensors| {
+        for t in tensors.values_mut() {
+            if t.dtype().is_float() {
+                *t = t.to_dtype(DType::BF16).unwrap();
+            }
+        }
+    });
+    let tokens = decode_tokens();
+    let kind = "qwen2_5_vl_tiny";
+    let case = Case::read(kind, "lora", "c_batch");
+    let prompts: Vec<PromptInput> = (0..case.rows()).map(|r| case.prompt(r)).collect();
+    let budgets = [6, 6];
+    for lora in [false, true] {
+        let adapter = || {
+            lora.then(|| LoraAdapter::from_dir(&fixtures().join(format!("{kind}_lora"))).unwrap())
+        };
+        let load = || Qwen2Vl::load(&dir, adapter(), DType::BF16, &Device::Cpu).unwrap();
+        let copy = || lkalert::vlm::weights::with_every_weight_copied(load);
+        let mut pairs = vec![("plain", load(), copy())];
+        if lkalert::vlm::mkl::bf16().is_ok_and(|m| m.has_packed_bf16()) {
+            // Packed for MKL straight from the mapping, or from a copy.
+            use lkalert::vlm::packed::with_every_weight_packed as packed;
+            pairs.push(("packed", packed(load), packed(copy)));
+        }
+        for (how, in_place, copied) in pairs {
+            assert_eq!(copied.mapped_weights().len(), 0);
+            // Every linear layer and the embedding, less the LoRA-merged ones.
+            assert!(
+                !in_place.mapped_weights().is_empty(),
+                "{how} lora {lora}: nothing in place"
+            );
+            let (ours, _) = greedy_batch(&in_place, &prompts, &budgets, &tokens).unwrap();
+            let (theirs, _) = greedy_batch(&copied, &prompts, &budgets, &tokens).unwrap();
+            // Copied into memory later, as the service does once it is ready.
+            let mapped = in_place.mapped_weights();
+            let copied_later = mapped.copy_into_memory(&AtomicBool::new(false));
+            assert_eq!(copied_later.matrices, mapped.len(), "{how} lora {lora}");
+            assert_eq!(mapped.still_mapped().matrices, 0);
+            let (later, _) = greedy_batch(&in_place, &prompts, &budgets, &tokens).unwrap();
+            for row in 0..prompts.len() {
+                let at = format!("{how} lora {lora} row {row}");
+                assert_eq!(ours[row].token_ids, theirs[row].token_ids, "{at}");
+                assert_eq!(ours[row].first_logits, theirs[row].first_logits, "{at}");
+                assert_eq!(later[row].first_logits, theirs[row].first_logits, "{at}");
+            }
+        }
+        let in_place = load();
+        // Ids past the vocabulary are refused by the in-place lookup as by candle's.
+        let mut bad = prompts[0].clone();
+        bad.input_ids[0] = in_place.config.text.vocab_size as u32;
+        assert!(greedy_batch(&in_place, &[bad], &[1], &tokens).is_err());
     }
 }
 

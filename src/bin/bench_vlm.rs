@@ -8,7 +8,8 @@
 //! one asked for, `computes` the one the service would use on this device (see `vlm::dtype`).
 //!
 //! Usage: `bench_vlm --model DIR [--dtype f32|bf16] [--batch N]... [--steps K] [--repeats R]
-//! [--device cpu|cuda:N]`
+//! [--device cpu|cuda:N] [--keep-mapped]`; `--keep-mapped` computes from the checkpoint's
+//! mapping, as a fresh server does before its weights are copied into memory.
 
 use std::path::PathBuf;
 
@@ -33,6 +34,9 @@ struct Args {
     steps: usize,
     repeats: usize,
     device: lkalert::cli::device::DeviceChoice,
+    /// Compute from the checkpoint's mapping, as a fresh server does before its weights are
+    /// copied into memory.
+    keep_mapped: bool,
 }
 
 fn parse_args() -> Result<Args> {
@@ -42,6 +46,7 @@ fn parse_args() -> Result<Args> {
         batches: Vec::new(),
         steps: 8,
         repeats: 1,
+        keep_mapped: false,
         device: lkalert::cli::device::DeviceChoice::Cpu,
     };
     let mut it = std::env::args().skip(1);
@@ -58,6 +63,7 @@ fn parse_args() -> Result<Args> {
             "--batch" => args.batches.push(value()?.parse()?),
             "--steps" => args.steps = value()?.parse()?,
             "--repeats" => args.repeats = value()?.parse()?,
+            "--keep-mapped" => args.keep_mapped = true,
             "--device" => args.device = value()?.parse().map_err(anyhow::Error::msg)?,
             other => bail!("unknown argument {other}"),
         }
@@ -111,6 +117,11 @@ fn main() -> Result<()> {
         // What the service would compute in on this device (half precision on the CPU: f32).
         let dtype = lkalert::vlm::dtype::plan(requested, &device).computes;
         let model = Qwen2Vl::load(&args.model, None, dtype, &device)?;
+        if !args.keep_mapped {
+            // The service's steady state: bf16 weights copied out of the mapping.
+            let never = std::sync::atomic::AtomicBool::new(false);
+            model.mapped_weights().copy_into_memory(&never);
+        }
         let prompt = lkalert_prompt(&model, &GRIDS);
         // No stop tokens: every row decodes exactly `steps` more tokens.
         let tokens = DecodeTokens {

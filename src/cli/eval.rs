@@ -130,6 +130,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let device = args.device.device.open()?;
     let factory = ModelFactory::load(&pack, &device, threads)
         .with_context(|| format!("loading model pack `{}`", pack.manifest.name))?;
+    // Many samples follow: compute from memory, not from the checkpoint's mapping.
+    factory
+        .mapped_weights()
+        .copy_into_memory(&std::sync::atomic::AtomicBool::new(false));
     if factory.info().untrained {
         eprintln!(
             "warning: model pack `{}` is UNTRAINED: its answers are not meaningful",

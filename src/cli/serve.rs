@@ -20,6 +20,26 @@ pub struct ServeArgs {
     pub model_pack: Option<PathBuf>,
     #[command(flatten)]
     pub device: super::device::DeviceArgs,
+    /// When the VLM's bf16 weights, served at first where they lie in the checkpoint's
+    /// memory mapping (ready in under a second), are copied into the process's memory, where
+    /// products on them run faster (huge pages): `background` (after ready, on a low-priority
+    /// thread), `before-ready` (ready once copied, as loaders that copy), `never` (the page
+    /// cache's pages only: less memory of the process's own)
+    #[arg(
+        long,
+        env = "LKALERT_WEIGHTS_IN_MEMORY",
+        value_enum,
+        default_value_t = WeightsInMemory::Background
+    )]
+    pub weights_in_memory: WeightsInMemory,
+}
+
+/// See [`ServeArgs::weights_in_memory`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum WeightsInMemory {
+    Background,
+    BeforeReady,
+    Never,
 }
 
 pub fn run(args: ServeArgs) -> Result<()> {
@@ -30,7 +50,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
         None => crate::pack::default_pack()?,
     };
     let device = args.device.device.open()?;
-    let factory = build_pipeline(&pack, &config, &device)?;
+    let factory = build_pipeline(&pack, &config, &device, args.weights_in_memory)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     let served = runtime.block_on(serve(config, factory, pack));
     // `serve` returns within the grace period; a task still blocked then (a frame decode) must
@@ -45,9 +65,26 @@ fn build_pipeline(
     pack: &ModelPack,
     config: &ServerConfig,
     device: &candle_core::Device,
+    weights_in_memory: WeightsInMemory,
 ) -> Result<Arc<dyn PipelineFactory>> {
     let started = std::time::Instant::now();
     let factory = ModelFactory::load(pack, device, config.threads_per_worker)?;
+    let mapped = factory.mapped_weights();
+    if !mapped.is_empty() {
+        match weights_in_memory {
+            WeightsInMemory::Background => {
+                let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+                mapped
+                    .copy_in_background(threads)
+                    .context("starting the thread that copies the weights into memory")?;
+            }
+            WeightsInMemory::BeforeReady => {
+                let done = mapped.copy_into_memory(&std::sync::atomic::AtomicBool::new(false));
+                tracing::info!(bytes = done.bytes, "VLM weights copied into memory");
+            }
+            WeightsInMemory::Never => {}
+        }
+    }
     let info = factory.info();
     tracing::info!(
         pack = %info.name,
@@ -123,6 +160,7 @@ mod tests {
             device: crate::cli::device::DeviceArgs {
                 device: crate::cli::device::DeviceChoice::Cpu,
             },
+            weights_in_memory: WeightsInMemory::Background,
         }
     }
 
@@ -149,8 +187,13 @@ mod tests {
     #[test]
     fn the_embedded_default_pack_loads_and_says_it_is_untrained() {
         let pack = crate::pack::default_pack().unwrap();
-        let factory =
-            build_pipeline(&pack, &ServerConfig::default(), &candle_core::Device::Cpu).unwrap();
+        let factory = build_pipeline(
+            &pack,
+            &ServerConfig::default(),
+            &candle_core::Device::Cpu,
+            WeightsInMemory::Background,
+        )
+        .unwrap();
         let info = factory.info();
         assert!(info.untrained);
         assert!(info.guided);

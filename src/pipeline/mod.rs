@@ -98,6 +98,14 @@ impl ModelFactory {
     }
 }
 
+impl ModelFactory {
+    /// The VLM's weights that are read from the checkpoint's mapping until copied into memory
+    /// (`vlm::mapped`): a handle that does not keep the model alive.
+    pub fn mapped_weights(&self) -> crate::vlm::mapped::MappedWeights {
+        self.shared.vlm.model().mapped_weights().clone()
+    }
+}
+
 impl PipelineFactory for ModelFactory {
     fn info(&self) -> ModelInfo {
         self.shared.info.clone()

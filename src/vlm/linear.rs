@@ -9,16 +9,20 @@
 //! all activation rows instead. Where MKL is loaded ([`super::mkl`]), f32 prompts go to its GEMM
 //! instead of candle's. bf16 products go to [`super::bf16`] at every size (our matrix-vector
 //! kernel for decoding; MKL's native GEMM or widened f32 tiles for prompts), the decoder's
-//! weights packed once at load for MKL ([`super::packed`]) on CPUs with AMX.
+//! weights packed once at load for MKL ([`super::packed`]) on CPUs with AMX; elsewhere bf16
+//! weights are multiplied where they lie in the checkpoint's mapping ([`super::mapped`]).
 //!
 //! In f32, row `i` of the output depends only on row `i` of the input (the same dot products in the same
 //! order whatever the batch), so a prompt decoded in a batch of up to [`GEMV_MAX_ROWS`] gets
 //! bit-for-bit the tokens it gets alone (larger decoding batches start on the GEMM path).
 
+use std::sync::Arc;
+
 use anyhow::Result;
 use candle_core::{DType, Device, Module, Tensor};
 
 use super::kernels::{self, gemv_rows, with_cpu_f32};
+use super::mapped::{MappedBf16, Matrix};
 use super::packed::PackedBf16;
 use super::products;
 
@@ -30,10 +34,15 @@ pub struct Linear {
     weight: Weight,
 }
 
-/// A layer's weight and bias: as loaded, or the weight packed for MKL's bf16 GEMM
-/// ([`PackedBf16`], which replaces the plain copy) with the bias in f32.
+/// A layer's weight and bias: as loaded, in the checkpoint's mapping ([`MappedBf16`]), or
+/// the weight packed for MKL's bf16 GEMM ([`PackedBf16`], which replaces the plain copy) with
+/// the bias in f32.
 enum Weight {
     Plain(candle_nn::Linear),
+    InPlace {
+        weight: Arc<MappedBf16>,
+        bias: Option<Tensor>,
+    },
     Packed {
         weight: PackedBf16,
         bias: Option<Vec<f32>>,
@@ -48,13 +57,28 @@ impl Linear {
         }
     }
 
+    /// A layer of the checkpoint's `weight (n, k)`, in place when it is mapped.
+    pub fn from_matrix(weight: Matrix, bias: Option<Tensor>) -> Self {
+        match weight {
+            Matrix::Loaded(weight) => Self::new(weight, bias),
+            Matrix::Mapped(weight) => Self {
+                weight: Weight::InPlace { weight, bias },
+            },
+        }
+    }
+
     /// A layer that decoding multiplies by a few rows at a time: a bf16 CPU weight is packed
-    /// here, once, where MKL's packed bf16 GEMM will take its products ([`PackedBf16::pack`]).
-    /// (The vision tower's layers only ever see thousands of rows, for which the packing MKL
-    /// does per call costs about 1 %, and their narrow inputs pad a packed copy up to 2.4×.)
-    pub fn for_decoding(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
-        let Some(packed) = PackedBf16::pack(&weight)? else {
-            return Ok(Self::new(weight, bias));
+    /// here, once, where MKL's packed bf16 GEMM will take its products ([`PackedBf16::pack`]);
+    /// else as [`Self::from_matrix`]. (The vision tower's layers only ever see thousands of
+    /// rows, for which the packing MKL does per call costs about 1 %, and their narrow inputs
+    /// pad a packed copy up to 2.4×.)
+    pub fn for_decoding(weight: Matrix, bias: Option<Tensor>) -> Result<Self> {
+        let packed = match &weight {
+            Matrix::Loaded(t) => PackedBf16::pack(t)?,
+            Matrix::Mapped(m) => PackedBf16::pack_in_place(m)?,
+        };
+        let Some(packed) = packed else {
+            return Ok(Self::from_matrix(weight, bias));
         };
         let bias = bias
             .map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>())
@@ -111,6 +135,9 @@ impl Module for Linear {
             // Only MKL can multiply the packed layout; products left to candle on this thread
             // (`products::with_candle_products`) need a model loaded under that setting.
             Weight::Packed { weight, bias } => return weight.linear(x, bias.as_deref()),
+            Weight::InPlace { weight, bias } => {
+                return products::linear_in_place(x, weight, bias.as_ref())
+            }
             Weight::Plain(inner) => inner,
         };
         if products::takes_linear(x, inner.weight()) {

@@ -10,6 +10,7 @@
 //! - [`packed`]: bf16 weights packed once at load for MKL's bf16 GEMM (CPUs with AMX).
 //! - `tiles`: what those kernels share: operands, column tasks, bf16 results from f32 tiles.
 //! - [`weights`]: memory-mapped safetensors, both tensor-name conventions, shape checks.
+//! - [`mapped`]: bf16 weights multiplied where they lie in the checkpoint's mapping.
 //! - [`lora`]: PEFT LoRA adapters merged into the decoder at load.
 //! - [`image_processor`]: transformers' Qwen2-VL image processor (smart_resize, patchify).
 //! - [`prompt`]: the checkpoint's tokenizer and chat template.
@@ -33,6 +34,7 @@ pub mod image_processor;
 mod kernels;
 pub mod linear;
 pub mod lora;
+pub mod mapped;
 pub mod mkl;
 pub mod model;
 pub mod packed;

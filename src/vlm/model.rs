@@ -9,6 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use super::cancel::StillWanted;
 use super::config::VlmConfig;
 use super::lora::LoraAdapter;
+use super::mapped::MappedWeights;
 use super::rope_index::{rope_positions, RopePositions};
 use super::text::{BatchPositions, KvCache, TextModel};
 use super::vision::VisionTower;
@@ -30,6 +31,8 @@ pub struct Qwen2Vl {
     text: TextModel,
     device: Device,
     dtype: DType,
+    /// Matrices multiplied where they lie in the checkpoint's mapping ([`super::mapped`]).
+    mapped: MappedWeights,
 }
 
 /// A batch after prefill: the cache, each row's next position and the last-position logits.
@@ -62,6 +65,7 @@ impl Qwen2Vl {
             text,
             device: device.clone(),
             dtype,
+            mapped: weights.into_mapped(),
         })
     }
 
@@ -71,6 +75,13 @@ impl Qwen2Vl {
 
     pub fn dtype(&self) -> DType {
         self.dtype
+    }
+
+    /// The weight matrices the loader handed out in the checkpoint's mapping rather than
+    /// copied, to copy into memory when there is time (see [`super::mapped`]; a decoder layer
+    /// packed for MKL keeps only its packed copy and is not among them).
+    pub fn mapped_weights(&self) -> &MappedWeights {
+        &self.mapped
     }
 
     pub fn max_context(&self) -> usize {

@@ -27,6 +27,7 @@ use half::bf16;
 use rayon::prelude::*;
 
 use super::kernels::with_cpu_slice;
+use super::mapped::MappedBf16;
 use super::mkl::{self, int, PackedApi, B_MATRIX, NO_TRANS, PACKED, ROW_MAJOR, TRANS};
 use super::products;
 use super::tiles::{self, TILE_ROWS};
@@ -88,18 +89,46 @@ impl PackedBf16 {
     /// this thread), an MKL without the packed API, or fewer than [`MIN_COLUMNS`] outputs
     /// (unless [`with_every_weight_packed`]).
     pub fn pack(weight: &Tensor) -> candle_core::Result<Option<Self>> {
-        // Packed only where the plan says so (CPUs with AMX; elsewhere our matrix-vector kernel
-        // streams plain weights faster), or everywhere on request.
-        let planned = super::bf16::plan().is_ok_and(|p| p.packs_weights());
-        if !products::handles_bf16(weight) || !(planned || PACK_EVERY_WEIGHT.get()) {
+        if !products::handles_bf16(weight) || !Self::planned() {
             return Ok(None);
         }
+        let (n, k) = weight.dims2()?;
+        let weight = weight.contiguous()?;
+        with_cpu_slice::<bf16, _>(&weight, |w| Self::pack_values(w, n, k))?
+    }
+
+    /// [`Self::pack`] of a weight in the checkpoint's mapping, read from there; the mapping's
+    /// pages it made resident are released after (the layer keeps only the packed copy).
+    pub fn pack_in_place(weight: &MappedBf16) -> candle_core::Result<Option<Self>> {
+        if !products::takes_bf16_products() || !Self::planned() {
+            return Ok(None);
+        }
+        let (n, k) = weight
+            .dims2()
+            .map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
+        let packed = Self::pack_values(weight.values(), n, k)?;
+        if packed.is_some() {
+            weight.release_pages();
+        }
+        Ok(packed)
+    }
+
+    /// Packed only where the plan says so (CPUs with AMX; elsewhere our matrix-vector kernel
+    /// streams plain weights faster), or everywhere on request.
+    fn planned() -> bool {
+        super::bf16::plan().is_ok_and(|p| p.packs_weights()) || PACK_EVERY_WEIGHT.get()
+    }
+
+    /// The row-major `w (n, k)` packed (see [`Self::pack`]).
+    fn pack_values(w: &[bf16], n: usize, k: usize) -> candle_core::Result<Option<Self>> {
         let Some(api) = mkl::bf16().ok().and_then(|m| m.packed_bf16) else {
             return Ok(None);
         };
-        let (n, k) = weight.dims2()?;
         if (n < MIN_COLUMNS && !PACK_EVERY_WEIGHT.get()) || n == 0 || k == 0 {
             return Ok(None);
+        }
+        if w.len() != n * k {
+            candle_core::bail!("{} bf16 values for a {n} × {k} weight", w.len());
         }
         let slices = rayon::current_num_threads().min(n / MIN_COLUMNS).max(1);
         let per_slice = n.div_ceil(slices).next_multiple_of(64).min(n);
@@ -107,40 +136,37 @@ impl PackedBf16 {
             .step_by(per_slice)
             .map(|c0| (c0, per_slice.min(n - c0)))
             .collect();
-        let weight = weight.contiguous()?;
-        let buffers = with_cpu_slice::<bf16, _>(&weight, |w| {
-            slices
-                .par_iter()
-                .map(|&(c0, cols)| {
-                    // SAFETY: MKL's documented signature; the returned size is in bytes.
-                    let size = unsafe { (api.size)(B_MATRIX, int(TILE_ROWS), int(cols), int(k)) };
-                    // Never less than the slice itself: an MKL that said so would write past
-                    // the buffer.
-                    if size < cols * k * std::mem::size_of::<bf16>() {
-                        candle_core::bail!(
-                            "MKL asked for {size} bytes to pack {cols} × {k} bf16 values"
-                        );
-                    }
-                    let buffer = Buffer::zeroed(size)?;
-                    // SAFETY: rows c0..c0+cols of `w (n, k)` are in bounds (`wᵀ` from column
-                    // c0, ld = k); `buffer` holds the size MKL asked for.
-                    unsafe {
-                        (api.pack)(
-                            ROW_MAJOR,
-                            B_MATRIX,
-                            TRANS,
-                            int(TILE_ROWS),
-                            int(cols),
-                            int(k),
-                            w[c0 * k..].as_ptr().cast(),
-                            int(k),
-                            buffer.ptr.as_ptr().cast(),
-                        )
-                    };
-                    Ok(buffer)
-                })
-                .collect::<candle_core::Result<Vec<_>>>()
-        })??;
+        let buffers = slices
+            .par_iter()
+            .map(|&(c0, cols)| {
+                // SAFETY: MKL's documented signature; the returned size is in bytes.
+                let size = unsafe { (api.size)(B_MATRIX, int(TILE_ROWS), int(cols), int(k)) };
+                // Never less than the slice itself: an MKL that said so would write past
+                // the buffer.
+                if size < cols * k * std::mem::size_of::<bf16>() {
+                    candle_core::bail!(
+                        "MKL asked for {size} bytes to pack {cols} × {k} bf16 values"
+                    );
+                }
+                let buffer = Buffer::zeroed(size)?;
+                // SAFETY: rows c0..c0+cols of `w (n, k)` are in bounds (`wᵀ` from column
+                // c0, ld = k); `buffer` holds the size MKL asked for.
+                unsafe {
+                    (api.pack)(
+                        ROW_MAJOR,
+                        B_MATRIX,
+                        TRANS,
+                        int(TILE_ROWS),
+                        int(cols),
+                        int(k),
+                        w[c0 * k..].as_ptr().cast(),
+                        int(k),
+                        buffer.ptr.as_ptr().cast(),
+                    )
+                };
+                Ok(buffer)
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
         PACKED_WEIGHTS.fetch_add(1, Ordering::Relaxed);
         let reserved: usize = buffers.iter().map(|b| b.layout.size()).sum();
         PACKED_BYTES.fetch_add(reserved, Ordering::Relaxed);

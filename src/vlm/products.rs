@@ -51,10 +51,12 @@ fn enabled_here() -> bool {
 /// Whether bf16 products of `t` are made here rather than by candle: a bf16 CPU tensor, on a
 /// CPU where [`super::bf16::plan`] has kernels for them (MKL's native ones or our own).
 pub fn handles_bf16(t: &Tensor) -> bool {
-    t.dtype() == DType::BF16
-        && matches!(t.device(), Device::Cpu)
-        && enabled_here()
-        && super::bf16::plan().is_ok()
+    t.dtype() == DType::BF16 && matches!(t.device(), Device::Cpu) && takes_bf16_products()
+}
+
+/// Whether bf16 products are made here on this thread (see [`handles_bf16`]).
+pub fn takes_bf16_products() -> bool {
+    enabled_here() && super::bf16::plan().is_ok()
 }
 
 /// Whether f32 products of `t` with `rows` rows run through MKL.
@@ -294,19 +296,54 @@ pub fn takes_linear(x: &Tensor, w: &Tensor) -> bool {
 /// the bias is added in f32 before the one rounding, as PyTorch's fused `addmm` does.
 pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> candle_core::Result<Tensor> {
     let (n, k) = w.dims2()?;
-    let mut shape = x.dims().to_vec();
-    let last = shape.len() - 1;
-    if shape[last] != k || x.dtype() != w.dtype() {
+    if x.dtype() != w.dtype() {
         candle_core::bail!(
-            "linear layer of input size {k} ({:?}) got rows of {} ({:?})",
+            "linear layer of {:?} weights got {:?} rows",
             w.dtype(),
-            shape[last],
             x.dtype()
         );
     }
+    let w = w.contiguous()?;
+    match x.dtype() {
+        DType::BF16 => with_slice::<bf16, _>(&w, |ws| linear_by(x, ws, (n, k), bias))?,
+        _ => with_slice::<f32, _>(&w, |ws| linear_by(x, ws, (n, k), bias))?,
+    }
+}
+
+/// [`linear`] by a bf16 weight used where it lies in the checkpoint ([`super::mapped`]): always
+/// our bf16 kernels, whatever the thread's setting (candle cannot read the mapping).
+pub fn linear_in_place(
+    x: &Tensor,
+    w: &super::mapped::MappedBf16,
+    bias: Option<&Tensor>,
+) -> candle_core::Result<Tensor> {
+    let dims = w
+        .dims2()
+        .map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
+    if x.dtype() != DType::BF16 || !matches!(x.device(), Device::Cpu) {
+        candle_core::bail!(
+            "a linear layer of bf16 weights in place got {:?} rows on {:?}",
+            x.dtype(),
+            x.device()
+        );
+    }
+    linear_by(x, w.values(), dims, bias)
+}
+
+/// `x (…, k) · wᵀ + bias` for the row-major `w (n, k)` of `x`'s element type.
+fn linear_by<T: Elem>(
+    x: &Tensor,
+    ws: &[T],
+    (n, k): (usize, usize),
+    bias: Option<&Tensor>,
+) -> candle_core::Result<Tensor> {
+    let mut shape = x.dims().to_vec();
+    let last = shape.len() - 1;
+    if shape[last] != k {
+        candle_core::bail!("linear layer of input size {k} got rows of {}", shape[last]);
+    }
     let m = x.elem_count() / k.max(1);
     let x = x.contiguous()?;
-    let w = w.contiguous()?;
     let bias = bias
         .map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>())
         .transpose()?;
@@ -314,35 +351,21 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> candle_core::Res
         candle_core::bail!("bias of the wrong length for {n} outputs");
     }
     shape[last] = n;
-    fn product<T: Elem>(
-        x: &Tensor,
-        w: &Tensor,
-        (m, n, k): (usize, usize, usize),
-        bias: Option<&[f32]>,
-        shape: Vec<usize>,
-    ) -> candle_core::Result<Tensor> {
-        let mut c = vec![T::ZERO; m * n];
-        with_slice::<T, _>(x, |xs| {
-            with_slice::<T, _>(w, |ws| {
-                let a = Operand {
-                    data: xs,
-                    transposed: false,
-                    ld: k,
-                };
-                let b = Operand {
-                    data: ws,
-                    transposed: true,
-                    ld: k,
-                };
-                T::product((m, n, k), a, b, bias, &mut c);
-            })
-        })??;
-        Tensor::from_vec(c, shape, &Device::Cpu)
-    }
-    match x.dtype() {
-        DType::BF16 => product::<bf16>(&x, &w, (m, n, k), bias.as_deref(), shape),
-        _ => product::<f32>(&x, &w, (m, n, k), bias.as_deref(), shape),
-    }
+    let mut c = vec![T::ZERO; m * n];
+    with_slice::<T, _>(&x, |xs| {
+        let a = Operand {
+            data: xs,
+            transposed: false,
+            ld: k,
+        };
+        let b = Operand {
+            data: ws,
+            transposed: true,
+            ld: k,
+        };
+        T::product((m, n, k), a, b, bias.as_deref(), &mut c);
+    })?;
+    Tensor::from_vec(c, shape, &Device::Cpu)
 }
 
 /// `t` as stored matrices: itself when contiguous, its transpose (flag set) when that is

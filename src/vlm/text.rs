@@ -2,6 +2,8 @@
 //! RMSNorm, a KV cache held outside the model (so one loaded model serves many threads), and
 //! per-row padding masks for batched prompts.
 
+use std::sync::Arc;
+
 use anyhow::{bail, Result};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Embedding, RmsNorm};
@@ -10,11 +12,40 @@ use super::attention;
 use super::cancel::StillWanted;
 use super::config::TextConfig;
 use super::linear::Linear;
+use super::mapped::{MappedBf16, Matrix};
 use super::products;
 use super::weights::Weights;
 
+/// The token embedding: candle's lookup, or rows read where the checkpoint's mapping holds them.
+enum TokenEmbedding {
+    Loaded(Embedding),
+    InPlace(Arc<MappedBf16>),
+}
+
+impl TokenEmbedding {
+    fn new(table: Matrix, hidden: usize) -> Self {
+        match table {
+            Matrix::Loaded(t) => Self::Loaded(Embedding::new(t, hidden)),
+            Matrix::Mapped(m) => Self::InPlace(m),
+        }
+    }
+
+    /// `(B, L, D)` embeddings of ids `(B, L)`.
+    fn forward(&self, ids: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Loaded(e) => Ok(e.forward(ids)?),
+            Self::InPlace(table) => {
+                let mut shape = ids.dims().to_vec();
+                let rows = table.rows(&ids.flatten_all()?.to_vec1::<u32>()?)?;
+                shape.push(table.dims2()?.1);
+                Ok(Tensor::from_vec(rows, shape, ids.device())?)
+            }
+        }
+    }
+}
+
 fn linear(w: &Weights, name: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
-    let weight = w.text(&format!("{name}.weight"), (out_dim, in_dim))?;
+    let weight = w.text_matrix(&format!("{name}.weight"), (out_dim, in_dim))?;
     let bias = if bias {
         Some(w.text(&format!("{name}.bias"), out_dim)?)
     } else {
@@ -325,7 +356,7 @@ impl KvCache {
 }
 
 pub struct TextModel {
-    embed_tokens: Embedding,
+    embed_tokens: TokenEmbedding,
     layers: Vec<DecoderLayer>,
     norm: RmsNorm,
     lm_head: Linear,
@@ -338,8 +369,8 @@ pub struct TextModel {
 impl TextModel {
     pub fn new(cfg: &TextConfig, w: &Weights) -> Result<Self> {
         let (v, d) = (cfg.vocab_size, cfg.hidden_size);
-        let embed = w.text("embed_tokens.weight", (v, d))?;
-        let lm_head = match (cfg.tie_word_embeddings, w.lm_head((v, d))?) {
+        let embed = w.text_matrix("embed_tokens.weight", (v, d))?;
+        let lm_head = match (cfg.tie_word_embeddings, w.lm_head_matrix((v, d))?) {
             (false, Some(head)) => head,
             (true, _) => embed.clone(),
             (false, None) => {
@@ -350,7 +381,7 @@ impl TextModel {
             .map(|i| DecoderLayer::new(cfg, w, i))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
-            embed_tokens: Embedding::new(embed, d),
+            embed_tokens: TokenEmbedding::new(embed, d),
             layers,
             norm: RmsNorm::new(w.text("norm.weight", d)?, cfg.rms_norm_eps),
             lm_head: Linear::for_decoding(lm_head, None)?,
@@ -371,7 +402,7 @@ impl TextModel {
 
     /// Token embeddings `(B, L, D)` of ids `(B, L)`.
     pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
-        Ok(self.embed_tokens.forward(ids)?)
+        self.embed_tokens.forward(ids)
     }
 
     /// Runs `embeds (B, L, D)` after what `cache` holds; `valid[b][l]` is false at padding.

@@ -19,13 +19,13 @@ const VISION_NORM_EPS: f64 = 1e-6;
 const VISION_ROPE_THETA: f32 = 10000.0;
 
 fn linear(w: &Weights, name: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
-    let weight = w.visual(&format!("{name}.weight"), (out_dim, in_dim))?;
+    let weight = w.visual_matrix(&format!("{name}.weight"), (out_dim, in_dim))?;
     let bias = if bias {
         Some(w.visual(&format!("{name}.bias"), out_dim)?)
     } else {
         None
     };
-    Ok(Linear::new(weight, bias))
+    Ok(Linear::from_matrix(weight, bias))
 }
 
 /// RMSNorm for Qwen2.5-VL, LayerNorm with bias for Qwen2-VL.

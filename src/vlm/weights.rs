@@ -7,19 +7,23 @@
 //! few KiB, and no mapped page becomes resident (a mapped page stays so until the whole
 //! checkpoint is unmapped, and loading a model would peak at twice its size: a 3B bf16
 //! checkpoint 15 GB instead of 7.5). Other dtypes are copied out of the mapping, whose pages
-//! are then released (`MADV_DONTNEED`). The mapping serves the headers.
+//! are then released (`MADV_DONTNEED`). The mapping serves the headers, and the bf16 matrices
+//! that our kernels multiply in place ([`Weights::text_matrix`], [`super::mapped`]).
 
 use std::collections::{BTreeSet, HashMap, HashSet};
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use candle_core::safetensors::Load;
 use candle_core::{DType, Device, Shape, Tensor};
-use memmap2::{Mmap, UncheckedAdvice};
+use memmap2::Mmap;
 use safetensors::tensor::{SafeTensors, TensorInfo, TensorView};
 
 use super::lora::LoraAdapter;
+use super::mapped::{release_pages, MappedBf16, MappedWeights, Matrix};
+use super::products;
 
 /// Where the decoder and the vision tower live in the checkpoint's tensor names.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -58,7 +62,7 @@ impl NameLayout {
 
 /// The mapped safetensors files and where each tensor lies in them.
 struct MappedFiles {
-    maps: Vec<Mmap>,
+    maps: Vec<Arc<Mmap>>,
     /// The same files, for `pread`.
     handles: Vec<File>,
     /// Tensor name → (file, its entry in the header, where the file's data starts).
@@ -92,7 +96,7 @@ impl MappedFiles {
                     bail!("tensor `{name}` is in more than one safetensors file");
                 }
             }
-            maps.push(map);
+            maps.push(Arc::new(map));
             handles.push(file);
         }
         Ok(Self {
@@ -110,6 +114,22 @@ impl MappedFiles {
         self.index
             .get(name)
             .map(|(_, info, _)| info.shape.as_slice())
+    }
+
+    /// Tensor `name` where it lies in the mapping, when it is stored in bf16 and can be read
+    /// there ([`MappedBf16::new`]).
+    fn in_place_bf16(&self, name: &str) -> Option<MappedBf16> {
+        let (file, info, data_start) = self.index.get(name)?;
+        if info.dtype != safetensors::Dtype::BF16 {
+            return None;
+        }
+        let (start, end) = info.data_offsets;
+        MappedBf16::new(
+            self.maps[*file].clone(),
+            data_start + start,
+            data_start + end,
+            &info.shape,
+        )
     }
 
     /// A copy of tensor `name` on the CPU, in its stored dtype: read from the file (floats),
@@ -174,25 +194,6 @@ fn read_floats(file: &File, info: &TensorInfo, start: usize, end: usize) -> Resu
     }))
 }
 
-/// Drops the whole pages of `map[start..end]` from the process's resident memory (the file's
-/// page cache keeps them; a later read faults them back in). Best effort: a failure only costs
-/// memory.
-fn release_pages(map: &Mmap, start: usize, end: usize) {
-    // SAFETY: sysconf has no preconditions.
-    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(4096) as usize;
-    let base = map.as_ptr() as usize;
-    // Only pages wholly inside the range: the neighbours' bytes on a shared page stay.
-    let first = (base + start).div_ceil(page) * page - base;
-    let last = ((base + end) / page) * page - base;
-    if last > first {
-        // SAFETY: the mapping is a read-only file mapping nothing else borrows across this call
-        // (the tensor was copied out above); MADV_DONTNEED only drops resident copies of file
-        // pages, which are read back unchanged if touched again.
-        let _ =
-            unsafe { map.unchecked_advise_range(UncheckedAdvice::DontNeed, first, last - first) };
-    }
-}
-
 /// Reads the checkpoint's tensors in the model's dtype, on the model's device.
 pub struct Weights {
     files: MappedFiles,
@@ -201,6 +202,21 @@ pub struct Weights {
     dtype: DType,
     device: Device,
     lora: Option<LoraAdapter>,
+    /// Whether bf16 matrices stay in the mapping ([`Weights::text_matrix`]).
+    in_place: bool,
+    /// Those handed out so far.
+    mapped: std::sync::Mutex<MappedWeights>,
+}
+
+thread_local! {
+    static COPY_EVERY_WEIGHT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with every weight opened on this thread copied out of the checkpoint, none used in
+/// place, so the tests can compare the two.
+#[doc(hidden)]
+pub fn with_every_weight_copied<R>(f: impl FnOnce() -> R) -> R {
+    products::with_flag_set(&COPY_EVERY_WEIGHT, f)
 }
 
 impl Weights {
@@ -217,6 +233,12 @@ impl Weights {
         let names = files.names();
         let layout =
             NameLayout::detect(&names).with_context(|| format!("weights in {}", dir.display()))?;
+        // In place only where the products of a bf16 weight are ours: candle (and so a model
+        // loaded under `with_candle_products`) multiplies tensors, not mapped slices.
+        let in_place = dtype == DType::BF16
+            && matches!(device, Device::Cpu)
+            && products::takes_bf16_products()
+            && !COPY_EVERY_WEIGHT.get();
         Ok(Self {
             files,
             names,
@@ -224,7 +246,14 @@ impl Weights {
             dtype,
             device: device.clone(),
             lora,
+            in_place,
+            mapped: Default::default(),
         })
+    }
+
+    /// The matrices handed out in the checkpoint's mapping (see [`super::mapped`]).
+    pub fn into_mapped(self) -> MappedWeights {
+        self.mapped.into_inner().unwrap_or_else(|e| e.into_inner())
     }
 
     pub fn dtype(&self) -> DType {
@@ -245,21 +274,54 @@ impl Weights {
         self.load(&name, shape.into(), delta)
     }
 
+    /// A decoder matrix, e.g. `layers.0.mlp.up_proj.weight`: in the mapping where it is stored
+    /// in bf16, computed in bf16 by our kernels and has no LoRA delta; else as [`Self::text`].
+    pub fn text_matrix(&self, rel: &str, shape: impl Into<Shape>) -> Result<Matrix> {
+        let name = format!("{}{rel}", self.layout.text);
+        let delta = match &self.lora {
+            Some(lora) => lora.delta(rel)?,
+            None => None,
+        };
+        self.matrix(&name, shape.into(), delta)
+    }
+
+    /// A vision-tower matrix, in place where it can be ([`Self::text_matrix`]).
+    pub fn visual_matrix(&self, rel: &str, shape: impl Into<Shape>) -> Result<Matrix> {
+        let name = format!("{}{rel}", self.layout.visual);
+        self.matrix(&name, shape.into(), None)
+    }
+
+    /// The untied `lm_head.weight` as a matrix ([`Self::text_matrix`]), or `None` when the
+    /// checkpoint has none.
+    pub fn lm_head_matrix(&self, shape: impl Into<Shape>) -> Result<Option<Matrix>> {
+        match self.layout.lm_head.clone() {
+            Some(name) => Ok(Some(self.matrix(&name, shape.into(), None)?)),
+            None => Ok(None),
+        }
+    }
+
+    fn matrix(&self, name: &str, shape: Shape, delta: Option<Tensor>) -> Result<Matrix> {
+        if self.in_place && delta.is_none() {
+            self.check_shape(name, &shape)?;
+            if let Some(mapped) = self.files.in_place_bf16(name) {
+                let mapped = Arc::new(mapped);
+                self.mapped
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .push(&mapped);
+                return Ok(Matrix::Mapped(mapped));
+            }
+        }
+        Ok(Matrix::Loaded(self.load(name, shape, delta)?))
+    }
+
     /// A vision-tower tensor, e.g. `blocks.0.attn.qkv.weight`.
     pub fn visual(&self, rel: &str, shape: impl Into<Shape>) -> Result<Tensor> {
         let name = format!("{}{rel}", self.layout.visual);
         self.load(&name, shape.into(), None)
     }
 
-    /// The untied `lm_head.weight`, or `None` when the checkpoint has none.
-    pub fn lm_head(&self, shape: impl Into<Shape>) -> Result<Option<Tensor>> {
-        match self.layout.lm_head.clone() {
-            Some(name) => Ok(Some(self.load(&name, shape.into(), None)?)),
-            None => Ok(None),
-        }
-    }
-
-    fn load(&self, name: &str, shape: Shape, delta: Option<Tensor>) -> Result<Tensor> {
+    fn check_shape(&self, name: &str, shape: &Shape) -> Result<()> {
         if !self.names.contains(name) {
             bail!("tensor `{name}` is missing from the checkpoint");
         }
@@ -270,6 +332,11 @@ impl Weights {
                 shape.dims()
             );
         }
+        Ok(())
+    }
+
+    fn load(&self, name: &str, shape: Shape, delta: Option<Tensor>) -> Result<Tensor> {
+        self.check_shape(name, &shape)?;
         let raw = self.files.take(name)?;
         let merged = match delta {
             Some(delta) => {

@@ -1,0 +1,430 @@
+//! bf16 weights multiplied where they lie in the checkpoint's memory mapping, then copied
+//! into the process's memory when there is time.
+//!
+//! A checkpoint stored in the dtype it is computed in needs no conversion, yet copying it out
+//! of the mapping before serving makes the model wait: every page of the copy is fresh anonymous
+//! memory the kernel must zero first (on a 2-vCPU Zen 4 VM, 7.5 GB of a 3B pack took 10–23 s,
+//! two thirds of it in the kernel's page clearing), while the mapping's pages are the page
+//! cache's own. So where our bf16 kernels take the products ([`super::products`]), the large
+//! matrices (the linear layers and the token embedding) start in the mapping, as transformers'
+//! `from_pretrained` leaves them, and the model is ready once the headers are read.
+//!
+//! The mapping is slower to compute from, though: the page cache's 4 KiB pages against the
+//! huge pages of the allocator's heap (`cli::allocator`) made a sample of the 3B pack take
+//! 89–93 s against 66–78 s (the same machine, back to back). [`MappedWeights::copy_into_memory`]
+//! therefore copies each matrix into memory (the service does it on low-priority threads once
+//! it is ready); a product started on the mapping finishes there, the next one reads the copy,
+//! and the mapping's pages are released.
+//!
+//! A [`MappedBf16`] keeps its file mapped (an `Arc` of the mapping), so the slices it hands out
+//! live as long as the layer does. The mapping is read-only and private; like every loader that
+//! maps safetensors, we rely on the file not being truncated or rewritten while it is served.
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock, Weak};
+
+use anyhow::{bail, Result};
+use candle_core::{Device, Tensor};
+use half::bf16;
+use memmap2::{Mmap, UncheckedAdvice};
+
+/// A bf16 tensor stored little-endian at `start..` of a mapped file, and its copy in memory
+/// once made.
+pub struct MappedBf16 {
+    map: Arc<Mmap>,
+    /// Byte offset of the first element in the mapping (even: bf16 is 2-byte aligned).
+    start: usize,
+    dims: Vec<usize>,
+    copy: OnceLock<Box<[bf16]>>,
+}
+
+impl std::fmt::Debug for MappedBf16 {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MappedBf16")
+            .field("start", &self.start)
+            .field("dims", &self.dims)
+            .finish()
+    }
+}
+
+impl MappedBf16 {
+    /// The tensor of `dims` at bytes `start..end` of `map`, or `None` where its values cannot
+    /// be read in place: a big-endian host, an odd offset, or bytes that do not match `dims`.
+    pub(super) fn new(map: Arc<Mmap>, start: usize, end: usize, dims: &[usize]) -> Option<Self> {
+        let elems: usize = dims.iter().product();
+        let aligned = (map.as_ptr() as usize + start).is_multiple_of(std::mem::align_of::<bf16>());
+        let fits = end <= map.len() && end.checked_sub(start) == Some(elems * 2);
+        (cfg!(target_endian = "little") && aligned && fits).then(|| Self {
+            map,
+            start,
+            dims: dims.to_vec(),
+            copy: OnceLock::new(),
+        })
+    }
+
+    pub fn dims(&self) -> &[usize] {
+        &self.dims
+    }
+
+    /// `(rows, columns)` of a matrix.
+    pub fn dims2(&self) -> Result<(usize, usize)> {
+        match self.dims[..] {
+            [n, k] => Ok((n, k)),
+            _ => bail!("a {:?} tensor is not a matrix", self.dims),
+        }
+    }
+
+    /// The values, row-major: the copy in memory once there is one, else the mapping's.
+    pub fn values(&self) -> &[bf16] {
+        match self.copy.get() {
+            Some(copy) => copy,
+            None => self.mapped_values(),
+        }
+    }
+
+    fn mapped_values(&self) -> &[bf16] {
+        let elems = self.dims.iter().product();
+        // SAFETY: `new` checked that `start..start + 2 * elems` lies in the mapping and is
+        // 2-byte aligned; every bit pattern is a bf16 and the host is little-endian, as the file
+        // is; the mapping is read-only and lives as long as `self` (the `Arc`).
+        unsafe { std::slice::from_raw_parts(self.map.as_ptr().add(self.start).cast(), elems) }
+    }
+
+    /// Whether the values are read from the copy in memory.
+    pub fn in_memory(&self) -> bool {
+        self.copy.get().is_some()
+    }
+
+    /// Copies the values into memory (once), then releases the mapping's pages; the bytes
+    /// copied (0 when already in memory). A product reading the mapping meanwhile is unaffected:
+    /// a released page faults back in from the page cache with the same bytes.
+    pub fn copy_into_memory(&self) -> usize {
+        let mut copied = 0;
+        self.copy.get_or_init(|| {
+            let values: Box<[bf16]> = self.mapped_values().into();
+            copied = values.len() * 2;
+            values
+        });
+        if copied > 0 {
+            self.release_pages();
+        }
+        copied
+    }
+
+    /// A copy of the tensor on the CPU, for code that needs a candle tensor (packing for MKL).
+    pub fn to_tensor(&self) -> Result<Tensor> {
+        Ok(Tensor::from_slice(
+            self.values(),
+            self.dims.as_slice(),
+            &Device::Cpu,
+        )?)
+    }
+
+    /// Drops the tensor's resident pages of the mapping, for a copy that replaced it (MKL's
+    /// packed layout); reading it again faults them back in from the page cache.
+    pub fn release_pages(&self) {
+        release_pages(
+            &self.map,
+            self.start,
+            self.start + self.mapped_values().len() * 2,
+        );
+    }
+
+    /// Rows `ids` of a matrix, one after another (an embedding lookup); an id past the last row
+    /// is an error that names it.
+    pub fn rows(&self, ids: &[u32]) -> Result<Vec<bf16>> {
+        let (n, k) = self.dims2()?;
+        let values = self.values();
+        let mut out = Vec::with_capacity(ids.len() * k);
+        for &id in ids {
+            let id = id as usize;
+            if id >= n {
+                bail!("token id {id} is outside the vocabulary of {n}");
+            }
+            out.extend_from_slice(&values[id * k..(id + 1) * k]);
+        }
+        Ok(out)
+    }
+}
+
+/// Drops the whole pages of `map[start..end]` from the process's resident memory (the file's
+/// page cache keeps them; a later read faults them back in). Best effort: a failure only costs
+/// memory.
+pub(super) fn release_pages(map: &Mmap, start: usize, end: usize) {
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(4096) as usize;
+    let base = map.as_ptr() as usize;
+    // Only pages wholly inside the range: the neighbours' bytes on a shared page stay.
+    let first = (base + start).div_ceil(page) * page - base;
+    let last = ((base + end) / page) * page - base;
+    if last > first {
+        // SAFETY: the mapping is a read-only file mapping nothing else borrows across this call
+        // (the tensor was copied out above); MADV_DONTNEED only drops resident copies of file
+        // pages, which are read back unchanged if touched again.
+        let _ =
+            unsafe { map.unchecked_advise_range(UncheckedAdvice::DontNeed, first, last - first) };
+    }
+}
+
+/// A matrix of the checkpoint: in the mapping ([`MappedBf16`]) where it can be used in place,
+/// else loaded into a tensor of the model's dtype.
+#[derive(Clone)]
+pub enum Matrix {
+    Loaded(Tensor),
+    Mapped(Arc<MappedBf16>),
+}
+
+/// The model's matrices that were handed out in the mapping, to copy them into memory later
+/// (those a layer dropped, packing its own copy for MKL, are skipped). It does not keep the
+/// model alive: a clone can go to another thread.
+#[derive(Default, Clone)]
+pub struct MappedWeights {
+    matrices: Vec<Weak<MappedBf16>>,
+}
+
+/// What [`MappedWeights::copy_into_memory`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Copied {
+    pub matrices: usize,
+    pub bytes: usize,
+}
+
+impl MappedWeights {
+    pub(super) fn push(&mut self, matrix: &Arc<MappedBf16>) {
+        self.matrices.push(Arc::downgrade(matrix));
+    }
+
+    /// Matrices still read from the mapping, and their bytes.
+    pub fn still_mapped(&self) -> Copied {
+        let mut left = Copied::default();
+        for m in self.matrices.iter().filter_map(Weak::upgrade) {
+            if !m.in_memory() {
+                left.matrices += 1;
+                left.bytes += m.mapped_values().len() * 2;
+            }
+        }
+        left
+    }
+
+    /// Matrices in use that were handed out in the mapping (in memory since, or not).
+    pub fn len(&self) -> usize {
+        self.matrices
+            .iter()
+            .filter(|m| m.strong_count() > 0)
+            .count()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Copies every matrix still in use into memory, one at a time, until `stop` is set or the
+    /// model is gone.
+    pub fn copy_into_memory(&self, stop: &AtomicBool) -> Copied {
+        self.copy_from(&AtomicUsize::new(0), stop)
+    }
+
+    /// Copies the matrices from the next one `next` names on, sharing `next` with other threads
+    /// doing the same.
+    fn copy_from(&self, next: &AtomicUsize, stop: &AtomicBool) -> Copied {
+        let mut done = Copied::default();
+        while !stop.load(Ordering::Relaxed) {
+            let Some(m) = self.matrices.get(next.fetch_add(1, Ordering::Relaxed)) else {
+                break;
+            };
+            if let Some(m) = m.upgrade() {
+                let bytes = m.copy_into_memory();
+                if bytes > 0 {
+                    done.matrices += 1;
+                    done.bytes += bytes;
+                }
+            }
+        }
+        done
+    }
+
+    /// [`Self::copy_into_memory`] on `threads` threads of its own at the lowest CPU priority (so
+    /// the workers' products come first), logging what it did; ends early once the model is
+    /// gone. Most of a copy's time is the kernel clearing the new pages, which threads share.
+    pub fn copy_in_background(self, threads: usize) -> std::io::Result<()> {
+        let this = Arc::new(self);
+        let next = Arc::new(AtomicUsize::new(0));
+        let left = this.still_mapped();
+        let started = std::time::Instant::now();
+        let (sender, done) = std::sync::mpsc::channel();
+        for i in 0..threads.max(1) {
+            let (this, next, sender) = (this.clone(), next.clone(), sender.clone());
+            std::thread::Builder::new()
+                .name(format!("lkalert-weights-{i}"))
+                .spawn(move || {
+                    lower_this_threads_priority();
+                    let _ = sender.send(this.copy_from(&next, &AtomicBool::new(false)));
+                })?;
+        }
+        drop(sender);
+        std::thread::Builder::new()
+            .name("lkalert-weights".into())
+            .spawn(move || {
+                let copied = done.iter().fold(Copied::default(), |a, b| Copied {
+                    matrices: a.matrices + b.matrices,
+                    bytes: a.bytes + b.bytes,
+                });
+                tracing::info!(
+                    matrices = copied.matrices,
+                    bytes = copied.bytes,
+                    of_bytes = left.bytes,
+                    ms = started.elapsed().as_millis() as u64,
+                    "VLM weights copied from the checkpoint's mapping into memory"
+                );
+            })?;
+        Ok(())
+    }
+}
+
+/// Nice 19 for the calling thread only (on Linux, priorities are per thread). Best effort.
+fn lower_this_threads_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: plain system calls on the calling thread's own id.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, 19);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mapped_file(bytes: &[u8]) -> Arc<Mmap> {
+        let dir = std::env::temp_dir().join(format!(
+            "lkalert-mapped-{}-{}",
+            std::process::id(),
+            bytes.len()
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("values.bin");
+        std::fs::write(&path, bytes).unwrap();
+        let file = std::fs::File::open(&path).unwrap();
+        // SAFETY: a file of this test's own, not changed while mapped.
+        let map = unsafe { Mmap::map(&file) }.unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        Arc::new(map)
+    }
+
+    #[test]
+    fn reads_values_and_rows_in_place() {
+        let values: Vec<bf16> = (0..12).map(|i| bf16::from_f32(i as f32 - 3.5)).collect();
+        let mut bytes = vec![0u8; 4];
+        bytes.extend(values.iter().flat_map(|v| v.to_le_bytes()));
+        let map = mapped_file(&bytes);
+        let m = MappedBf16::new(map.clone(), 4, 4 + 24, &[3, 4]).unwrap();
+        assert_eq!(m.values(), values.as_slice());
+        assert!(!m.in_memory());
+        assert_eq!(m.dims2().unwrap(), (3, 4));
+        assert_eq!(
+            m.rows(&[2, 0]).unwrap(),
+            [&values[8..12], &values[0..4]].concat()
+        );
+        let err = m.rows(&[3]).unwrap_err().to_string();
+        assert!(err.contains("token id 3"), "{err}");
+        let t: Vec<Vec<f32>> = m
+            .to_tensor()
+            .unwrap()
+            .to_dtype(candle_core::DType::F32)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        assert_eq!(t[1][0], values[4].to_f32());
+    }
+
+    #[test]
+    fn copies_into_memory_once_and_reads_the_copy_after() {
+        let values: Vec<bf16> = (0..4096).map(|i| bf16::from_f32(i as f32)).collect();
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let map = mapped_file(&bytes);
+        let a = Arc::new(MappedBf16::new(map.clone(), 0, 4096, &[32, 64]).unwrap());
+        let b = Arc::new(MappedBf16::new(map.clone(), 4096, 8192, &[2048]).unwrap());
+        let dropped = Arc::new(MappedBf16::new(map, 0, 8192, &[4096]).unwrap());
+        let mut weights = MappedWeights::default();
+        for m in [&a, &b, &dropped] {
+            weights.push(m);
+        }
+        drop(dropped);
+        assert_eq!(weights.len(), 2);
+        assert_eq!(
+            weights.still_mapped(),
+            Copied {
+                matrices: 2,
+                bytes: 8192
+            }
+        );
+        let mapped_ptr = a.values().as_ptr();
+        let stop = AtomicBool::new(false);
+        assert_eq!(
+            weights.copy_into_memory(&stop),
+            Copied {
+                matrices: 2,
+                bytes: 8192
+            }
+        );
+        assert!(a.in_memory() && b.in_memory());
+        assert_ne!(a.values().as_ptr(), mapped_ptr, "still reads the mapping");
+        assert_eq!(a.values(), &values[..2048]);
+        assert_eq!(b.values(), &values[2048..]);
+        assert_eq!(weights.still_mapped(), Copied::default());
+        // Nothing left to copy; a stopped copy copies nothing.
+        assert_eq!(weights.copy_into_memory(&stop), Copied::default());
+        let c = Arc::new(MappedBf16::new(mapped_file(&bytes[..64]), 0, 64, &[32]).unwrap());
+        let mut more = MappedWeights::default();
+        more.push(&c);
+        stop.store(true, Ordering::Relaxed);
+        assert_eq!(more.copy_into_memory(&stop), Copied::default());
+        assert!(!c.in_memory());
+    }
+
+    #[test]
+    fn copies_in_the_background_on_several_threads() {
+        let bytes: Vec<u8> = (0..64 * 1024).map(|i| (i % 251) as u8).collect();
+        let map = mapped_file(&bytes);
+        let matrices: Vec<Arc<MappedBf16>> = (0..16)
+            .map(|i| {
+                Arc::new(MappedBf16::new(map.clone(), i * 4096, (i + 1) * 4096, &[2048]).unwrap())
+            })
+            .collect();
+        let mut weights = MappedWeights::default();
+        matrices.iter().for_each(|m| weights.push(m));
+        let watch = weights.clone();
+        weights.copy_in_background(3).unwrap();
+        // Far above any machine's time for 64 KiB: the verdict is whether it happens at all.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+        while watch.still_mapped().matrices > 0 {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the copy never finished"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        for (i, m) in matrices.iter().enumerate() {
+            let expected: Vec<u8> = m.values().iter().flat_map(|v| v.to_le_bytes()).collect();
+            assert_eq!(expected, bytes[i * 4096..(i + 1) * 4096], "matrix {i}");
+        }
+    }
+
+    #[test]
+    fn refuses_what_it_cannot_read_in_place() {
+        let map = mapped_file(&[0u8; 32]);
+        assert!(
+            MappedBf16::new(map.clone(), 1, 9, &[4]).is_none(),
+            "odd offset"
+        );
+        assert!(
+            MappedBf16::new(map.clone(), 0, 6, &[4]).is_none(),
+            "wrong length"
+        );
+        assert!(
+            MappedBf16::new(map.clone(), 24, 40, &[8]).is_none(),
+            "past the end"
+        );
+        assert!(MappedBf16::new(map, 0, 8, &[2, 2]).is_some());
+    }
+}
