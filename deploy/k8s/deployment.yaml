@@ -54,14 +54,15 @@ spec:
           resources:
             # One worker with 4 compute threads and a Qwen2.5-VL-3B pack in bf16 on the CPU
             # (match LKALERT_THREADS_PER_WORKER to the CPU request). Measured on that pack
-            # (BENCHMARKS.md, "A real-size pack on the CPU"): 7.6 GB resident when ready and
-            # when idle, 8.0 GB at the peak of batches of one; the limit leaves 2 GiB for the
-            # activations of larger batches. This holds for a pack whose manifest says
-            # `dtype = "bf16"`; one without `dtype` computes in f32 and needs twice the
-            # weights' memory (about 16Gi).
-            # On a CPU such a pack takes minutes per sample (160 s on 2 cores), beyond every
-            # deadline LKALERT_MAX_DEADLINE_MS allows: requests are answered by the CAN rule at
-            # once (`degraded`), and the model answers only on a GPU.
+            # (BENCHMARKS.md, "A real-size pack on the CPU"): 7.6 GB resident once its weights
+            # are in memory and when idle, 8.0-8.3 GB at the peak of batches of one (the page
+            # cache's pages count while the weights are copied), 8.6 GB at a batch of four;
+            # the limit leaves 2 GiB above that for larger batches' activations. This holds
+            # for a pack whose manifest says `dtype = "bf16"`; one without `dtype` computes in
+            # f32 and needs twice the weights' memory (about 16Gi).
+            # On a CPU such a pack takes a minute or more per sample (60-160 s on 2 cores),
+            # beyond every deadline LKALERT_MAX_DEADLINE_MS allows: requests are answered by
+            # the CAN rule at once (`degraded`), and the model answers only on a GPU.
             requests:
               cpu: "4"
               memory: 8Gi
@@ -74,9 +75,11 @@ spec:
               readOnly: true
             - name: tmp
               mountPath: /tmp
-          # Loading a real pack takes a while: liveness only starts once this has passed. The
-          # 3B pack was ready in 11-13 s from a warm page cache and 22 s cold from a local
-          # disk; reading its 7.5 GB from a network volume at 50 MB/s takes 150 s, so the
+          # Loading a real pack can take a while: liveness only starts once this has passed.
+          # The 3B pack in bf16 is ready in under a second (served from the checkpoint's
+          # mapping, then copied into memory: LKALERT_WEIGHTS_IN_MEMORY); copied before ready
+          # (before-ready, or a dtype that converts) it took 10-23 s from a warm page cache on
+          # 2 vCPUs; reading its 7.5 GB from a network volume at 50 MB/s takes 150 s, so the
           # probe allows 180 s.
           startupProbe:
             httpGet:
