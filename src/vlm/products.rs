@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use super::kernels::with_cpu_slice as with_slice;
 use super::mkl::get;
-use super::tiles::Operand;
+use super::tiles::{round_bf16, widen_bf16, Operand};
 
 /// Products with more rows than this go to MKL in f32; fewer stay on candle (attention of short
 /// prompts) or the decoding kernels.
@@ -117,11 +117,13 @@ impl Elem for bf16 {
     ) {
         super::bf16::product(dims, a, b, bias, out)
     }
+    #[inline(always)]
     fn scaled(self, scale: f32) -> f32 {
-        bf16::from_f32(self.to_f32() * scale).to_f32()
+        widen_bf16(round_bf16(widen_bf16(self) * scale))
     }
+    #[inline(always)]
     fn store(v: f32) -> Self {
-        bf16::from_f32(v)
+        round_bf16(v)
     }
 }
 
@@ -268,7 +270,14 @@ fn softmax_row<T: Elem>(row: &mut [T], scale: f32, mask: Option<&[f32]>, x: &mut
     if let Some(mask) = mask {
         x.iter_mut().zip(mask).for_each(|(x, m)| *x += m);
     }
-    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    // In lanes, so that it vectorises (the maximum of the same values, in any order).
+    let mut lanes = [f32::NEG_INFINITY; 16];
+    for chunk in x.chunks(16) {
+        for (l, &v) in lanes.iter_mut().zip(chunk) {
+            *l = l.max(v);
+        }
+    }
+    let max = lanes.into_iter().fold(f32::NEG_INFINITY, f32::max);
     if max == f32::NEG_INFINITY {
         // Every key masked: candle's softmax gives NaN here too; the row is never read.
         row.iter_mut().for_each(|v| *v = T::store(f32::NAN));

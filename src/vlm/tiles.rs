@@ -54,6 +54,23 @@ impl<T> OutPtr<T> {
     }
 }
 
+/// `v` rounded to the nearest bf16, ties to even, NaN kept quiet: the bits of `half`'s
+/// `bf16::from_f32` (tested), without its branches, so that loops over many values vectorise
+/// (storing a product's results, attention's softmax).
+#[inline(always)]
+pub fn round_bf16(v: f32) -> bf16 {
+    let x = v.to_bits();
+    let rounded = (x.wrapping_add(0x7FFF + ((x >> 16) & 1)) >> 16) as u16;
+    let quiet_nan = ((x >> 16) | 0x40) as u16;
+    bf16::from_bits(if v.is_nan() { quiet_nan } else { rounded })
+}
+
+/// `v` as an f32 (exact: a bf16 is an f32's upper half).
+#[inline(always)]
+pub fn widen_bf16(v: bf16) -> f32 {
+    f32::from_bits((v.to_bits() as u32) << 16)
+}
+
 /// Columns per parallel task: one slice of `b` per thread for prompts (each thread's MKL call
 /// packs only its slice, once), small slices for decoding's few rows (balance).
 pub(super) fn cols_per_task(m: usize, n: usize) -> usize {
@@ -127,12 +144,12 @@ pub(super) fn bf16_tiles(
                         match bias {
                             Some(bias) => {
                                 for ((d, &v), &b) in dst.iter_mut().zip(row).zip(&bias[c0..]) {
-                                    *d = bf16::from_f32(v + b);
+                                    *d = round_bf16(v + b);
                                 }
                             }
                             None => {
                                 for (d, &v) in dst.iter_mut().zip(row) {
-                                    *d = bf16::from_f32(v);
+                                    *d = round_bf16(v);
                                 }
                             }
                         }
@@ -235,6 +252,46 @@ pub(super) mod test_support {
             assert!(
                 (got.to_f64() - want).abs() <= ulp,
                 "m={m} n={n} k={k} {what} at {i}: {got} vs {want}"
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rounding_to_bf16_has_the_bits_of_half() {
+        // Every pattern of the 17 bits rounding reads (the 16 dropped ones and the lowest kept),
+        // under high bits from zero, subnormals, ordinary values, the largest finite, infinity
+        // and NaN, both signs; then a sweep of the whole range.
+        let highs = [
+            0x0000, 0x0001, 0x0040, 0x3F80, 0x3FFF, 0x4B00, 0x7F7F, 0x7F80, 0x7FC0, 0x7FFE,
+        ];
+        let mut patterns: Vec<u32> = Vec::new();
+        for sign in [0u32, 0x8000] {
+            for &high in &highs {
+                let high = ((sign | high) & !1) << 16;
+                patterns.extend((0..1u32 << 17).map(|low| high | low));
+            }
+        }
+        patterns.extend((0..u32::MAX / 65_537).map(|i| i * 65_537));
+        for x in patterns {
+            let v = f32::from_bits(x);
+            assert_eq!(
+                round_bf16(v).to_bits(),
+                bf16::from_f32(v).to_bits(),
+                "{x:#010x}"
+            );
+        }
+        // Widening is exact; only a signalling NaN differs (half quiets it, a NaN either way).
+        for b in 0..=u16::MAX {
+            let v = bf16::from_bits(b);
+            let (ours, theirs) = (widen_bf16(v), v.to_f32());
+            assert!(
+                ours.to_bits() == theirs.to_bits() || (ours.is_nan() && theirs.is_nan()),
+                "{b:#06x}"
             );
         }
     }
