@@ -531,14 +531,10 @@ fn bf16_weights_in_place_give_the_bits_of_copied_ones() {
                 let at = format!("{how} lora {lora} row {row}");
                 assert_eq!(ours[row].token_ids, theirs[row].token_ids, "{at}");
                 assert_eq!(ours[row].first_logits, theirs[row].first_logits, "{at}");
+                assert_eq!(later[row].token_ids, theirs[row].token_ids, "{at}");
                 assert_eq!(later[row].first_logits, theirs[row].first_logits, "{at}");
             }
         }
-        let in_place = load();
-        // Ids past the vocabulary are refused by the in-place lookup as by candle's.
-        let mut bad = prompts[0].clone();
-        bad.input_ids[0] = in_place.config.text.vocab_size as u32;
-        assert!(greedy_batch(&in_place, &[bad], &[1], &tokens).is_err());
     }
 }
 

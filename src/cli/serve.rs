@@ -22,9 +22,10 @@ pub struct ServeArgs {
     pub device: super::device::DeviceArgs,
     /// When the VLM's bf16 weights, served at first where they lie in the checkpoint's
     /// memory mapping (ready in under a second), are copied into the process's memory, where
-    /// products on them run faster (huge pages): `background` (after ready, on a low-priority
-    /// thread), `before-ready` (ready once copied, as loaders that copy), `never` (the page
-    /// cache's pages only: less memory of the process's own)
+    /// products on them run faster (huge pages): `background` (from the start, on low-priority
+    /// threads, while serving), `before-ready` (ready once copied, as loaders that copy),
+    /// `never` (the page cache's pages only: less memory of the process's own). Until copied,
+    /// the pack's files must not be written over (replace a pack by a new directory or a rename)
     #[arg(
         long,
         env = "LKALERT_WEIGHTS_IN_MEMORY",
@@ -73,10 +74,13 @@ fn build_pipeline(
     if !mapped.is_empty() {
         match weights_in_memory {
             WeightsInMemory::Background => {
-                let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-                mapped
-                    .copy_in_background(threads)
-                    .context("starting the thread that copies the weights into memory")?;
+                // Two threads at most: most of a copy's time is the kernel clearing new pages,
+                // and every copy thread takes the allocator's one arena lock.
+                let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(2));
+                if let Err(e) = mapped.copy_in_background(threads) {
+                    // Only slower: the model computes from the mapping meanwhile.
+                    tracing::warn!(error = %e, "weights stay in the checkpoint's mapping");
+                }
             }
             WeightsInMemory::BeforeReady => {
                 let done = mapped.copy_into_memory(&std::sync::atomic::AtomicBool::new(false));

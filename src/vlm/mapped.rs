@@ -12,13 +12,15 @@
 //! The mapping is slower to compute from, though: the page cache's 4 KiB pages against the
 //! huge pages of the allocator's heap (`cli::allocator`) made a sample of the 3B pack take
 //! 89–93 s against 66–78 s (the same machine, back to back). [`MappedWeights::copy_into_memory`]
-//! therefore copies each matrix into memory (the service does it on low-priority threads once
-//! it is ready); a product started on the mapping finishes there, the next one reads the copy,
+//! therefore copies each matrix into memory (the service does it on low-priority threads from
+//! the moment it has loaded, while it serves); a product started on the mapping finishes there, the next one reads the copy,
 //! and the mapping's pages are released.
 //!
 //! A [`MappedBf16`] keeps its file mapped (an `Arc` of the mapping), so the slices it hands out
-//! live as long as the layer does. The mapping is read-only and private; like every loader that
-//! maps safetensors, we rely on the file not being truncated or rewritten while it is served.
+//! live as long as the layer does. The mapping is read-only and shared with the page cache;
+//! like every loader that maps safetensors, we rely on the file not being truncated or
+//! rewritten while it is served (until its matrices are in memory): a pack is replaced by a
+//! new directory or a rename, never by writing over its files.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock, Weak};
@@ -158,9 +160,11 @@ pub(super) fn release_pages(map: &Mmap, start: usize, end: usize) {
     let first = (base + start).div_ceil(page) * page - base;
     let last = ((base + end) / page) * page - base;
     if last > first {
-        // SAFETY: the mapping is a read-only file mapping nothing else borrows across this call
-        // (the tensor was copied out above); MADV_DONTNEED only drops resident copies of file
-        // pages, which are read back unchanged if touched again.
+        // SAFETY: the mapping is a read-only, shared file mapping (`Mmap::map`): MADV_DONTNEED
+        // only drops the process's page-table entries of file pages, which fault back in from
+        // the page cache with the same bytes, so a product still reading the range (from
+        // another thread) is unaffected. This would not hold for a private or writable mapping,
+        // whose written pages DONTNEED would discard.
         let _ =
             unsafe { map.unchecked_advise_range(UncheckedAdvice::DontNeed, first, last - first) };
     }
@@ -296,10 +300,12 @@ mod tests {
     use super::*;
 
     fn mapped_file(bytes: &[u8]) -> Arc<Mmap> {
+        // One folder per call: the tests run in parallel in one process.
+        static CALLS: AtomicUsize = AtomicUsize::new(0);
         let dir = std::env::temp_dir().join(format!(
             "lkalert-mapped-{}-{}",
             std::process::id(),
-            bytes.len()
+            CALLS.fetch_add(1, Ordering::Relaxed)
         ));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("values.bin");
