@@ -45,8 +45,8 @@ EXPOSE 8080
 # first, then the listener closes, accepted work finishes, and what cannot is answered 503.
 STOPSIGNAL SIGTERM
 # The binary probes itself: the slim image has no curl. Model loading can take a while with a
-# real pack (a 3B one in bf16: under a second, served from its mapping; 10-23 s copied first
-# from a local disk; minutes from a slow volume), hence the start period.
+# real pack (a 3B one in bf16: 10-54 s copied first from a local disk, the default; under a
+# second served from its mapping; minutes from a slow volume), hence the start period.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=180s --retries=3 \
     CMD ["lkalert", "healthcheck", "--url", "http://127.0.0.1:8080/healthz"]
 ENTRYPOINT ["lkalert"]

@@ -24,9 +24,9 @@ x-lkalert: &lkalert
     test: ["CMD", "lkalert", "healthcheck", "--url", "http://127.0.0.1:8080/healthz"]
     interval: 10s
     timeout: 3s
-    # A 3B bf16 pack is ready in under a second (served from its mapping, copied into memory
-    # after), 10-23 s when copied first; 180 s covers a dtype that converts and reading its
-    # 7.5 GB from a slow volume (BENCHMARKS.md, "A real-size pack on the CPU").
+    # A 3B bf16 pack is ready in 10-54 s from a local disk (copied first, the default; under
+    # a second served from its mapping); 180 s covers reading its 7.5 GB from a slow volume
+    # (BENCHMARKS.md, "A real-size pack on the CPU").
     start_period: 180s
     retries: 3
   stop_signal: SIGTERM

@@ -76,11 +76,11 @@ spec:
             - name: tmp
               mountPath: /tmp
           # Loading a real pack can take a while: liveness only starts once this has passed.
-          # The 3B pack in bf16 is ready in under a second (served from the checkpoint's
-          # mapping, then copied into memory: LKALERT_WEIGHTS_IN_MEMORY); copied before ready
-          # (before-ready, or a dtype that converts) it took 10-23 s from a warm page cache on
-          # 2 vCPUs; reading its 7.5 GB from a network volume at 50 MB/s takes 150 s, so the
-          # probe allows 180 s.
+          # The 3B pack in bf16, copied before ready (LKALERT_WEIGHTS_IN_MEMORY=before-ready,
+          # the default), took 10-54 s from a warm page cache on 2 vCPUs (under a second when
+          # served from the checkpoint's mapping: background or never, slower samples);
+          # reading its 7.5 GB from a network volume at 50 MB/s takes 150 s, so the probe
+          # allows 180 s.
           startupProbe:
             httpGet:
               path: /healthz

@@ -20,17 +20,19 @@ pub struct ServeArgs {
     pub model_pack: Option<PathBuf>,
     #[command(flatten)]
     pub device: super::device::DeviceArgs,
-    /// When the VLM's bf16 weights, served at first where they lie in the checkpoint's
+    /// When the VLM's bf16 weights, which can be served where they lie in the checkpoint's
     /// memory mapping (ready in under a second), are copied into the process's memory, where
-    /// products on them run faster (huge pages): `background` (from the start, on low-priority
-    /// threads, while serving), `before-ready` (ready once copied, as loaders that copy),
-    /// `never` (the page cache's pages only: less memory of the process's own). Until copied,
-    /// the pack's files must not be written over (replace a pack by a new directory or a rename)
+    /// products on them run faster: `before-ready` (the default: ready once copied, the
+    /// fastest samples measured), `background` (ready at once, copied on low-priority threads
+    /// while serving: the first requests run far slower beside the copy), `never` (the page
+    /// cache's pages only: ready at once, slower samples, less memory of the process's own).
+    /// Until copied, the pack's files must not be written over (replace a pack by a new
+    /// directory or a rename)
     #[arg(
         long,
         env = "LKALERT_WEIGHTS_IN_MEMORY",
         value_enum,
-        default_value_t = WeightsInMemory::Background
+        default_value_t = WeightsInMemory::BeforeReady
     )]
     pub weights_in_memory: WeightsInMemory,
 }
@@ -69,6 +71,9 @@ fn build_pipeline(
     weights_in_memory: WeightsInMemory,
 ) -> Result<Arc<dyn PipelineFactory>> {
     let started = std::time::Instant::now();
+    // Copied first: read straight into the model's buffers (`pread`), the load measured before
+    // the mapping was used, rather than copied out of the mapping after.
+    crate::vlm::weights::copy_weights_at_load(weights_in_memory == WeightsInMemory::BeforeReady);
     let factory = ModelFactory::load(pack, device, config.threads_per_worker)?;
     let mapped = factory.mapped_weights();
     if !mapped.is_empty() {
@@ -82,9 +87,9 @@ fn build_pipeline(
                     tracing::warn!(error = %e, "weights stay in the checkpoint's mapping");
                 }
             }
+            // Nothing is mapped then (copied at load); should anything be, copy it now.
             WeightsInMemory::BeforeReady => {
-                let done = mapped.copy_into_memory(&std::sync::atomic::AtomicBool::new(false));
-                tracing::info!(bytes = done.bytes, "VLM weights copied into memory");
+                mapped.copy_into_memory(&std::sync::atomic::AtomicBool::new(false));
             }
             WeightsInMemory::Never => {}
         }
@@ -164,7 +169,7 @@ mod tests {
             device: crate::cli::device::DeviceArgs {
                 device: crate::cli::device::DeviceChoice::Cpu,
             },
-            weights_in_memory: WeightsInMemory::Background,
+            weights_in_memory: WeightsInMemory::BeforeReady,
         }
     }
 
@@ -195,7 +200,7 @@ mod tests {
             &pack,
             &ServerConfig::default(),
             &candle_core::Device::Cpu,
-            WeightsInMemory::Background,
+            WeightsInMemory::BeforeReady,
         )
         .unwrap();
         let info = factory.info();

@@ -212,6 +212,16 @@ thread_local! {
     static COPY_EVERY_WEIGHT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
+/// Whether this process may use weights in place at all (see [`copy_weights_at_load`]).
+static IN_PLACE_ALLOWED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Makes every model loaded from now on copy its weights at load (`pread` into its buffers,
+/// the fastest copy measured) instead of using them in place: for a service that copies
+/// before it is ready anyway.
+pub fn copy_weights_at_load(yes: bool) {
+    IN_PLACE_ALLOWED.store(!yes, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// Runs `f` with every weight opened on this thread copied out of the checkpoint, none used in
 /// place, so the tests can compare the two.
 #[doc(hidden)]
@@ -238,7 +248,8 @@ impl Weights {
         let in_place = dtype == DType::BF16
             && matches!(device, Device::Cpu)
             && products::takes_bf16_products()
-            && !COPY_EVERY_WEIGHT.get();
+            && !COPY_EVERY_WEIGHT.get()
+            && IN_PLACE_ALLOWED.load(std::sync::atomic::Ordering::Relaxed);
         Ok(Self {
             files,
             names,
