@@ -128,12 +128,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     };
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let device = args.device.device.open()?;
+    // Many samples follow: weights read into memory at load, not computed from the mapping.
+    crate::vlm::weights::copy_weights_at_load(true);
     let factory = ModelFactory::load(&pack, &device, threads)
         .with_context(|| format!("loading model pack `{}`", pack.manifest.name))?;
-    // Many samples follow: compute from memory, not from the checkpoint's mapping.
-    factory
-        .mapped_weights()
-        .copy_into_memory(&std::sync::atomic::AtomicBool::new(false));
     if factory.info().untrained {
         eprintln!(
             "warning: model pack `{}` is UNTRAINED: its answers are not meaningful",

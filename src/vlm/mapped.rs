@@ -26,7 +26,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock, Weak};
 
 use anyhow::{bail, Result};
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use half::bf16;
 use memmap2::{Mmap, UncheckedAdvice};
 
@@ -62,10 +62,6 @@ impl MappedBf16 {
             dims: dims.to_vec(),
             copy: OnceLock::new(),
         })
-    }
-
-    pub fn dims(&self) -> &[usize] {
-        &self.dims
     }
 
     /// `(rows, columns)` of a matrix.
@@ -111,15 +107,6 @@ impl MappedBf16 {
             self.release_pages();
         }
         copied
-    }
-
-    /// A copy of the tensor on the CPU, for code that needs a candle tensor (packing for MKL).
-    pub fn to_tensor(&self) -> Result<Tensor> {
-        Ok(Tensor::from_slice(
-            self.values(),
-            self.dims.as_slice(),
-            &Device::Cpu,
-        )?)
     }
 
     /// Drops the tensor's resident pages of the mapping, for a copy that replaced it (MKL's
@@ -333,14 +320,6 @@ mod tests {
         );
         let err = m.rows(&[3]).unwrap_err().to_string();
         assert!(err.contains("token id 3"), "{err}");
-        let t: Vec<Vec<f32>> = m
-            .to_tensor()
-            .unwrap()
-            .to_dtype(candle_core::DType::F32)
-            .unwrap()
-            .to_vec2()
-            .unwrap();
-        assert_eq!(t[1][0], values[4].to_f32());
     }
 
     #[test]
