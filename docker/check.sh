@@ -13,9 +13,7 @@
 #   3. image: the Dockerfile's runtime stage, verbatim, around BINARY (default
 #      target/release/lkalert, built with the Dockerfile's `cargo build` line when missing) in
 #      place of the build stage's output. Any Linux x86-64 build of `--bin lkalert` will do
-#      (the tests pass the debug one). The full multi-stage build (the Rust toolchain stage in a
-#      container) runs too when the engine has or can pull the toolchain image, or
-#      LKALERT_CHECK_FULL_BUILD=1 (then it must); LKALERT_CHECK_FULL_BUILD=0 skips it.
+#      (the tests pass the debug one).
 #   4. run as `docker run` does in docker/README.md, plus --read-only (a tmpfs at /tmp),
 #      --cap-drop ALL and no-new-privileges, and check: HEALTHCHECK healthy, /healthz, /readyz, /metrics, a real
 #      OpenLKA frame answered exactly as the same binary answers it outside the container
@@ -23,6 +21,11 @@
 #      capabilities, no new privileges, a read-only root; then a model pack mounted read-only at
 #      /models and named by LKALERT_MODEL_PACK is the one served; then the STOPSIGNAL via
 #      `stop -t GRACE` (the image's LKALERT_GRACE_PERIOD_S) ends it with status 0 within GRACE.
+#   5. the full multi-stage build (the Dockerfile as written, its Rust toolchain stage in a
+#      container), run and answering the frame as outside: when the engine has or can pull the
+#      toolchain image; with LKALERT_CHECK_FULL_BUILD=1 also where it cannot, on a toolchain
+#      image made from the host's rustc of the same version (then it must pass);
+#      LKALERT_CHECK_FULL_BUILD=0 skips it.
 #
 # Prints one `check: PASS …` or `check: FAIL …` line per check, exits non-zero on any failure,
 # and removes the containers and images it made (not the base image).
@@ -64,24 +67,6 @@ hc="$("${engine[@]}" image inspect --format '{{json .Config.Healthcheck}}' "$ima
 if [[ "$hc" == *healthcheck* ]]; then pass "image: HEALTHCHECK kept: $hc"; else fail "image: no HEALTHCHECK ($hc)"; fi
 user="$("${engine[@]}" image inspect --format '{{.Config.User}}' "$image")"
 [[ "$user" == 10001:10001 ]] && pass "image: USER $user" || fail "image: USER '$user', not 10001:10001"
-
-# The full multi-stage build, where the Rust toolchain image can be had.
-build_from="$(expand "$(instructions | sed -nE 's/^FROM +([^ ]+) +AS +build$/\1/p')")"
-[[ "$build_from" == */* ]] || build_from="docker.io/library/$build_from"
-full="${LKALERT_CHECK_FULL_BUILD:-auto}"
-if [[ "$full" != 0 ]] && pull "$build_from"; then
-  t=$SECONDS
-  if "${build[@]}" -q -f "$dockerfile" -t "$image-full" "$repo" >"$work/full.log" 2>&1; then
-    images+=("$image-full")
-    pass "image: full multi-stage build ($build_from) in $((SECONDS - t)) s"
-  else
-    tail -n 30 "$work/full.log"; fail "image: the full multi-stage build failed"
-  fi
-elif [[ "$full" == 1 ]]; then
-  fail "image: full build required but $build_from cannot be had"
-else
-  say "skip: full multi-stage build ($build_from neither here nor pulled within ${pull_timeout}s)"
-fi
 
 # --- 4. run it -------------------------------------------------------------------------------
 grace="$(instructions | grep -oE 'LKALERT_GRACE_PERIOD_S=[0-9]+' | head -n 1 | cut -d= -f2)"
@@ -125,11 +110,11 @@ say "outside: probability $(jq .probability "$work/outside.json") raw_text $(jq 
 # service writes the embedded pack out there), no capabilities, no new privileges. Podman mounts
 # a tmpfs at /tmp with --read-only by itself, docker does not.
 hardening=(--read-only --tmpfs /tmp --cap-drop ALL --security-opt no-new-privileges)
-start() { # NAME PORT [ARGS…]: docker run -d …
+start() { # NAME PORT [ARGS…]: docker run -d … (of $run_image, default the runtime image)
   local name="$1" port="$2"; shift 2
   containers+=("$name")
   # (Podman's complaints that no systemd is there to time health checks go to engine.log.)
-  "${engine[@]}" run -d --name "$name" "${hardening[@]}" -p "127.0.0.1:$port:8080" "$@" "$image" \
+  "${engine[@]}" run -d --name "$name" "${hardening[@]}" -p "127.0.0.1:$port:8080" "$@" "${run_image:-$image}" \
     >/dev/null 2>>"$work/engine.log" || { cat "$work/engine.log"; return 1; }
 }
 
@@ -221,6 +206,54 @@ else
   logs "$c2"; fail "pack: the container with the mounted pack never got healthy"
 fi
 "${engine[@]}" stop -t "$grace" "$c2" >/dev/null 2>>"$work/engine.log" || true
+
+# --- 5. the full multi-stage build --------------------------------------------------------
+# The Dockerfile as written, toolchain stage included, where its Rust image can be had: the
+# engine's own or pulled (LKALERT_CHECK_FULL_BUILD unset: only then; CI's machines reach no
+# registry, and the release build takes minutes), or, with LKALERT_CHECK_FULL_BUILD=1, made
+# here from the host's toolchain (engine_toolchain_image). The image built is run and must
+# answer the frame as the binary outside does. LKALERT_CHECK_FULL_BUILD=0 skips it.
+build_from="$(expand "$(instructions | sed -nE 's/^FROM +([^ ]+) +AS +build$/\1/p')")"
+[[ "$build_from" == */* ]] || build_from="docker.io/library/$build_from"
+full="${LKALERT_CHECK_FULL_BUILD:-auto}"
+made_here="$("${engine[@]}" image inspect --format '{{index .Config.Labels "org.lkalert.check.image"}}' "$build_from" 2>/dev/null || true)"
+toolchain=""
+if [[ "$full" == 0 ]]; then
+  say "skip: full multi-stage build (LKALERT_CHECK_FULL_BUILD=0)"
+elif [[ "$made_here" != host-toolchain ]] && pull "$build_from"; then
+  toolchain="$build_from (the engine's own or pulled)"
+elif [[ "$full" == 1 ]]; then
+  engine_toolchain_image "$build_from" && toolchain="$build_from (made from the host's toolchain)" \
+    || fail "image: full build required but $build_from can neither be pulled nor made here"
+else
+  say "skip: full multi-stage build ($build_from not pulled within ${pull_timeout}s; LKALERT_CHECK_FULL_BUILD=1 makes it from the host's toolchain)"
+fi
+if [[ -n "$toolchain" ]]; then
+  t=$SECONDS
+  # The build stage's image is left untagged (3 GB): removed below, not other dangling images.
+  dangling() { "${engine[@]}" images -q --no-trunc -f dangling=true | sort; }
+  dangling >"$work/dangling-before"
+  if "${build[@]}" -q -f "$dockerfile" -t "$image-full" "$repo" >"$work/full.log" 2>&1; then
+    images+=("$image-full")
+    pass "image: full multi-stage build from $toolchain in $((SECONDS - t)) s"
+    c3="lkalert-check-$$-full"
+    port="$(free_port)"; url="http://127.0.0.1:$port"
+    if run_image="$image-full" start "$c3" "$port" && healthy "$c3"; then
+      if predict "$url" "$work/full.json" && [[ "$(answer "$work/full.json")" == "$(answer "$work/outside.json")" ]]; then
+        pass "full build: frame answered exactly as outside (probability $(jq .probability "$work/full.json"))"
+      else
+        diff <(answer "$work/outside.json") <(answer "$work/full.json") || true
+        fail "full build: the frame's answer differs from the binary's outside"
+      fi
+    else
+      logs "$c3"; fail "full build: the image built from the Dockerfile never got healthy"
+    fi
+    "${engine[@]}" stop -t "$grace" "$c3" >/dev/null 2>>"$work/engine.log" || true
+  else
+    tail -n 30 "$work/full.log"; fail "image: the full multi-stage build failed"
+  fi
+  for i in $(comm -13 "$work/dangling-before" <(dangling)); do images+=("$i"); done
+fi
 
 if ((failures)); then
   say "FAILED: $failures check(s) ($((SECONDS - started)) s)"

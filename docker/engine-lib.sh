@@ -141,6 +141,72 @@ engine_base_image() {
   fi
 }
 
+# engine_toolchain_image NAME: the build stage's FROM (the Rust toolchain image) made here,
+# for where it cannot be pulled: FROM the base image (the same Debian release), with the C
+# tools of the official image that the build uses (gcc and g++ for the C sources, make,
+# pkg-config, libc headers), the host's Rust toolchain of the Dockerfile's RUST_VERSION at the
+# official image's paths and environment (RUSTUP_HOME, CARGO_HOME, PATH), without its
+# documentation, and the host's CA bundle (crates are fetched over TLS, here through a
+# TLS-inspecting proxy that only the host's bundle trusts). Labelled with its recipe's hash
+# and kept as a cache, as the base image is. Returns 1, saying why, when the host has no
+# toolchain of that version.
+engine_toolchain_image() {
+  local name="$1" want version sysroot triple ctx recipe made t=$SECONDS
+  want="$(arg RUST_VERSION)"
+  if ! command -v rustc >/dev/null; then say "toolchain: no rustc on this host"; return 1; fi
+  version="$(rustc --version | awk '{print $2}')"
+  if [[ "$version" != "$want" && "$version" != "$want".* ]]; then
+    say "toolchain: the host's rustc is $version, the image's RUST_VERSION $want"
+    return 1
+  fi
+  sysroot="$(rustc --print sysroot)"
+  triple="$(rustc -vV | sed -nE 's/^host: //p')"
+  ctx="$work/toolchain"
+  mkdir -p "$ctx"
+  if [[ -f /etc/ssl/certs/ca-certificates.crt ]]; then
+    cp /etc/ssl/certs/ca-certificates.crt "$ctx/host-ca-certificates.crt"
+  else
+    : >"$ctx/host-ca-certificates.crt"
+  fi
+  local home="/usr/local/rustup/toolchains/$version-$triple"
+  cat >"$ctx/Dockerfile" <<EOF
+FROM $base
+RUN apt-get update \\
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \\
+      ca-certificates gcc g++ libc6-dev make pkg-config \\
+ && rm -rf /var/lib/apt/lists/*
+COPY host-ca-certificates.crt /usr/local/share/lkalert-check/host-ca-certificates.crt
+RUN if [ -s /usr/local/share/lkalert-check/host-ca-certificates.crt ]; then \\
+      cp /usr/local/share/lkalert-check/host-ca-certificates.crt /etc/ssl/certs/ca-certificates.crt; fi
+COPY rust $home
+RUN mkdir -p /usr/local/cargo/bin \\
+ && for b in cargo rustc rustdoc; do ln -s $home/bin/\$b /usr/local/cargo/bin/\$b; done \\
+ && chmod -R a+w /usr/local/cargo
+ENV RUSTUP_HOME=/usr/local/rustup CARGO_HOME=/usr/local/cargo \\
+    PATH=/usr/local/cargo/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \\
+    RUST_VERSION=$version
+EOF
+  recipe="$( (cat "$ctx/Dockerfile" "$ctx/host-ca-certificates.crt"; rustc -vV) | sha256sum | cut -c1-16)"
+  printf 'LABEL org.lkalert.check.image=host-toolchain org.lkalert.check.recipe=%s\n' "$recipe" >>"$ctx/Dockerfile"
+  made="$("${engine[@]}" image inspect --format '{{index .Config.Labels "org.lkalert.check.image"}} {{index .Config.Labels "org.lkalert.check.recipe"}}' "$name" 2>/dev/null || true)"
+  if [[ "$made" == "host-toolchain $recipe" ]]; then
+    pass "toolchain image: $name (made earlier from the host's rustc $version)"
+    rm -rf "$ctx"
+    return 0
+  fi
+  mkdir -p "$ctx/rust"
+  local part
+  for part in bin etc lib libexec; do
+    [[ -e "$sysroot/$part" ]] && cp -a "$sysroot/$part" "$ctx/rust/"
+  done
+  if "${build[@]}" -q -t "$name" "$ctx" >"$work/toolchain.log" 2>&1; then
+    pass "toolchain image: $name made from the host's rustc $version on $base in $((SECONDS - t)) s"
+  else
+    tail -n 20 "$work/toolchain.log"; rm -rf "$ctx"; die "toolchain image: $name could not be made"
+  fi
+  rm -rf "$ctx"
+}
+
 # engine_runtime_image IMAGE: the Dockerfile's global ARGs and its runtime stage verbatim,
 # except that the binary the build stage would leave at /src/target/release/lkalert is copied
 # in from a context holding only `binary`.
