@@ -56,8 +56,9 @@ spec:
             # (match LKALERT_THREADS_PER_WORKER to the CPU request). Measured on that pack
             # (BENCHMARKS.md, "A real-size pack on the CPU"): 7.6 GB resident once its weights
             # are in memory and when idle, 8.0-8.3 GB at the peak of batches of one (the page
-            # cache's pages count while the weights are copied), 8.6 GB at a batch of four;
-            # the limit leaves 2 GiB above that for larger batches' activations. This holds
+            # cache's pages count while the weights are copied), 8.6 GB at a batch of four and
+            # 9.7 GB at a batch of eight (the default max_batch_size, measured with the weights
+            # in the mapping), within the limit with 1 GB to spare. This holds
             # for a pack whose manifest says `dtype = "bf16"`; one without `dtype` computes in
             # f32 and needs twice the weights' memory (about 16Gi).
             # On a CPU such a pack takes a minute or more per sample (60-160 s on 2 cores),
@@ -78,7 +79,7 @@ spec:
           # Loading a real pack can take a while: liveness only starts once this has passed.
           # The 3B pack in bf16, copied before ready (LKALERT_WEIGHTS_IN_MEMORY=before-ready,
           # the default), took 10-54 s from a warm page cache on 2 vCPUs (under a second when
-          # served from the checkpoint's mapping: background or never, slower samples);
+          # served from the checkpoint's mapping: never; its samples up to 1.34x slower);
           # reading its 7.5 GB from a network volume at 50 MB/s takes 150 s, so the probe
           # allows 180 s.
           startupProbe:

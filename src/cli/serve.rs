@@ -20,14 +20,14 @@ pub struct ServeArgs {
     pub model_pack: Option<PathBuf>,
     #[command(flatten)]
     pub device: super::device::DeviceArgs,
-    /// When the VLM's bf16 weights, which can be served where they lie in the checkpoint's
-    /// memory mapping (ready in under a second), are copied into the process's memory, where
-    /// products on them run faster: `before-ready` (the default: ready once copied, the
-    /// fastest samples measured), `background` (ready at once, copied on low-priority threads
-    /// while serving: the first requests run far slower beside the copy), `never` (the page
-    /// cache's pages only: ready at once, slower samples, less memory of the process's own).
-    /// Until copied, the pack's files must not be written over (replace a pack by a new
-    /// directory or a rename)
+    /// Whether the VLM's bf16 weights, which can be served where they lie in the checkpoint's
+    /// memory mapping, are copied into the process's own memory: `before-ready` (the default:
+    /// ready once copied, 10-54 s for a 3B pack), `never` (the page cache's pages, read in
+    /// before ready: ready in under a second from a warm cache; samples as fast as on a copy
+    /// only where the page cache holds the pack in 2 MiB folios, up to 1.34x slower where it
+    /// does not), `background` (ready at once, copied on low-priority threads while serving:
+    /// the first requests run far slower beside the copy). While mapped, the pack's files
+    /// must not be written over (replace a pack by a new directory or a rename)
     #[arg(
         long,
         env = "LKALERT_WEIGHTS_IN_MEMORY",
@@ -91,7 +91,18 @@ fn build_pipeline(
             WeightsInMemory::BeforeReady => {
                 mapped.copy_into_memory(&std::sync::atomic::AtomicBool::new(false));
             }
-            WeightsInMemory::Never => {}
+            WeightsInMemory::Never => {
+                // Read in now, not by the first request's products (a cold page cache would
+                // make it wait for the disk, and the cost model learn that wait as its cost).
+                let started = std::time::Instant::now();
+                let resident = mapped.make_resident();
+                tracing::info!(
+                    matrices = resident.matrices,
+                    bytes = resident.bytes,
+                    ms = started.elapsed().as_millis() as u64,
+                    "VLM weights served from the checkpoint's mapping, read into the page cache"
+                );
+            }
         }
     }
     let info = factory.info();

@@ -1,5 +1,5 @@
-//! bf16 weights multiplied where they lie in the checkpoint's memory mapping, then copied
-//! into the process's memory when there is time.
+//! bf16 weights multiplied where they lie in the checkpoint's memory mapping and, where asked,
+//! copied into the process's own memory.
 //!
 //! A checkpoint stored in the dtype it is computed in needs no conversion, yet copying it out
 //! of the mapping before serving makes the model wait: every page of the copy is fresh anonymous
@@ -9,12 +9,17 @@
 //! matrices (the linear layers and the token embedding) start in the mapping, as transformers'
 //! `from_pretrained` leaves them, and the model is ready once the headers are read.
 //!
-//! The mapping is slower to compute from, though: the page cache's 4 KiB pages against the
-//! huge pages of the allocator's heap (`cli::allocator`) made a sample of the 3B pack take
-//! 89–93 s against 66–78 s (the same machine, back to back). [`MappedWeights::copy_into_memory`]
-//! therefore copies each matrix into memory (the service does it on low-priority threads from
-//! the moment it has loaded, while it serves); a product started on the mapping finishes there, the next one reads the copy,
-//! and the mapping's pages are released.
+//! How fast products on the mapping run depends on the page cache: the pack's pages are mapped
+//! with 2 MiB pages where the cache holds them in large folios (ext4 on Linux 6.18 does when it
+//! reads or writes a file in large pieces), and with 4 KiB pages otherwise. Interleaved
+//! samples of a 3B pack, one server of each kind side by side: with 85–90 % of the mapping on
+//! 2 MiB pages (`FilePmdMapped`), as the heap holds the copies (`cli::allocator`), 86–107 s
+//! from the mapping against 97–106 s from a copy (five rounds, sums within 2 %); after memory
+//! pressure had left 26 % of it on 2 MiB pages, 150 s against 112 s. So the service copies at
+//! load by default ([`MappedWeights::copy_into_memory`]; or on low-priority threads while
+//! serving), and `never` keeps the mapping, read in before ready
+//! ([`MappedWeights::make_resident`]); a product started on the mapping finishes there, the
+//! next one reads the copy, and the mapping's pages are released.
 //!
 //! A [`MappedBf16`] keeps its file mapped (an `Arc` of the mapping), so the slices it hands out
 //! live as long as the layer does. The mapping is read-only and shared with the page cache;
@@ -28,7 +33,7 @@ use std::sync::{Arc, OnceLock, Weak};
 use anyhow::{bail, Result};
 use candle_core::Tensor;
 use half::bf16;
-use memmap2::{Mmap, UncheckedAdvice};
+use memmap2::{Advice, Mmap, UncheckedAdvice};
 
 /// A bf16 tensor stored little-endian at `start..` of a mapped file, and its copy in memory
 /// once made.
@@ -107,6 +112,18 @@ impl MappedBf16 {
             self.release_pages();
         }
         copied
+    }
+
+    /// Reads the tensor's pages of the mapping into the page cache (from the file, where it
+    /// lacks them) and into the process's page tables, so that no product waits for them.
+    fn make_resident(&self) -> std::io::Result<()> {
+        let len = self.mapped_values().len() * 2;
+        #[cfg(target_os = "linux")]
+        let populated = self.map.advise_range(Advice::PopulateRead, self.start, len);
+        #[cfg(not(target_os = "linux"))]
+        let populated: std::io::Result<()> = Err(std::io::ErrorKind::Unsupported.into());
+        // Linux before 5.14 has no MADV_POPULATE_READ: start the file's read-ahead instead.
+        populated.or_else(|_| self.map.advise_range(Advice::WillNeed, self.start, len))
     }
 
     /// Drops the tensor's resident pages of the mapping, for a copy that replaced it (MKL's
@@ -207,6 +224,51 @@ impl MappedWeights {
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    /// Reads every matrix still read from the mapping into memory where it lies (the page
+    /// cache's pages, mapped into the process): what `--weights-in-memory never` does before
+    /// the service is ready, so the first request does not read the pack from disk. A page
+    /// cache already holding the pack takes a fraction of a second (7.5 GB: 0.17 s on a 2-vCPU
+    /// VM); a cold one takes the disk's time, as a copy would. Best effort: a range the kernel
+    /// refuses stays to be faulted in by the products, and is counted out of the result.
+    ///
+    /// On every core (nothing else runs at load): most of the time is the faults of the
+    /// pages not mapped with 2 MiB ones, which the threads take in parallel.
+    pub fn make_resident(&self) -> Copied {
+        let next = AtomicUsize::new(0);
+        let resident_from_next = || {
+            let mut done = Copied::default();
+            while let Some(m) = self.matrices.get(next.fetch_add(1, Ordering::Relaxed)) {
+                if let Some(m) = m.upgrade().filter(|m| !m.in_memory()) {
+                    if m.make_resident().is_ok() {
+                        done.matrices += 1;
+                        done.bytes += m.mapped_values().len() * 2;
+                    }
+                }
+            }
+            done
+        };
+        // Eight at most (measured on two cores only): a step of the start, not of serving.
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(8));
+        std::thread::scope(|scope| {
+            // A thread that cannot be started leaves its share to the others (and to this one).
+            let helpers: Vec<_> = (1..threads)
+                .filter_map(|_| {
+                    std::thread::Builder::new()
+                        .spawn_scoped(scope, resident_from_next)
+                        .ok()
+                })
+                .collect();
+            let mine = resident_from_next();
+            helpers
+                .into_iter()
+                .filter_map(|h| h.join().ok())
+                .fold(mine, |a, b| Copied {
+                    matrices: a.matrices + b.matrices,
+                    bytes: a.bytes + b.bytes,
+                })
+        })
     }
 
     /// Copies every matrix still in use into memory, one at a time, until `stop` is set or the
@@ -365,6 +427,56 @@ mod tests {
         stop.store(true, Ordering::Relaxed);
         assert_eq!(more.copy_into_memory(&stop), Copied::default());
         assert!(!c.in_memory());
+    }
+
+    /// Which of the pages of `values` are mapped into this process (`/proc/self/pagemap`'s
+    /// "present" bit, readable without privileges).
+    #[cfg(target_os = "linux")]
+    fn present_pages(values: &[bf16]) -> Vec<bool> {
+        use std::io::{Read, Seek, SeekFrom};
+        let page = 4096;
+        let first = values.as_ptr() as usize / page;
+        let last = (values.as_ptr() as usize + values.len() * 2 - 1) / page;
+        let mut pagemap = std::fs::File::open("/proc/self/pagemap").unwrap();
+        pagemap.seek(SeekFrom::Start(first as u64 * 8)).unwrap();
+        let mut entries = vec![0u8; (last - first + 1) * 8];
+        pagemap.read_exact(&mut entries).unwrap();
+        entries
+            .chunks(8)
+            .map(|e| u64::from_le_bytes(e.try_into().unwrap()) >> 63 == 1)
+            .collect()
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn makes_the_mapped_pages_resident_before_any_product_reads_them() {
+        let bytes: Vec<u8> = (0..64 * 1024).map(|i| (i % 253) as u8).collect();
+        let map = mapped_file(&bytes);
+        let a = Arc::new(MappedBf16::new(map.clone(), 0, 32 * 1024, &[16384]).unwrap());
+        let b = Arc::new(MappedBf16::new(map, 32 * 1024, 64 * 1024, &[16384]).unwrap());
+        let mut weights = MappedWeights::default();
+        weights.push(&a);
+        weights.push(&b);
+        // Mapped but not touched: no page of the mapping is in the page tables yet.
+        a.release_pages();
+        b.release_pages();
+        assert!(!present_pages(a.values()).contains(&true));
+        b.copy_into_memory();
+        // Only what is still read from the mapping is made resident.
+        assert_eq!(
+            weights.make_resident(),
+            Copied {
+                matrices: 1,
+                bytes: 32 * 1024
+            }
+        );
+        assert!(
+            present_pages(a.values()).iter().all(|&p| p),
+            "{:?}",
+            present_pages(a.values())
+        );
+        let read: Vec<u8> = a.values().iter().flat_map(|v| v.to_le_bytes()).collect();
+        assert_eq!(read, bytes[..32 * 1024]);
     }
 
     #[test]
