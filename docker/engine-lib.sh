@@ -194,6 +194,8 @@ EOF
     rm -rf "$ctx"
     return 0
   fi
+  # One made from another recipe (another toolchain or CA bundle) would be left untagged.
+  if [[ "$made" == host-toolchain* ]]; then "${engine[@]}" rmi -f "$name" >/dev/null 2>&1 || true; fi
   mkdir -p "$ctx/rust"
   local part
   for part in bin etc lib libexec; do
