@@ -231,10 +231,11 @@ impl MappedWeights {
     /// the service is ready, so the first request does not read the pack from disk. A page
     /// cache already holding the pack takes a fraction of a second (7.5 GB: 0.17 s on a 2-vCPU
     /// VM); a cold one takes the disk's time, as a copy would. Best effort: a range the kernel
-    /// refuses stays to be faulted in by the products, and is counted out of the result.
+    /// refuses stays to be faulted in by the products and is counted out of the result (on a
+    /// kernel without `MADV_POPULATE_READ`, one whose read-ahead was started counts in).
     ///
-    /// On every core (nothing else runs at load): most of the time is the faults of the
-    /// pages not mapped with 2 MiB ones, which the threads take in parallel.
+    /// On up to eight threads (nothing else runs at load): most of the time is the faults of
+    /// the pages not mapped with 2 MiB ones, which the threads take in parallel.
     pub fn make_resident(&self) -> Copied {
         let next = AtomicUsize::new(0);
         let resident_from_next = || {
