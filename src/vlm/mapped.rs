@@ -114,10 +114,15 @@ impl MappedBf16 {
         copied
     }
 
+    /// The tensor's bytes in the mapping.
+    fn mapped_bytes(&self) -> usize {
+        self.mapped_values().len() * 2
+    }
+
     /// Reads the tensor's pages of the mapping into the page cache (from the file, where it
     /// lacks them) and into the process's page tables, so that no product waits for them.
     fn make_resident(&self) -> std::io::Result<()> {
-        let len = self.mapped_values().len() * 2;
+        let len = self.mapped_bytes();
         #[cfg(target_os = "linux")]
         let populated = self.map.advise_range(Advice::PopulateRead, self.start, len);
         #[cfg(not(target_os = "linux"))]
@@ -129,11 +134,7 @@ impl MappedBf16 {
     /// Drops the tensor's resident pages of the mapping, for a copy that replaced it (MKL's
     /// packed layout); reading it again faults them back in from the page cache.
     pub fn release_pages(&self) {
-        release_pages(
-            &self.map,
-            self.start,
-            self.start + self.mapped_values().len() * 2,
-        );
+        release_pages(&self.map, self.start, self.start + self.mapped_bytes());
     }
 
     /// Rows `ids` of a matrix, one after another (an embedding lookup); an id past the last row
@@ -197,6 +198,16 @@ pub struct Copied {
     pub bytes: usize,
 }
 
+impl std::ops::Add for Copied {
+    type Output = Self;
+    fn add(self, other: Self) -> Self {
+        Self {
+            matrices: self.matrices + other.matrices,
+            bytes: self.bytes + other.bytes,
+        }
+    }
+}
+
 impl MappedWeights {
     pub(super) fn push(&mut self, matrix: &Arc<MappedBf16>) {
         self.matrices.push(Arc::downgrade(matrix));
@@ -208,7 +219,7 @@ impl MappedWeights {
         for m in self.matrices.iter().filter_map(Weak::upgrade) {
             if !m.in_memory() {
                 left.matrices += 1;
-                left.bytes += m.mapped_values().len() * 2;
+                left.bytes += m.mapped_bytes();
             }
         }
         left
@@ -239,16 +250,14 @@ impl MappedWeights {
     pub fn make_resident(&self) -> Copied {
         let next = AtomicUsize::new(0);
         let resident_from_next = || {
-            let mut done = Copied::default();
-            while let Some(m) = self.matrices.get(next.fetch_add(1, Ordering::Relaxed)) {
-                if let Some(m) = m.upgrade().filter(|m| !m.in_memory()) {
-                    if m.make_resident().is_ok() {
-                        done.matrices += 1;
-                        done.bytes += m.mapped_values().len() * 2;
-                    }
+            self.each_from(&next, &AtomicBool::new(false), |m| {
+                let done = !m.in_memory() && m.make_resident().is_ok();
+                if done {
+                    m.mapped_bytes()
+                } else {
+                    0
                 }
-            }
-            done
+            })
         };
         // Eight at most (measured on two cores only): a step of the start, not of serving.
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(8));
@@ -265,10 +274,7 @@ impl MappedWeights {
             helpers
                 .into_iter()
                 .filter_map(|h| h.join().ok())
-                .fold(mine, |a, b| Copied {
-                    matrices: a.matrices + b.matrices,
-                    bytes: a.bytes + b.bytes,
-                })
+                .fold(mine, std::ops::Add::add)
         })
     }
 
@@ -281,17 +287,25 @@ impl MappedWeights {
     /// Copies the matrices from the next one `next` names on, sharing `next` with other threads
     /// doing the same.
     fn copy_from(&self, next: &AtomicUsize, stop: &AtomicBool) -> Copied {
+        self.each_from(next, stop, MappedBf16::copy_into_memory)
+    }
+
+    /// Runs `op` on each matrix still in use from the next one `next` names on (shared with
+    /// other threads doing the same) until `stop` is set; counts those it did something to
+    /// (`op` returns their bytes, 0 for nothing).
+    fn each_from(
+        &self,
+        next: &AtomicUsize,
+        stop: &AtomicBool,
+        op: impl Fn(&MappedBf16) -> usize,
+    ) -> Copied {
         let mut done = Copied::default();
         while !stop.load(Ordering::Relaxed) {
             let Some(m) = self.matrices.get(next.fetch_add(1, Ordering::Relaxed)) else {
                 break;
             };
-            if let Some(m) = m.upgrade() {
-                let bytes = m.copy_into_memory();
-                if bytes > 0 {
-                    done.matrices += 1;
-                    done.bytes += bytes;
-                }
+            if let Some(bytes) = m.upgrade().map(|m| op(&m)).filter(|&b| b > 0) {
+                done = done + Copied { matrices: 1, bytes };
             }
         }
         done
@@ -319,10 +333,7 @@ impl MappedWeights {
         std::thread::Builder::new()
             .name("lkalert-weights".into())
             .spawn(move || {
-                let copied = done.iter().fold(Copied::default(), |a, b| Copied {
-                    matrices: a.matrices + b.matrices,
-                    bytes: a.bytes + b.bytes,
-                });
+                let copied = done.iter().fold(Copied::default(), std::ops::Add::add);
                 tracing::info!(
                     matrices = copied.matrices,
                     bytes = copied.bytes,
