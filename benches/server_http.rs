@@ -48,6 +48,7 @@ impl PipelineFactory for FixedCost {
             requested_dtype: "f32".into(),
             dtype_note: None,
             bf16_kernels: None,
+            weights_placement: None,
             device: "cpu".into(),
             adapter: None,
             guidance: None,

@@ -169,6 +169,10 @@ pub struct ModelInfo {
     /// Which kernels make the VLM's bf16 matrix products on this CPU, and why (they are chosen
     /// per CPU); `None` where the VLM does not compute in bf16 on the CPU.
     pub bf16_kernels: Option<String>,
+    /// Where the VLM's bf16 weights are read from on the CPU, the checkpoint's memory mapping
+    /// or the process's own memory, and why (`--weights-in-memory`); `None` where the VLM does
+    /// not compute in bf16 on the CPU.
+    pub weights_placement: Option<String>,
     /// Device the model runs on, e.g. `cpu`, `cuda:0`.
     pub device: String,
     /// LoRA adapter merged into the decoder, if any.

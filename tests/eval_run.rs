@@ -24,6 +24,7 @@ fn info() -> ModelInfo {
         requested_dtype: "f32".into(),
         dtype_note: None,
         bf16_kernels: None,
+        weights_placement: None,
         device: "cpu".into(),
         adapter: None,
         guidance: Some("random:0".into()),

@@ -507,9 +507,9 @@ fn bf16_weights_in_place_give_the_bits_of_copied_ones() {
         let load = || Qwen2Vl::load(&dir, adapter(), DType::BF16, &Device::Cpu).unwrap();
         let copy = || lkalert::vlm::weights::with_every_weight_copied(load);
         let mut pairs = vec![("plain", load(), copy())];
+        use lkalert::vlm::packed::with_every_weight_packed as packed;
         if lkalert::vlm::mkl::bf16().is_ok_and(|m| m.has_packed_bf16()) {
             // Packed for MKL straight from the mapping, or from a copy.
-            use lkalert::vlm::packed::with_every_weight_packed as packed;
             pairs.push(("packed", packed(load), packed(copy)));
         }
         for (how, in_place, copied) in pairs {
@@ -527,12 +527,20 @@ fn bf16_weights_in_place_give_the_bits_of_copied_ones() {
             assert_eq!(copied_later.matrices, mapped.len(), "{how} lora {lora}");
             assert_eq!(mapped.still_mapped().matrices, 0);
             let (later, _) = greedy_batch(&in_place, &prompts, &budgets, &tokens).unwrap();
+            // Placed by `--weights-in-memory auto`: a test checkpoint, far smaller than a 2 MiB
+            // page, is never mapped with 2 MiB pages, so it is copied before serving.
+            let placed = if how == "plain" { load() } else { packed(load) };
+            let placement = lkalert::vlm::placement::keep_or_copy(placed.mapped_weights());
+            assert!(!placement.mapped(), "{how} lora {lora}: {placement:?}");
+            assert_eq!(placed.mapped_weights().still_mapped().matrices, 0);
+            let (auto, _) = greedy_batch(&placed, &prompts, &budgets, &tokens).unwrap();
             for row in 0..prompts.len() {
                 let at = format!("{how} lora {lora} row {row}");
                 assert_eq!(ours[row].token_ids, theirs[row].token_ids, "{at}");
                 assert_eq!(ours[row].first_logits, theirs[row].first_logits, "{at}");
                 assert_eq!(later[row].token_ids, theirs[row].token_ids, "{at}");
                 assert_eq!(later[row].first_logits, theirs[row].first_logits, "{at}");
+                assert_eq!(auto[row].first_logits, theirs[row].first_logits, "{at}");
             }
         }
     }

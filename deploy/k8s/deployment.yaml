@@ -56,7 +56,8 @@ spec:
             # (match LKALERT_THREADS_PER_WORKER to the CPU request). Measured on that pack
             # (BENCHMARKS.md, "A real-size pack on the CPU"): 7.6 GB resident once its weights
             # are in memory and when idle, 8.0-8.3 GB at the peak of batches of one (the page
-            # cache's pages count while the weights are copied), 8.6 GB at a batch of four and
+            # cache's pages count while the weights are copied; served from the mapping, they
+            # are the page cache's, charged to the pod that read them), 8.6 GB at a batch of four and
             # 9.7 GB at a batch of eight (the default max_batch_size, measured with the weights
             # in the mapping), within the limit with 1 GB to spare. This holds
             # for a pack whose manifest says `dtype = "bf16"`; one without `dtype` computes in
@@ -77,11 +78,12 @@ spec:
             - name: tmp
               mountPath: /tmp
           # Loading a real pack can take a while: liveness only starts once this has passed.
-          # The 3B pack in bf16, copied before ready (LKALERT_WEIGHTS_IN_MEMORY=before-ready,
-          # the default), took 10-54 s from a warm page cache on 2 vCPUs (under a second when
-          # served from the checkpoint's mapping: never; its samples up to 1.34x slower);
-          # reading its 7.5 GB from a network volume at 50 MB/s takes 150 s, so the probe
-          # allows 180 s.
+          # The 3B pack in bf16 (LKALERT_WEIGHTS_IN_MEMORY=auto, the default) was ready in
+          # 0.3-1.4 s on 2 vCPUs with the pack in the page cache on 2 MiB pages (served from
+          # the checkpoint's mapping), 6.7 s where it had to be read again from a local disk,
+          # 10-54 s where it is copied into memory instead (before-ready, or a disk slower than
+          # the copy); reading its 7.5 GB from a network volume at 50 MB/s takes 150 s, so the
+          # probe allows 180 s.
           startupProbe:
             httpGet:
               path: /healthz

@@ -21,18 +21,19 @@ pub struct ServeArgs {
     #[command(flatten)]
     pub device: super::device::DeviceArgs,
     /// Whether the VLM's bf16 weights, which can be served where they lie in the checkpoint's
-    /// memory mapping, are copied into the process's own memory: `before-ready` (the default:
-    /// ready once copied, 10-54 s for a 3B pack), `never` (the page cache's pages, read in
-    /// before ready: ready in under a second from a warm cache; samples as fast as on a copy
-    /// only where the page cache holds the pack in 2 MiB folios, up to 1.34x slower where it
-    /// does not), `background` (ready at once, copied on low-priority threads while serving:
-    /// the first requests run far slower beside the copy). While mapped, the pack's files
-    /// must not be written over (replace a pack by a new directory or a rename)
+    /// memory mapping, are copied into the process's own memory: `auto` (the default: read in,
+    /// then kept in the mapping where at least 80 % of it is on 2 MiB pages, as fast as a copy
+    /// there, ready in about a second; copied before ready otherwise), `before-ready` (always
+    /// copied first: ready in 10-54 s for a 3B pack), `never` (kept in the mapping: samples up
+    /// to 1.34x slower where the page cache holds the pack in small pages), `background` (ready
+    /// at once, copied on low-priority threads while serving: the first requests run far
+    /// slower beside the copy). While mapped, the pack's files must not be written over
+    /// (replace a pack by a new directory or a rename)
     #[arg(
         long,
         env = "LKALERT_WEIGHTS_IN_MEMORY",
         value_enum,
-        default_value_t = WeightsInMemory::BeforeReady
+        default_value_t = WeightsInMemory::Auto
     )]
     pub weights_in_memory: WeightsInMemory,
 }
@@ -40,6 +41,7 @@ pub struct ServeArgs {
 /// See [`ServeArgs::weights_in_memory`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum WeightsInMemory {
+    Auto,
     Background,
     BeforeReady,
     Never,
@@ -62,6 +64,8 @@ pub fn run(args: ServeArgs) -> Result<()> {
     served
 }
 
+const COPIED_AT_LOAD: &str = "copied into memory at load";
+
 /// Loads LaneNet and the VLM of `pack` once; the factory gives each worker a pipeline sharing
 /// the weights (`config.threads_per_worker` sizes each worker's compute threads).
 fn build_pipeline(
@@ -74,36 +78,12 @@ fn build_pipeline(
     // Copied first: read straight into the model's buffers (`pread`), the load measured before
     // the mapping was used, rather than copied out of the mapping after.
     crate::vlm::weights::copy_weights_at_load(weights_in_memory == WeightsInMemory::BeforeReady);
-    let factory = ModelFactory::load(pack, device, config.threads_per_worker)?;
+    let mut factory = ModelFactory::load(pack, device, config.threads_per_worker)?;
     let mapped = factory.mapped_weights();
     if !mapped.is_empty() {
-        match weights_in_memory {
-            WeightsInMemory::Background => {
-                // Two threads at most: most of a copy's time is the kernel clearing new pages,
-                // and every copy thread takes the allocator's one arena lock.
-                let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(2));
-                if let Err(e) = mapped.copy_in_background(threads) {
-                    // Only slower: the model computes from the mapping meanwhile.
-                    tracing::warn!(error = %e, "weights stay in the checkpoint's mapping");
-                }
-            }
-            // Nothing is mapped then (copied at load); should anything be, copy it now.
-            WeightsInMemory::BeforeReady => {
-                mapped.copy_into_memory(&std::sync::atomic::AtomicBool::new(false));
-            }
-            WeightsInMemory::Never => {
-                // Read in now, not by the first request's products (a cold page cache would
-                // make it wait for the disk, and the cost model learn that wait as its cost).
-                let started = std::time::Instant::now();
-                let resident = mapped.make_resident();
-                tracing::info!(
-                    matrices = resident.matrices,
-                    bytes = resident.bytes,
-                    ms = started.elapsed().as_millis() as u64,
-                    "VLM weights served from the checkpoint's mapping, read into the page cache"
-                );
-            }
-        }
+        factory.set_weights_placement(place_weights(&mapped, weights_in_memory));
+    } else if factory.info().bf16_kernels.is_some() {
+        factory.set_weights_placement(COPIED_AT_LOAD.to_string());
     }
     let info = factory.info();
     tracing::info!(
@@ -117,6 +97,61 @@ fn build_pipeline(
         tracing::warn!("serving an UNTRAINED model pack: answers are not meaningful alerts");
     }
     Ok(Arc::new(factory))
+}
+
+/// Puts the weights still in the checkpoint's mapping where `mode` says, before the service is
+/// ready (or, `background`, starts their copy); says where, for `/v1/model`.
+fn place_weights(mapped: &crate::vlm::mapped::MappedWeights, mode: WeightsInMemory) -> String {
+    match mode {
+        WeightsInMemory::Auto => {
+            let started = std::time::Instant::now();
+            let placement = crate::vlm::placement::keep_or_copy(mapped);
+            tracing::info!(
+                ms = started.elapsed().as_millis() as u64,
+                "VLM weights {}",
+                placement.describe()
+            );
+            placement.describe()
+        }
+        WeightsInMemory::Background => {
+            // Two threads at most: most of a copy's time is the kernel clearing new pages,
+            // and every copy thread takes the allocator's one arena lock.
+            let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(2));
+            match mapped.clone().copy_in_background(threads) {
+                Ok(()) => "served from the checkpoint's memory mapping until copied into \
+                           memory while serving (--weights-in-memory background)"
+                    .to_string(),
+                Err(e) => {
+                    // Only slower: the model computes from the mapping meanwhile.
+                    tracing::warn!(error = %e, "weights stay in the checkpoint's mapping");
+                    format!("served from the checkpoint's memory mapping: the copy could not start ({e})")
+                }
+            }
+        }
+        // Nothing is mapped then (copied at load); should anything be, copy it now.
+        WeightsInMemory::BeforeReady => {
+            mapped.copy_into_memory(&std::sync::atomic::AtomicBool::new(false));
+            COPIED_AT_LOAD.to_string()
+        }
+        WeightsInMemory::Never => {
+            // Read in now, not by the first request's products (a cold page cache would
+            // make it wait for the disk, and the cost model learn that wait as its cost).
+            let started = std::time::Instant::now();
+            let resident = mapped.make_resident();
+            tracing::info!(
+                matrices = resident.matrices,
+                bytes = resident.bytes,
+                ms = started.elapsed().as_millis() as u64,
+                "VLM weights served from the checkpoint's mapping, read into the page cache"
+            );
+            let share = crate::vlm::placement::pages(mapped).map_or(String::new(), |p| {
+                format!(": {:.0} % of it on 2 MiB pages", p.huge_share() * 100.0)
+            });
+            format!(
+                "served from the checkpoint's memory mapping (--weights-in-memory never){share}"
+            )
+        }
+    }
 }
 
 async fn serve(
@@ -180,7 +215,7 @@ mod tests {
             device: crate::cli::device::DeviceArgs {
                 device: crate::cli::device::DeviceChoice::Cpu,
             },
-            weights_in_memory: WeightsInMemory::BeforeReady,
+            weights_in_memory: WeightsInMemory::Auto,
         }
     }
 

@@ -239,6 +239,7 @@ impl ModelPack {
             requested_dtype: dtype.to_string(),
             dtype_note: None,
             bf16_kernels: None,
+            weights_placement: None,
             device: device.to_string(),
             adapter: m.vlm.adapter.clone(),
             guidance: m.guidance.lanenet.clone(),

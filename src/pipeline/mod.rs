@@ -104,6 +104,17 @@ impl ModelFactory {
     pub fn mapped_weights(&self) -> crate::vlm::mapped::MappedWeights {
         self.shared.vlm.model().mapped_weights().clone()
     }
+
+    /// Says in [`ModelInfo::weights_placement`] where the VLM's weights ended up; called once,
+    /// at load, before any pipeline shares the model.
+    pub fn set_weights_placement(&mut self, placement: String) {
+        match Arc::get_mut(&mut self.shared) {
+            Some(shared) => shared.info.weights_placement = Some(placement),
+            None => tracing::warn!(
+                "the model is already shared: its weights' placement is not reported"
+            ),
+        }
+    }
 }
 
 impl PipelineFactory for ModelFactory {

@@ -15,11 +15,12 @@
 //! samples of a 3B pack, one server of each kind side by side: with 85–90 % of the mapping on
 //! 2 MiB pages (`FilePmdMapped`), as the heap holds the copies (`cli::allocator`), 86–107 s
 //! from the mapping against 97–106 s from a copy (five rounds, sums within 2 %); after memory
-//! pressure had left 26 % of it on 2 MiB pages, 150 s against 112 s. So the service copies at
-//! load by default ([`MappedWeights::copy_into_memory`]; or on low-priority threads while
-//! serving), and `never` keeps the mapping, read in before ready
-//! ([`MappedWeights::make_resident`]); a product started on the mapping finishes there, the
-//! next one reads the copy, and the mapping's pages are released.
+//! pressure had left 26 % of it on 2 MiB pages, 150 s against 112 s. So by default the service
+//! looks before it decides ([`super::placement`]: kept in the mapping where it is on 2 MiB
+//! pages, read again from the file or copied where it is not); `before-ready` always copies
+//! at load, `background` copies on low-priority threads while serving, `never` keeps the
+//! mapping, read in before ready ([`MappedWeights::make_resident`]). A product started on the
+//! mapping finishes there, the next one reads the copy, and the mapping's pages are released.
 //!
 //! A [`MappedBf16`] keeps its file mapped (an `Arc` of the mapping), so the slices it hands out
 //! live as long as the layer does. The mapping is read-only and shared with the page cache;
@@ -115,13 +116,13 @@ impl MappedBf16 {
     }
 
     /// The tensor's bytes in the mapping.
-    fn mapped_bytes(&self) -> usize {
+    pub(super) fn mapped_bytes(&self) -> usize {
         self.mapped_values().len() * 2
     }
 
     /// Reads the tensor's pages of the mapping into the page cache (from the file, where it
     /// lacks them) and into the process's page tables, so that no product waits for them.
-    fn make_resident(&self) -> std::io::Result<()> {
+    pub(super) fn make_resident(&self) -> std::io::Result<()> {
         let len = self.mapped_bytes();
         #[cfg(target_os = "linux")]
         let populated = self.map.advise_range(Advice::PopulateRead, self.start, len);
@@ -175,6 +176,35 @@ pub(super) fn release_pages(map: &Mmap, start: usize, end: usize) {
     }
 }
 
+/// Drops bytes `..len` of `map` (a mapping of all of `file`) from the process's page tables and,
+/// where no other process maps them, from the page cache.
+fn drop_from_page_cache(map: &Mmap, file: &std::fs::File, len: usize) -> std::io::Result<()> {
+    release_pages(map, 0, len);
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::fd::AsRawFd;
+        // SAFETY: a plain system call on an open file; it only drops clean cached pages, which
+        // a later read brings back from the file with the same bytes.
+        let err = unsafe {
+            libc::posix_fadvise(
+                file.as_raw_fd(),
+                0,
+                len as libc::off_t,
+                libc::POSIX_FADV_DONTNEED,
+            )
+        };
+        if err != 0 {
+            return Err(std::io::Error::from_raw_os_error(err));
+        }
+        Ok(())
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = file;
+        Err(std::io::ErrorKind::Unsupported.into())
+    }
+}
+
 /// A matrix of the checkpoint: in the mapping ([`MappedBf16`]) where it can be used in place,
 /// else loaded into a tensor of the model's dtype.
 #[derive(Clone)]
@@ -189,6 +219,8 @@ pub enum Matrix {
 #[derive(Default, Clone)]
 pub struct MappedWeights {
     matrices: Vec<Weak<MappedBf16>>,
+    /// The mapped files, to tell the page cache about them (`placement`).
+    files: Vec<(Weak<Mmap>, Arc<std::fs::File>)>,
 }
 
 /// What [`MappedWeights::copy_into_memory`] did.
@@ -213,16 +245,58 @@ impl MappedWeights {
         self.matrices.push(Arc::downgrade(matrix));
     }
 
+    /// Names `file` as the one `map` maps.
+    pub(super) fn push_file(&mut self, map: &Arc<Mmap>, file: std::fs::File) {
+        self.files.push((Arc::downgrade(map), Arc::new(file)));
+    }
+
+    /// The matrices in use still read from the mapping.
+    pub(super) fn still_mapped_matrices(&self) -> Vec<Arc<MappedBf16>> {
+        self.matrices
+            .iter()
+            .filter_map(Weak::upgrade)
+            .filter(|m| !m.in_memory())
+            .collect()
+    }
+
+    /// The mapped files still in use, with their mappings.
+    fn live_files(&self) -> impl Iterator<Item = (Arc<Mmap>, &std::fs::File)> {
+        self.files
+            .iter()
+            .filter_map(|(map, file)| Some((map.upgrade()?, &**file)))
+    }
+
+    /// Drops bytes `..len` of the first mapped file (all of it when shorter) from this process
+    /// and from the page cache, then reads them again through the mapping: the time that took
+    /// and the bytes read, `None` where the cache refused or there is no file.
+    pub(super) fn reread_first(&self, len: usize) -> Option<(std::time::Duration, usize)> {
+        let (map, file) = self.live_files().next()?;
+        let len = len.min(map.len());
+        drop_from_page_cache(&map, file, len).ok()?;
+        let started = std::time::Instant::now();
+        #[cfg(target_os = "linux")]
+        map.advise_range(Advice::PopulateRead, 0, len).ok()?;
+        Some((started.elapsed(), len))
+    }
+
+    /// Drops every mapped file from this process and from the page cache, where no other process
+    /// maps it, so that reading it again through the mapping reads the file anew, into folios
+    /// as large as the kernel makes them. Whole files: a page left cached inside a 2 MiB block
+    /// (a matrix's neighbour) would keep that block in small folios.
+    pub(super) fn drop_files_from_page_cache(&self) -> std::io::Result<()> {
+        for (map, file) in self.live_files() {
+            drop_from_page_cache(&map, file, map.len())?;
+        }
+        Ok(())
+    }
+
     /// Matrices still read from the mapping, and their bytes.
     pub fn still_mapped(&self) -> Copied {
-        let mut left = Copied::default();
-        for m in self.matrices.iter().filter_map(Weak::upgrade) {
-            if !m.in_memory() {
-                left.matrices += 1;
-                left.bytes += m.mapped_bytes();
-            }
+        let left = self.still_mapped_matrices();
+        Copied {
+            matrices: left.len(),
+            bytes: left.iter().map(|m| m.mapped_bytes()).sum(),
         }
-        left
     }
 
     /// Matrices in use that were handed out in the mapping (in memory since, or not).
@@ -249,7 +323,9 @@ impl MappedWeights {
     /// the pages not mapped with 2 MiB ones, which the threads take in parallel.
     pub fn make_resident(&self) -> Copied {
         let next = AtomicUsize::new(0);
-        let resident_from_next = || {
+        // Eight at most (measured on two cores only): a step of the start, not of serving.
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(8));
+        on_threads(threads, || {
             self.each_from(&next, &AtomicBool::new(false), |m| {
                 let done = !m.in_memory() && m.make_resident().is_ok();
                 if done {
@@ -258,24 +334,22 @@ impl MappedWeights {
                     0
                 }
             })
-        };
-        // Eight at most (measured on two cores only): a step of the start, not of serving.
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(8));
-        std::thread::scope(|scope| {
-            // A thread that cannot be started leaves its share to the others (and to this one).
-            let helpers: Vec<_> = (1..threads)
-                .filter_map(|_| {
-                    std::thread::Builder::new()
-                        .spawn_scoped(scope, resident_from_next)
-                        .ok()
-                })
-                .collect();
-            let mine = resident_from_next();
-            helpers
-                .into_iter()
-                .filter_map(|h| h.join().ok())
-                .fold(mine, std::ops::Add::add)
         })
+    }
+
+    /// The address ranges of the mappings that hold matrices still read from them.
+    pub(super) fn mapped_ranges(&self) -> Vec<(usize, usize)> {
+        let mut ranges: Vec<(usize, usize)> = self
+            .still_mapped_matrices()
+            .iter()
+            .map(|m| {
+                let base = m.map.as_ptr() as usize;
+                (base, base + m.map.len())
+            })
+            .collect();
+        ranges.sort_unstable();
+        ranges.dedup();
+        ranges
     }
 
     /// Copies every matrix still in use into memory, one at a time, until `stop` is set or the
@@ -344,6 +418,22 @@ impl MappedWeights {
             })?;
         Ok(())
     }
+}
+
+/// Runs `work` on this thread and on up to `threads - 1` more, and adds up what they did. A
+/// thread that cannot be started leaves its share to the others (`work` takes its items from a
+/// shared counter).
+pub(super) fn on_threads(threads: usize, work: impl Fn() -> Copied + Sync) -> Copied {
+    std::thread::scope(|scope| {
+        let helpers: Vec<_> = (1..threads.max(1))
+            .filter_map(|_| std::thread::Builder::new().spawn_scoped(scope, &work).ok())
+            .collect();
+        let mine = work();
+        helpers
+            .into_iter()
+            .filter_map(|h| h.join().ok())
+            .fold(mine, std::ops::Add::add)
+    })
 }
 
 /// Nice 19 for the calling thread only (on Linux, priorities are per thread). Best effort.

@@ -81,6 +81,10 @@ impl MappedFiles {
             // not being truncated while the model loads.
             let map = unsafe { Mmap::map(&file) }
                 .with_context(|| format!("memory-mapping {}", path.display()))?;
+            // Where the file is read through the mapping, into large folios mapped with 2 MiB
+            // pages (`mapping_pages`: products there run as fast as on a copy). Best effort.
+            #[cfg(target_os = "linux")]
+            let _ = map.advise(memmap2::Advice::HugePage);
             let (header_len, metadata) = SafeTensors::read_metadata(&map)
                 .with_context(|| format!("{} is not a safetensors file", path.display()))?;
             let data_start = 8 + header_len;
@@ -264,7 +268,13 @@ impl Weights {
 
     /// The matrices handed out in the checkpoint's mapping (see [`super::mapped`]).
     pub fn into_mapped(self) -> MappedWeights {
-        self.mapped.into_inner().unwrap_or_else(|e| e.into_inner())
+        let mut mapped = self.mapped.into_inner().unwrap_or_else(|e| e.into_inner());
+        if !mapped.is_empty() {
+            for (map, file) in self.files.maps.iter().zip(self.files.handles) {
+                mapped.push_file(map, file);
+            }
+        }
+        mapped
     }
 
     pub fn dtype(&self) -> DType {

@@ -152,6 +152,7 @@ impl PipelineFactory for TestFactory {
             requested_dtype: "f32".into(),
             dtype_note: None,
             bf16_kernels: None,
+            weights_placement: None,
             device: "cpu".into(),
             adapter: None,
             guidance: Some("bright-pixel mask".into()),

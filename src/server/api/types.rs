@@ -308,7 +308,7 @@ pub struct Limits {
 #[schema(example = json!({
     "model": {"name": "lkalert-qwen2.5-vl-3b-lora", "revision": "2026-01-20", "untrained": false,
               "backbone": "Qwen2.5-VL-3B-Instruct", "dtype": "bf16", "requested_dtype": "bf16",
-              "dtype_note": null, "bf16_kernels": null, "device": "cuda:0",
+              "dtype_note": null, "bf16_kernels": null, "weights_placement": null, "device": "cuda:0",
               "adapter": "lora", "guidance": "lanenet.safetensors", "guided": true,
               "alert_threshold": 0.5, "max_new_tokens_limit": 64,
               "smoothing": {"window_s": null, "on": null, "off": null}},
