@@ -540,6 +540,7 @@ fn bf16_weights_in_place_give_the_bits_of_copied_ones() {
                 assert_eq!(ours[row].first_logits, theirs[row].first_logits, "{at}");
                 assert_eq!(later[row].token_ids, theirs[row].token_ids, "{at}");
                 assert_eq!(later[row].first_logits, theirs[row].first_logits, "{at}");
+                assert_eq!(auto[row].token_ids, theirs[row].token_ids, "{at}");
                 assert_eq!(auto[row].first_logits, theirs[row].first_logits, "{at}");
             }
         }

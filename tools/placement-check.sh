@@ -55,9 +55,14 @@ if [[ -n $small_folios ]]; then
 fi
 
 pids=()
-trap 'kill "${pids[@]}" 2>/dev/null || true' EXIT
+logs=$(mktemp -d)
+trap 'kill "${pids[@]}" 2>/dev/null || true; rm -rf "$logs"' EXIT
 start() { # PORT MODE LOG: starts a server, waits until ready, prints the seconds
   local t0
+  if curl -fs "http://127.0.0.1:$1/readyz" >/dev/null 2>&1; then
+    echo "placement-check: port $1 already answers (a server of an earlier run?)" >&2
+    exit 1
+  fi
   t0=$(date +%s.%N)
   LKALERT_WEIGHTS_IN_MEMORY=$2 "$bin" serve --bind "127.0.0.1:$1" --model-pack "$pack" \
     --max-deadline-ms 3600000 --guidance-tier-threads 0 >"$3" 2>&1 &
@@ -80,7 +85,6 @@ memory() { # PID NAME
     "$(grep -E 'FilePmdMapped|AnonHugePages' "/proc/$1/smaps_rollup" | tr -s ' \t' ' ' | tr '\n' ' ')"
 }
 
-logs=$(mktemp -d)
 start 18601 "$mode_a" "$logs/a.log"
 start 18602 "$mode_b" "$logs/b.log"
 for r in $(seq 1 "$rounds"); do
@@ -93,13 +97,12 @@ for r in $(seq 1 "$rounds"); do
 done
 memory "${pids[0]}" A
 memory "${pids[1]}" B
-kill "${pids[@]}"
-wait
+kill "${pids[@]}" 2>/dev/null || echo "placement-check: a server had already stopped" >&2
+wait || true
 pids=()
 for i in 1 2; do
   start 18603 "$mode_a" "$logs/c.log"
   kill "${pids[@]}"
-  wait
+  wait || true
   pids=()
 done
-rm -rf "$logs"

@@ -23,8 +23,9 @@ pub struct ServeArgs {
     /// Whether the VLM's bf16 weights, which can be served where they lie in the checkpoint's
     /// memory mapping, are copied into the process's own memory: `auto` (the default: read in,
     /// then kept in the mapping where at least 80 % of it is on 2 MiB pages, as fast as a copy
-    /// there, ready in about a second; copied before ready otherwise), `before-ready` (always
-    /// copied first: ready in 10-54 s for a 3B pack), `never` (kept in the mapping: samples up
+    /// there, ready in under a second; else read again from the disk into large folios where
+    /// that is measured faster than a copy and works, else copied before ready), `before-ready`
+    /// (always copied first: ready in 10-97 s for a 3B pack), `never` (kept in the mapping: samples up
     /// to 1.34x slower where the page cache holds the pack in small pages), `background` (ready
     /// at once, copied on low-priority threads while serving: the first requests run far
     /// slower beside the copy). While mapped, the pack's files must not be written over

@@ -159,8 +159,7 @@ impl MappedBf16 {
 /// page cache keeps them; a later read faults them back in). Best effort: a failure only costs
 /// memory.
 pub(super) fn release_pages(map: &Mmap, start: usize, end: usize) {
-    // SAFETY: sysconf has no preconditions.
-    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(4096) as usize;
+    let page = page_size();
     let base = map.as_ptr() as usize;
     // Only pages wholly inside the range: the neighbours' bytes on a shared page stay.
     let first = (base + start).div_ceil(page) * page - base;
@@ -176,15 +175,50 @@ pub(super) fn release_pages(map: &Mmap, start: usize, end: usize) {
     }
 }
 
+/// The kernel's page size.
+fn page_size() -> usize {
+    // SAFETY: sysconf has no preconditions.
+    unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(4096) as usize
+}
+
+/// The share of the pages of `map[..len]` that are in the page cache (`mincore`), or `None`
+/// where it cannot be told.
+fn cached_share(map: &Mmap, len: usize) -> Option<f64> {
+    #[cfg(target_os = "linux")]
+    {
+        let pages = len.div_ceil(page_size());
+        let mut resident = vec![0u8; pages];
+        // SAFETY: `map` is a live mapping of at least `len` bytes, page-aligned at its start,
+        // and `resident` has one byte per page of the range.
+        let err = unsafe { libc::mincore(map.as_ptr() as *mut _, len, resident.as_mut_ptr()) };
+        (err == 0 && pages > 0)
+            .then(|| resident.iter().filter(|&&r| r & 1 == 1).count() as f64 / pages as f64)
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = (map, len);
+        None
+    }
+}
+
 /// Drops bytes `..len` of `map` (a mapping of all of `file`) from the process's page tables and,
 /// where no other process maps them, from the page cache.
 fn drop_from_page_cache(map: &Mmap, file: &std::fs::File, len: usize) -> std::io::Result<()> {
-    release_pages(map, 0, len);
+    // The whole file: its last, partial page too (the mapping covers it whole).
+    let end = if len >= map.len() {
+        map.len().next_multiple_of(page_size())
+    } else {
+        len
+    };
+    release_pages(map, 0, end);
     #[cfg(target_os = "linux")]
     {
         use std::os::fd::AsRawFd;
-        // SAFETY: a plain system call on an open file; it only drops clean cached pages, which
-        // a later read brings back from the file with the same bytes.
+        // Pages still to be written back (a file just written) are not dropped: write them
+        // first. Best effort: a failure leaves them cached, which the caller checks.
+        // SAFETY: plain system calls on an open file; fadvise only drops clean cached pages,
+        // which a later read brings back from the file with the same bytes.
+        let _ = unsafe { libc::fdatasync(file.as_raw_fd()) };
         let err = unsafe {
             libc::posix_fadvise(
                 file.as_raw_fd(),
@@ -259,6 +293,13 @@ impl MappedWeights {
             .collect()
     }
 
+    /// The address ranges of the mapped files still in use, in the order of [`Self::live_files`].
+    pub(super) fn file_ranges(&self) -> Vec<(usize, usize)> {
+        self.live_files()
+            .map(|(map, _)| (map.as_ptr() as usize, map.as_ptr() as usize + map.len()))
+            .collect()
+    }
+
     /// The mapped files still in use, with their mappings.
     fn live_files(&self) -> impl Iterator<Item = (Arc<Mmap>, &std::fs::File)> {
         self.files
@@ -266,13 +307,26 @@ impl MappedWeights {
             .filter_map(|(map, file)| Some((map.upgrade()?, &**file)))
     }
 
-    /// Drops bytes `..len` of the first mapped file (all of it when shorter) from this process
+    /// Drops bytes `..len` of mapped file `index` (of [`Self::file_ranges`]) (all of it when shorter) from this process
     /// and from the page cache, then reads them again through the mapping: the time that took
-    /// and the bytes read, `None` where the cache refused or there is no file.
-    pub(super) fn reread_first(&self, len: usize) -> Option<(std::time::Duration, usize)> {
-        let (map, file) = self.live_files().next()?;
+    /// and the bytes read. `None`, before anything is dropped, where there is no file or the
+    /// kernel cannot populate a mapping (before Linux 5.14); `None` after, where the page cache
+    /// kept most of the range (pages another process maps, or a file system whose pages are
+    /// its memory, such as tmpfs): then the read would time the cache, not the disk.
+    pub(super) fn reread_start(
+        &self,
+        index: usize,
+        len: usize,
+    ) -> Option<(std::time::Duration, usize)> {
+        let (map, file) = self.live_files().nth(index)?;
         let len = len.min(map.len());
+        #[cfg(target_os = "linux")]
+        map.advise_range(Advice::PopulateRead, 0, len.min(4096))
+            .ok()?;
         drop_from_page_cache(&map, file, len).ok()?;
+        if cached_share(&map, len)? > 0.1 {
+            return None;
+        }
         let started = std::time::Instant::now();
         #[cfg(target_os = "linux")]
         map.advise_range(Advice::PopulateRead, 0, len).ok()?;
@@ -280,12 +334,16 @@ impl MappedWeights {
     }
 
     /// Drops every mapped file from this process and from the page cache, where no other process
-    /// maps it, so that reading it again through the mapping reads the file anew, into folios
-    /// as large as the kernel makes them. Whole files: a page left cached inside a 2 MiB block
-    /// (a matrix's neighbour) would keep that block in small folios.
-    pub(super) fn drop_files_from_page_cache(&self) -> std::io::Result<()> {
+    /// maps it, and reads it again through the mapping, into folios as large as the kernel
+    /// makes them. Whole files, each read in one sweep from its start: a page left cached inside
+    /// a 2 MiB block (a matrix's neighbour), or read into it first by another thread, keeps that
+    /// block in small folios (read back matrix by matrix on several threads, a 3B pack's second
+    /// shard stayed on 4 KiB pages where one sweep over a part of it came back on 2 MiB ones).
+    pub(super) fn reread_files(&self) -> std::io::Result<()> {
         for (map, file) in self.live_files() {
             drop_from_page_cache(&map, file, map.len())?;
+            #[cfg(target_os = "linux")]
+            map.advise_range(Advice::PopulateRead, 0, map.len())?;
         }
         Ok(())
     }

@@ -5,7 +5,7 @@
 //! pages every TLB miss costs a page walk (two levels of them in a VM), and a 3B sample on a
 //! 2-vCPU Zen 4 VM took 1.34x as long (BENCHMARKS.md, "interleaved"). What the cache holds
 //! depends on how the file was read or written and on memory pressure since, so the service
-//! looks before it decides ([`super::mapped::MappedWeights::keep_or_copy`]).
+//! looks before it decides ([`super::placement::keep_or_copy`]).
 
 /// Resident bytes of some address ranges, and how many of them are mapped with 2 MiB pages.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -50,7 +50,8 @@ impl MappingPages {
             };
             let field = match key {
                 "Rss" => &mut pages.resident,
-                "FilePmdMapped" => &mut pages.on_huge_pages,
+                // A file's pages, or tmpfs's (a pack in memory-backed storage).
+                "FilePmdMapped" | "ShmemPmdMapped" => &mut pages.on_huge_pages,
                 _ => continue,
             };
             // "   4096 kB"

@@ -1,8 +1,8 @@
 //! Where `--weights-in-memory auto` (the default) leaves the VLM's bf16 weights: in the
 //! checkpoint's memory mapping, or copied into the process's memory.
 //!
-//! Serving from the mapping makes the service ready in about a second (the pack's pages are
-//! the page cache's own); a copy takes 10–50 s for a 3B pack on a 2-vCPU VM, most of it the
+//! Serving from the mapping makes the service ready in under a second (the pack's pages are
+//! the page cache's own); a copy takes 10–97 s for a 3B pack on a 2-vCPU VM, most of it the
 //! kernel clearing fresh pages. Products on the mapping run as fast as on a copy only where it
 //! is mapped with 2 MiB pages ([`MappingPages`]): 85–88 % of a 3B pack so gave samples within
 //! 2 % of the copy's over five interleaved rounds, 26 % so gave 1.34x the copy's time
@@ -10,8 +10,10 @@
 //! - keeps the mapping where at least [`KEEP_MAPPING_AT`] of it is on 2 MiB pages;
 //! - else, where the page cache holds the pack in small folios (a file just written, or read
 //!   back after memory pressure), drops the pack from the cache and reads it again through the
-//!   mapping, into large folios — if reading the file is measured faster than copying (a probe
-//!   of each on the first matrices) — and keeps the mapping if that worked;
+//!   mapping, into large folios — if reading the start of its file least on 2 MiB pages again
+//!   is measured faster than copying the last matrices, and what was read came back on 2 MiB
+//!   pages — and keeps
+//!   the mapping if that worked;
 //! - else copies every matrix into memory before the service is ready.
 
 use std::time::Instant;
@@ -50,7 +52,24 @@ pub enum Placement {
 pub struct Probes {
     pub read_bytes_per_s: f64,
     pub copy_bytes_per_s: f64,
+    /// Of the bytes the read probe read that were not on 2 MiB pages before (as many as its
+    /// file's share), the share that came back on them.
+    pub back_on_huge_pages: f64,
     pub before: MappingPages,
+}
+
+impl Probes {
+    /// Whether reading the whole pack again pays: faster than copying it, and the part read
+    /// came back on 2 MiB pages (a file system or kernel without large folios for the file
+    /// would only read it in small ones again).
+    pub fn reread_pays(&self) -> bool {
+        self.read_bytes_per_s > self.copy_bytes_per_s && self.back_on_huge_pages >= 0.5
+    }
+}
+
+/// Whether `pages` are enough on 2 MiB pages to serve from the mapping.
+fn keeps(pages: &MappingPages) -> bool {
+    pages.huge_share() >= KEEP_MAPPING_AT
 }
 
 /// The mapping's pages, or `None` where `/proc/self/smaps` cannot be read.
@@ -69,7 +88,7 @@ pub fn keep_or_copy(weights: &MappedWeights) -> Placement {
             copied: copy_all(weights),
         };
     };
-    if pages.huge_share() >= KEEP_MAPPING_AT {
+    if keeps(&pages) {
         return Placement::Mapped {
             pages,
             reread: None,
@@ -77,15 +96,10 @@ pub fn keep_or_copy(weights: &MappedWeights) -> Placement {
     }
     let probes = reread_if_faster(weights, pages, PROBE_BYTES);
     match (probes, self::pages(weights)) {
-        (Some(probes), Some(after))
-            if probes.read_bytes_per_s > probes.copy_bytes_per_s
-                && after.huge_share() >= KEEP_MAPPING_AT =>
-        {
-            Placement::Mapped {
-                pages: after,
-                reread: Some(probes),
-            }
-        }
+        (Some(probes), Some(after)) if probes.reread_pays() && keeps(&after) => Placement::Mapped {
+            pages: after,
+            reread: Some(probes),
+        },
         (probes, after) => Placement::Copied {
             pages: after.or(Some(pages)),
             probes,
@@ -94,14 +108,15 @@ pub fn keep_or_copy(weights: &MappedWeights) -> Placement {
     }
 }
 
-/// Times reading the start of the first file again from the disk and copying the last
-/// matrices into memory, then, where reading was faster, drops every file from the page cache
-/// and reads the matrices again through the mapping. `None` where there was not enough to probe
-/// or the page cache refused (then nothing more is dropped).
+/// Times reading the start of a file again from the disk and copying the last
+/// matrices into memory, then, where reading again pays ([`Probes::reread_pays`]), drops every
+/// file from the page cache and reads it again through the mapping. `None` where
+/// there was not enough to probe or the page cache kept what it was asked to drop (then
+/// nothing more is dropped).
 ///
 /// The copy probe's rate is the best a copy does: its first pages are the cheapest (a whole
-/// 3B pack copied at 0.2–0.3 GB/s on a 2-vCPU VM whose first 256 MiB copied at 1.6 GB/s), so
-/// reading wins only where it is faster than that.
+/// 3B pack copied at 0.14–0.22 GB/s on a 2-vCPU VM, the probe's first 256 MiB at 0.34 GB/s),
+/// so reading wins only where it is faster than that.
 fn reread_if_faster(
     weights: &MappedWeights,
     before: MappingPages,
@@ -111,7 +126,23 @@ fn reread_if_faster(
     if weights.still_mapped().bytes < 2 * probe_bytes {
         return None;
     }
-    let (read_time, read) = weights.reread_first(probe_bytes)?;
+    // The read probe reads the start of the file least on 2 MiB pages, and looks at that file's
+    // pages before and after.
+    let files: Vec<MappingPages> = weights
+        .file_ranges()
+        .into_iter()
+        .map(|range| MappingPages::of_ranges(&[range]).unwrap_or_default())
+        .collect();
+    let (index, file_before) = files
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.huge_share().total_cmp(&b.1.huge_share()))?;
+    let (read_time, read) = weights.reread_start(index, probe_bytes)?;
+    let file_after = MappingPages::of_ranges(&[weights.file_ranges()[index]]).unwrap_or_default();
+    let gained = file_after
+        .on_huge_pages
+        .saturating_sub(file_before.on_huge_pages);
+    let small_before = read as f64 * (1.0 - file_before.huge_share());
     // Copy probe: the last matrices, away from the re-read start (they stay copied).
     let started = Instant::now();
     let mut copied = 0;
@@ -122,19 +153,19 @@ fn reread_if_faster(
         }
     }
     let copy_time = started.elapsed();
-    if read < probe_bytes || copied < probe_bytes {
+    if copied < probe_bytes {
         return None;
     }
     let probes = Probes {
         read_bytes_per_s: read as f64 / read_time.as_secs_f64().max(1e-9),
         copy_bytes_per_s: copied as f64 / copy_time.as_secs_f64().max(1e-9),
+        back_on_huge_pages: (gained as f64 / small_before.max(1.0)).min(1.0),
         before,
     };
-    if probes.read_bytes_per_s > probes.copy_bytes_per_s {
-        // A file left in the cache is read where it lies; the check after says how.
-        let _ = weights.drop_files_from_page_cache();
-        // On the threads `make_resident` uses: a disk serves several readers faster.
-        weights.make_resident();
+    if probes.reread_pays() {
+        // A file left in the cache is read where it lies; the check after says how. What could
+        // not be read again is read in by the products (or copied, after the check).
+        let _ = weights.reread_files();
     }
     Some(probes)
 }
@@ -205,12 +236,16 @@ impl Placement {
                  (kept at {keep:.0} % or more), where products run slower{}",
                 share(pages),
                 match probes {
-                    Some(p) if p.read_bytes_per_s > p.copy_bytes_per_s => format!(
+                    Some(p) if p.reread_pays() => format!(
                         "; read again from the file ({}), {:.0} % before",
                         rates(p),
                         share(&p.before)
                     ),
-                    Some(p) => format!("; not read again: {}", rates(p)),
+                    Some(p) => format!(
+                        "; not read again: {}, {:.0} % of a part read again on 2 MiB pages",
+                        rates(p),
+                        p.back_on_huge_pages * 100.0
+                    ),
                     None => String::new(),
                 }
             ),
@@ -305,21 +340,53 @@ mod tests {
     fn reading_again_from_the_file_probes_both_ways_and_keeps_every_byte() {
         let (weights, matrices, bytes) = weights_in_a_file(8);
         let before = MappingPages::default();
-        let probes = reread_if_faster(&weights, before, 8192).expect("probed");
-        assert!(probes.read_bytes_per_s > 0.0 && probes.copy_bytes_per_s > 0.0);
-        assert_eq!(probes.before, before);
-        // The copy probe took the last two matrices (8 KiB) into memory; the rest is mapped,
-        // read again or not, with the same bytes.
-        let copied: Vec<bool> = matrices.iter().map(|m| m.in_memory()).collect();
-        assert_eq!(
-            copied,
-            [false, false, false, false, false, false, true, true]
-        );
+        let copied = |ms: &[Arc<MappedBf16>]| ms.iter().map(|m| m.in_memory()).collect::<Vec<_>>();
+        match reread_if_faster(&weights, before, 8192) {
+            Some(probes) => {
+                assert_eq!(probes.before, before);
+                // 8 KiB cannot come back on 2 MiB pages: reading all again does not pay.
+                assert_eq!(probes.back_on_huge_pages, 0.0);
+                assert!(!probes.reread_pays());
+                // The copy probe took the last two matrices (8 KiB) into memory.
+                assert_eq!(
+                    copied(&matrices),
+                    [false, false, false, false, false, false, true, true]
+                );
+            }
+            // Where the page cache keeps what it is asked to drop (tmpfs), nothing is probed
+            // further, and nothing copied.
+            None => assert!(copied(&matrices).iter().all(|&c| !c)),
+        }
         values_are(&matrices, &bytes);
         // Too little left to probe: nothing is dropped or copied.
         let (weights, matrices, _) = weights_in_a_file(2);
         assert_eq!(reread_if_faster(&weights, before, 8192), None);
         assert!(matrices.iter().all(|m| !m.in_memory()));
+    }
+
+    #[test]
+    fn keeps_the_mapping_only_on_2_mib_pages_and_reads_again_only_where_it_pays() {
+        let pages = |huge: u64| MappingPages {
+            resident: 100,
+            on_huge_pages: huge,
+        };
+        assert!(!keeps(&pages(79)) && keeps(&pages(80)) && keeps(&pages(100)));
+        assert!(!keeps(&MappingPages::default()));
+        let probes = |read: f64, copy: f64, back: f64| Probes {
+            read_bytes_per_s: read,
+            copy_bytes_per_s: copy,
+            back_on_huge_pages: back,
+            before: pages(0),
+        };
+        assert!(probes(2.0, 1.0, 0.99).reread_pays());
+        assert!(
+            !probes(1.0, 2.0, 0.99).reread_pays(),
+            "the disk slower than a copy"
+        );
+        assert!(
+            !probes(2.0, 1.0, 0.2).reread_pays(),
+            "read back in small folios"
+        );
     }
 
     #[test]
@@ -331,6 +398,7 @@ mod tests {
         let probes = |read: f64, copy: f64| Probes {
             read_bytes_per_s: read * 1e9,
             copy_bytes_per_s: copy * 1e9,
+            back_on_huge_pages: 0.98,
             before: pages(2),
         };
         let mapped = Placement::Mapped {
@@ -360,7 +428,7 @@ mod tests {
         };
         assert!(slower.describe().ends_with(
             "where products run slower; not read again: reading the file 0.05 GB/s, \
-             copying 1.60 GB/s"
+             copying 1.60 GB/s, 98 % of a part read again on 2 MiB pages"
         ));
         let unknown = Placement::Copied {
             pages: None,
