@@ -80,7 +80,7 @@ spec:
           # Loading a real pack can take a while: liveness only starts once this has passed.
           # The 3B pack in bf16 (LKALERT_WEIGHTS_IN_MEMORY=auto, the default) was ready in
           # 0.26-0.52 s on 2 vCPUs with the pack in the page cache on 2 MiB pages (served from
-          # the checkpoint's mapping), 6.7 s where it was read again from a local disk, 10-97 s
+          # the checkpoint's mapping), 5.6-6.7 s where it was read again from a local disk, 10-97 s
           # where it is copied into memory instead (before-ready, or where reading again does not
           # pay); reading its 7.5 GB from a network volume at 50 MB/s takes 150 s, so the probe
           # allows 180 s.

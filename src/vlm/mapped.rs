@@ -208,12 +208,33 @@ fn drop_from_page_cache(map: &Mmap, file: &std::fs::File, len: usize) -> std::io
     let end = if len >= map.len() {
         map.len().next_multiple_of(page_size())
     } else {
-        len
+        len - len % page_size()
     };
-    release_pages(map, 0, end);
     #[cfg(target_os = "linux")]
     {
         use std::os::fd::AsRawFd;
+        // A fresh mapping of the same bytes in place of `map[..end]`, rather than its pages
+        // released: MADV_DONTNEED leaves the page tables, and a 2 MiB folio read later into a
+        // range that still has one is mapped with 4 KiB entries (not counted, and not fast, as
+        // 2 MiB pages); the old mapping's tables go with it.
+        // SAFETY: MAP_FIXED over this process's own read-only shared mapping of the same file
+        // at the same offsets: the bytes a reader sees do not change, and the range stays
+        // mapped (by `map`, which unmaps it when dropped).
+        let fresh = unsafe {
+            libc::mmap(
+                map.as_ptr() as *mut libc::c_void,
+                end,
+                libc::PROT_READ,
+                libc::MAP_SHARED | libc::MAP_FIXED,
+                file.as_raw_fd(),
+                0,
+            )
+        };
+        if fresh == libc::MAP_FAILED {
+            return Err(std::io::Error::last_os_error());
+        }
+        // SAFETY: advice on the range just mapped; it changes no bytes.
+        unsafe { libc::madvise(fresh, end, libc::MADV_HUGEPAGE) };
         // Pages still to be written back (a file just written) are not dropped: write them
         // first. Best effort: a failure leaves them cached, which the caller checks.
         // SAFETY: plain system calls on an open file; fadvise only drops clean cached pages,
@@ -234,7 +255,7 @@ fn drop_from_page_cache(map: &Mmap, file: &std::fs::File, len: usize) -> std::io
     }
     #[cfg(not(target_os = "linux"))]
     {
-        let _ = file;
+        let _ = (file, end);
         Err(std::io::ErrorKind::Unsupported.into())
     }
 }
@@ -336,9 +357,7 @@ impl MappedWeights {
     /// Drops every mapped file from this process and from the page cache, where no other process
     /// maps it, and reads it again through the mapping, into folios as large as the kernel
     /// makes them. Whole files, each read in one sweep from its start: a page left cached inside
-    /// a 2 MiB block (a matrix's neighbour), or read into it first by another thread, keeps that
-    /// block in small folios (read back matrix by matrix on several threads, a 3B pack's second
-    /// shard stayed on 4 KiB pages where one sweep over a part of it came back on 2 MiB ones).
+    /// a 2 MiB block (a matrix's neighbour) keeps that block in small folios.
     pub(super) fn reread_files(&self) -> std::io::Result<()> {
         for (map, file) in self.live_files() {
             drop_from_page_cache(&map, file, map.len())?;
