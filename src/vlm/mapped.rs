@@ -435,6 +435,13 @@ impl MappedWeights {
         self.copy_from(&AtomicUsize::new(0), stop)
     }
 
+    /// [`Self::copy_into_memory`] on this thread and up to `threads - 1` more, sharing the
+    /// matrices between them.
+    pub fn copy_on_threads(&self, threads: usize) -> Copied {
+        let next = AtomicUsize::new(0);
+        on_threads(threads, || self.copy_from(&next, &AtomicBool::new(false)))
+    }
+
     /// Copies the matrices from the next one `next` names on, sharing `next` with other threads
     /// doing the same.
     fn copy_from(&self, next: &AtomicUsize, stop: &AtomicBool) -> Copied {
@@ -500,7 +507,7 @@ impl MappedWeights {
 /// Runs `work` on this thread and on up to `threads - 1` more, and adds up what they did. A
 /// thread that cannot be started leaves its share to the others (`work` takes its items from a
 /// shared counter).
-pub(super) fn on_threads(threads: usize, work: impl Fn() -> Copied + Sync) -> Copied {
+fn on_threads(threads: usize, work: impl Fn() -> Copied + Sync) -> Copied {
     std::thread::scope(|scope| {
         let helpers: Vec<_> = (1..threads.max(1))
             .filter_map(|_| std::thread::Builder::new().spawn_scoped(scope, &work).ok())

@@ -18,7 +18,7 @@
 
 use std::time::Instant;
 
-use super::mapped::{on_threads, Copied, MappedWeights};
+use super::mapped::{Copied, MappedWeights};
 pub use super::mapping_pages::MappingPages;
 
 /// The share of a checkpoint's mapping on 2 MiB pages from which the weights are served where
@@ -174,21 +174,8 @@ fn reread_if_faster(
 /// is the kernel clearing the new pages, and every copying thread takes the allocator's one
 /// arena lock.
 fn copy_all(weights: &MappedWeights) -> Copied {
-    let matrices = weights.still_mapped_matrices();
-    let next = std::sync::atomic::AtomicUsize::new(0);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(2));
-    on_threads(threads, || {
-        let mut done = Copied::default();
-        while let Some(m) = matrices.get(next.fetch_add(1, std::sync::atomic::Ordering::Relaxed)) {
-            let bytes = m.copy_into_memory();
-            done = done
-                + Copied {
-                    matrices: usize::from(bytes > 0),
-                    bytes,
-                };
-        }
-        done
-    })
+    weights.copy_on_threads(threads)
 }
 
 impl Placement {
