@@ -11,6 +11,8 @@
 
 use rayon::prelude::*;
 
+use super::simd::wide;
+use super::winograd::Winograd;
 use crate::guidance::ops::same_padding;
 
 /// An NHWC activation.
@@ -40,6 +42,7 @@ impl Act {
     }
 
     /// The channels of pixel (frame, y, x).
+    #[inline(always)]
     fn pixel(&self, frame: usize, y: usize, x: usize) -> &[f32] {
         let at = ((frame * self.h + y) * self.w + x) * self.c;
         &self.data[at..at + self.c]
@@ -54,14 +57,22 @@ impl Act {
         self.data
             .par_chunks_mut(PARALLEL_CHUNK)
             .zip(other.data.par_chunks(PARALLEL_CHUNK))
-            .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(a, &b)| *a = f(*a, b)));
+            .for_each(|(a, b)| {
+                wide(
+                    #[inline(always)]
+                    || a.iter_mut().zip(b).for_each(|(a, &b)| *a = f(*a, b)),
+                )
+            });
         self
     }
 
     pub fn map(mut self, f: impl Fn(f32) -> f32 + Sync) -> Act {
-        self.data
-            .par_chunks_mut(PARALLEL_CHUNK)
-            .for_each(|a| a.iter_mut().for_each(|v| *v = f(*v)));
+        self.data.par_chunks_mut(PARALLEL_CHUNK).for_each(|a| {
+            wide(
+                #[inline(always)]
+                || a.iter_mut().for_each(|v| *v = f(*v)),
+            )
+        });
         self
     }
 }
@@ -71,13 +82,13 @@ const PARALLEL_CHUNK: usize = 1 << 14;
 
 /// Patch floats a convolution task gathers before its GEMM: about 1 MiB, well inside a core's
 /// L2, so the patches are still in cache when the GEMM reads them.
-const PATCH_BUDGET: usize = 1 << 18;
+pub(super) const PATCH_BUDGET: usize = 1 << 18;
 
 /// Output rows per task of one frame: at most `budget_rows`, and at least eight tasks per frame
 /// for balance. It depends on neither the batch nor the thread count, and tasks never straddle
 /// frames: gemm's blocking depends on a product's size, so a frame's outputs are then the same
 /// bits whatever it is batched with and however many threads run it.
-fn rows_per_task(frame_rows: usize, budget_rows: usize) -> usize {
+pub(super) fn rows_per_task(frame_rows: usize, budget_rows: usize) -> usize {
     budget_rows.clamp(1, frame_rows.div_ceil(8).max(1))
 }
 
@@ -89,7 +100,7 @@ const F64_MAX_POINTWISE: usize = 128;
 
 /// `dst = lhs · rhs`, all row-major and contiguous: `[m, k] · [k, n]`, on this thread (what
 /// `dst` held is neither read nor kept).
-fn matmul<T: 'static + Copy + From<f32>>(
+pub(super) fn matmul<T: 'static + Copy + From<f32>>(
     m: usize,
     n: usize,
     k: usize,
@@ -139,6 +150,8 @@ pub struct Conv {
     weight: Vec<f32>,
     /// The same in f64, for a 1x1 convolution of at most [`F64_MAX_POINTWISE`] inputs.
     weight_f64: Option<Vec<f64>>,
+    /// The same transformed for Winograd's F(2x2, 3x3), for a 3x3 stride-1 convolution.
+    winograd: Option<Winograd>,
     /// The affine after the convolution, applied to the GEMM's output while it is in cache.
     scale: Vec<f32>,
     bias: Vec<f32>,
@@ -192,6 +205,7 @@ impl Conv {
         }
         let weight_f64 = (kernel == 1 && c_in <= F64_MAX_POINTWISE)
             .then(|| weight.iter().map(|&v| f64::from(v)).collect());
+        let winograd = (kernel == 3 && stride == 1).then(|| Winograd::new(&weight, c_in, c_out));
         Self {
             kernel,
             stride,
@@ -199,6 +213,7 @@ impl Conv {
             c_out,
             weight,
             weight_f64,
+            winograd,
             scale,
             bias,
             relu,
@@ -214,6 +229,10 @@ impl Conv {
         let (k, s) = (self.kernel, self.stride);
         let (oh, ow) = (x.h.div_ceil(s), x.w.div_ceil(s));
         let mut out = Act::zeros(x.n, oh, ow, self.c_out);
+        if let Some(winograd) = &self.winograd {
+            winograd.forward(x, &mut out, |px| self.finish(px));
+            return out;
+        }
         let kkc = k * k * self.c_in;
         let pointwise = k == 1 && s == 1;
         let row_len = ow * self.c_out;
@@ -226,48 +245,61 @@ impl Conv {
             }
         }
         tasks.into_par_iter().for_each(|(first, dst)| {
-            // The thread's own buffers, kept across calls: a fresh megabyte per task
-            // would cost page faults on every forward pass.
-            SCRATCH.with_borrow_mut(|scratch| {
-                let count = dst.len() / row_len;
-                let m = count * ow;
-                let patches = &mut scratch.patches;
-                let lhs: &[f32] = if pointwise {
-                    // Output row r reads input row r: the rows are one contiguous block.
-                    &x.data[first * ow * kkc..(first + count) * ow * kkc]
-                } else {
-                    patches.resize(m * kkc, 0.0);
-                    for r in 0..count {
-                        self.gather_row(x, first + r, oh, ow, &mut patches[r * ow * kkc..]);
+            wide(
+                #[inline(always)]
+                || {
+                    // The thread's own buffers, kept across calls: a fresh megabyte per task
+                    // would cost page faults on every forward pass. Taken out and put back,
+                    // not borrowed through a closure, so the loops stay inlined in `wide`.
+                    let mut taken = SCRATCH.take();
+                    let scratch = &mut taken;
+                    let count = dst.len() / row_len;
+                    let m = count * ow;
+                    let patches = &mut scratch.patches;
+                    let lhs: &[f32] = if pointwise {
+                        // Output row r reads input row r: the rows are one contiguous block.
+                        &x.data[first * ow * kkc..(first + count) * ow * kkc]
+                    } else {
+                        patches.resize(m * kkc, 0.0);
+                        for r in 0..count {
+                            self.gather_row(x, first + r, oh, ow, &mut patches[r * ow * kkc..]);
+                        }
+                        patches
+                    };
+                    if let Some(weight) = &self.weight_f64 {
+                        scratch.lhs.clear();
+                        scratch
+                            .lhs
+                            .extend(lhs[..m * kkc].iter().map(|&v| f64::from(v)));
+                        scratch.dst.resize(m * self.c_out, 0.0);
+                        matmul(m, self.c_out, kkc, &mut scratch.dst, &scratch.lhs, weight);
+                        dst.iter_mut()
+                            .zip(&scratch.dst)
+                            .for_each(|(d, &v)| *d = v as f32);
+                    } else {
+                        matmul(m, self.c_out, kkc, dst, lhs, &self.weight);
                     }
-                    patches
-                };
-                if let Some(weight) = &self.weight_f64 {
-                    scratch.lhs.clear();
-                    scratch
-                        .lhs
-                        .extend(lhs[..m * kkc].iter().map(|&v| f64::from(v)));
-                    scratch.dst.resize(m * self.c_out, 0.0);
-                    matmul(m, self.c_out, kkc, &mut scratch.dst, &scratch.lhs, weight);
-                    dst.iter_mut()
-                        .zip(&scratch.dst)
-                        .for_each(|(d, &v)| *d = v as f32);
-                } else {
-                    matmul(m, self.c_out, kkc, dst, lhs, &self.weight);
-                }
-                let floor = if self.relu { 0.0 } else { f32::NEG_INFINITY };
-                for px in dst.chunks_exact_mut(self.c_out) {
-                    for ((v, s), b) in px.iter_mut().zip(&self.scale).zip(&self.bias) {
-                        *v = (*v * s + b).max(floor);
-                    }
-                }
-            })
+                    dst.chunks_exact_mut(self.c_out)
+                        .for_each(|px| self.finish(px));
+                    SCRATCH.set(taken);
+                },
+            )
         });
         out
     }
 
+    /// The affine and the ReLU, on one output pixel's channels.
+    #[inline(always)]
+    fn finish(&self, px: &mut [f32]) {
+        let floor = if self.relu { 0.0 } else { f32::NEG_INFINITY };
+        for ((v, s), b) in px.iter_mut().zip(&self.scale).zip(&self.bias) {
+            *v = (*v * s + b).max(floor);
+        }
+    }
+
     /// The patches of output row `row` (frame-major over all frames): one `k*k*c_in` row per
     /// output pixel, zeros where the window leaves the input.
+    #[inline(always)]
     fn gather_row(&self, x: &Act, row: usize, oh: usize, ow: usize, dst: &mut [f32]) {
         let (k, s, c) = (self.kernel, self.stride, self.c_in);
         let (frame, oy) = (row / oh, row % oh);
@@ -372,37 +404,45 @@ impl Depthwise {
             .par_chunks_mut(ow * cm)
             .enumerate()
             .for_each(|(row, dst)| {
-                let (frame, oy) = (row / oh, row % oh);
-                for (ox, acc) in dst.chunks_exact_mut(cm).enumerate() {
-                    acc.copy_from_slice(&self.bias);
-                    for ky in 0..k {
-                        let iy = (oy * s + ky) as isize - top as isize;
-                        if iy < 0 || iy >= x.h as isize {
-                            continue;
-                        }
-                        for kx in 0..k {
-                            let ix = (ox * s + kx) as isize - left as isize;
-                            if ix < 0 || ix >= x.w as isize {
-                                continue;
-                            }
-                            let input = x.pixel(frame, iy as usize, ix as usize);
-                            let w = &self.weight[(ky * k + kx) * cm..(ky * k + kx + 1) * cm];
-                            if m == 1 {
-                                for ((a, v), w) in acc.iter_mut().zip(input).zip(w) {
-                                    *a += v * w;
+                wide(
+                    #[inline(always)]
+                    || {
+                        let (frame, oy) = (row / oh, row % oh);
+                        for (ox, acc) in dst.chunks_exact_mut(cm).enumerate() {
+                            acc.copy_from_slice(&self.bias);
+                            for ky in 0..k {
+                                let iy = (oy * s + ky) as isize - top as isize;
+                                if iy < 0 || iy >= x.h as isize {
+                                    continue;
                                 }
-                            } else {
-                                for ((group, v), w) in
-                                    acc.chunks_exact_mut(m).zip(input).zip(w.chunks_exact(m))
-                                {
-                                    for (a, w) in group.iter_mut().zip(w) {
-                                        *a += v * w;
+                                for kx in 0..k {
+                                    let ix = (ox * s + kx) as isize - left as isize;
+                                    if ix < 0 || ix >= x.w as isize {
+                                        continue;
+                                    }
+                                    let input = x.pixel(frame, iy as usize, ix as usize);
+                                    let w =
+                                        &self.weight[(ky * k + kx) * cm..(ky * k + kx + 1) * cm];
+                                    if m == 1 {
+                                        for ((a, v), w) in acc.iter_mut().zip(input).zip(w) {
+                                            *a += v * w;
+                                        }
+                                    } else {
+                                        for ((group, v), w) in acc
+                                            .chunks_exact_mut(m)
+                                            .zip(input)
+                                            .zip(w.chunks_exact(m))
+                                        {
+                                            for (a, w) in group.iter_mut().zip(w) {
+                                                *a += v * w;
+                                            }
+                                        }
                                     }
                                 }
                             }
                         }
-                    }
-                }
+                    },
+                )
             });
         out
     }
@@ -420,26 +460,31 @@ pub fn pool_same(x: &Act, kernel: usize, stride: usize, max: bool) -> Act {
         .par_chunks_mut(ow * c)
         .enumerate()
         .for_each(|(row, dst)| {
-            let (frame, oy) = (row / oh, row % oh);
-            let y0 = (oy * stride).saturating_sub(top);
-            let y1 = (oy * stride + kernel - top).min(x.h);
-            for (ox, acc) in dst.chunks_exact_mut(c).enumerate() {
-                let x0 = (ox * stride).saturating_sub(left);
-                let x1 = (ox * stride + kernel - left).min(x.w);
-                acc.fill(if max { f32::NEG_INFINITY } else { 0.0 });
-                for iy in y0..y1 {
-                    for ix in x0..x1 {
-                        let input = x.pixel(frame, iy, ix);
-                        for (a, &v) in acc.iter_mut().zip(input) {
-                            *a = if max { a.max(v) } else { *a + v };
+            wide(
+                #[inline(always)]
+                || {
+                    let (frame, oy) = (row / oh, row % oh);
+                    let y0 = (oy * stride).saturating_sub(top);
+                    let y1 = (oy * stride + kernel - top).min(x.h);
+                    for (ox, acc) in dst.chunks_exact_mut(c).enumerate() {
+                        let x0 = (ox * stride).saturating_sub(left);
+                        let x1 = (ox * stride + kernel - left).min(x.w);
+                        acc.fill(if max { f32::NEG_INFINITY } else { 0.0 });
+                        for iy in y0..y1 {
+                            for ix in x0..x1 {
+                                let input = x.pixel(frame, iy, ix);
+                                for (a, &v) in acc.iter_mut().zip(input) {
+                                    *a = if max { a.max(v) } else { *a + v };
+                                }
+                            }
+                        }
+                        if !max {
+                            let cells = ((y1 - y0) * (x1 - x0)) as f32;
+                            acc.iter_mut().for_each(|a| *a /= cells);
                         }
                     }
-                }
-                if !max {
-                    let cells = ((y1 - y0) * (x1 - x0)) as f32;
-                    acc.iter_mut().for_each(|a| *a /= cells);
-                }
-            }
+                },
+            )
         });
     out
 }
@@ -513,6 +558,7 @@ fn legacy_taps(input: usize, output: usize) -> Vec<Tap> {
 
 /// One output pixel of the legacy resize, in TF's own arithmetic (`top = tl + (tr - tl) * dx`,
 /// the same for the bottom row, then `top + (bottom - top) * dy`), into `dst`.
+#[inline(always)]
 fn bilinear_pixel(x: &Act, frame: usize, ty: Tap, tx: Tap, dst: &mut [f32]) {
     let (tl, tr) = (x.pixel(frame, ty.i0, tx.i0), x.pixel(frame, ty.i0, tx.i1));
     let (bl, br) = (x.pixel(frame, ty.i1, tx.i0), x.pixel(frame, ty.i1, tx.i1));
@@ -533,10 +579,15 @@ pub fn resize_bilinear_legacy(x: &Act, out_h: usize, out_w: usize) -> Act {
         .par_chunks_mut(out_w * c)
         .enumerate()
         .for_each(|(row, dst)| {
-            let (frame, oy) = (row / out_h, row % out_h);
-            for (t, px) in tx.iter().zip(dst.chunks_exact_mut(c)) {
-                bilinear_pixel(x, frame, ty[oy], *t, px);
-            }
+            wide(
+                #[inline(always)]
+                || {
+                    let (frame, oy) = (row / out_h, row % out_h);
+                    for (t, px) in tx.iter().zip(dst.chunks_exact_mut(c)) {
+                        bilinear_pixel(x, frame, ty[oy], *t, px);
+                    }
+                },
+            )
         });
     out
 }
@@ -559,29 +610,107 @@ pub fn resize_affine_relu_project(
     assert_eq!(projection.len(), d * c);
     let (ty, tx) = (legacy_taps(x.h, out_h), legacy_taps(x.w, out_w));
     let mut out = Act::zeros(x.n, out_h, out_w, d);
+    // Tasks of the output rows one input row spans (8 for LaneNet's ×8): their taps share
+    // input rows, whose horizontal interpolation (`tl + (tr - tl) * dx`, TF's first step) is
+    // then done once per input row, not once per output row.
+    let rows = out_h.div_ceil(x.h).max(1);
     out.data
-        .par_chunks_mut(out_w * d)
+        .par_chunks_mut(rows * out_w * d)
         .enumerate()
-        .for_each_init(
-            || vec![0f32; c],
-            |feature: &mut Vec<f32>, (row, dst)| {
-                let (frame, oy) = (row / out_h, row % out_h);
-                for (t, px) in tx.iter().zip(dst.chunks_exact_mut(d)) {
-                    bilinear_pixel(x, frame, ty[oy], *t, feature);
-                    for ((v, s), b) in feature.iter_mut().zip(&affine.scale).zip(&affine.shift) {
-                        *v = (*v * s + b).max(0.0);
+        .for_each(|(task, dst)| {
+            wide(
+                #[inline(always)]
+                || {
+                    let mut across = AcrossRows::default();
+                    let mut feature = vec![0f32; c];
+                    for (r, dst) in dst.chunks_exact_mut(out_w * d).enumerate() {
+                        let row = task * rows + r;
+                        let (frame, oy) = (row / out_h, row % out_h);
+                        let tap = ty[oy];
+                        let (top, bottom) = across.rows(x, frame, tap.i0, tap.i1, &tx);
+                        for (ox, px) in dst.chunks_exact_mut(d).enumerate() {
+                            let (top, bottom) = (&top[ox * c..][..c], &bottom[ox * c..][..c]);
+                            for ((((v, &t), &b), s), sh) in feature
+                                .iter_mut()
+                                .zip(top)
+                                .zip(bottom)
+                                .zip(&affine.scale)
+                                .zip(&affine.shift)
+                            {
+                                let resized = t + (b - t) * tap.frac;
+                                *v = (resized * s + sh).max(0.0);
+                            }
+                            for (e, p) in px.iter_mut().zip(projection.chunks_exact(c)) {
+                                *e = dot(&feature, p);
+                            }
+                        }
                     }
-                    for (e, p) in px.iter_mut().zip(projection.chunks_exact(c)) {
-                        *e = dot(feature, p);
-                    }
-                }
-            },
-        );
+                },
+            )
+        });
     out
+}
+
+/// Input rows of one frame interpolated across to the output width (`[out_w, C]` each), the
+/// last two asked for: consecutive output rows of an upsample read the same two input rows.
+#[derive(Default)]
+struct AcrossRows {
+    slots: [Across; 2],
+}
+
+/// One input row interpolated across, and which it is.
+#[derive(Default)]
+struct Across {
+    /// (frame, input row), once filled.
+    key: Option<(usize, usize)>,
+    row: Vec<f32>,
+}
+
+impl AcrossRows {
+    /// Input rows `i0` and `i1` of `frame`, interpolated across with the column taps `tx`.
+    #[inline(always)]
+    fn rows(
+        &mut self,
+        x: &Act,
+        frame: usize,
+        i0: usize,
+        i1: usize,
+        tx: &[Tap],
+    ) -> (&[f32], &[f32]) {
+        let slot0 = self.slot(x, frame, i0, tx, None);
+        let slot1 = self.slot(x, frame, i1, tx, Some(slot0));
+        let [a, b] = &self.slots;
+        let pick = |s: usize| if s == 0 { &a.row[..] } else { &b.row[..] };
+        (pick(slot0), pick(slot1))
+    }
+
+    /// The slot holding input row `y` of `frame`, interpolating it into a slot other than
+    /// `keep` if no slot holds it.
+    #[inline(always)]
+    fn slot(&mut self, x: &Act, frame: usize, y: usize, tx: &[Tap], keep: Option<usize>) -> usize {
+        if let Some(s) = (0..2).find(|&s| self.slots[s].key == Some((frame, y))) {
+            return s;
+        }
+        let s = match keep {
+            Some(k) => 1 - k,
+            None => (0..2).find(|&s| self.slots[s].key.is_none()).unwrap_or(0),
+        };
+        let Across { key, row } = &mut self.slots[s];
+        row.resize(tx.len() * x.c, 0.0);
+        for (t, dst) in tx.iter().zip(row.chunks_exact_mut(x.c)) {
+            let (l, r) = (x.pixel(frame, y, t.i0), x.pixel(frame, y, t.i1));
+            for ((d, &l), &r) in dst.iter_mut().zip(l).zip(r) {
+                *d = l + (r - l) * t.frac;
+            }
+        }
+        *key = Some((frame, y));
+        s
+    }
 }
 
 /// A dot product in eight independent f32 lanes (so the compiler vectorises it without
 /// reassociating one long sum).
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut lanes = [0f32; 8];
     let mut ca = a.chunks_exact(8);
@@ -657,6 +786,12 @@ mod tests {
             (7, 9, 3, 5, 3, 2),
             (8, 6, 4, 3, 3, 2),
             (5, 4, 6, 7, 1, 1),
+            // 3x3 stride 1 runs Winograd's F(2x2, 3x3): odd and even sides, one-pixel frames,
+            // more channels than one vector.
+            (9, 13, 19, 24, 3, 1),
+            (1, 1, 4, 3, 3, 1),
+            (2, 3, 5, 2, 3, 1),
+            (64, 6, 8, 8, 3, 1),
         ] {
             let x = Act::from_data(2, h, w, c_in, ramp(2 * h * w * c_in, 0.1));
             let oihw = ramp(c_out * c_in * k * k, 0.7);
@@ -665,6 +800,88 @@ mod tests {
             let want = naive_conv(&x, &oihw, c_out, k, s);
             assert_eq!((got.h, got.w), (want.h, want.w));
             assert!(max_diff(&got.data, &want.data) < 1e-5, "{h}x{w} k{k} s{s}");
+        }
+    }
+
+    #[test]
+    fn a_frame_convolves_to_the_same_bits_in_any_batch() {
+        // Tasks never straddle frames and their size depends only on the frame's, so each
+        // frame's result is the same whatever it is batched with (both convolution paths).
+        for (k, s) in [(3, 1), (3, 2)] {
+            let (h, w, c_in, c_out) = (34, 20, 16, 12);
+            let x = Act::from_data(3, h, w, c_in, ramp(3 * h * w * c_in, 0.5));
+            let conv = Conv::new(
+                &ramp(c_out * c_in * k * k, 0.2),
+                [c_out, c_in, k, k],
+                s,
+                None,
+                true,
+            );
+            let batch = conv.forward(&x);
+            let frame = h * w * c_in;
+            let one = conv.forward(&Act::from_data(
+                1,
+                h,
+                w,
+                c_in,
+                x.data[frame..2 * frame].to_vec(),
+            ));
+            assert_eq!(
+                one.data,
+                batch.data[one.data.len()..2 * one.data.len()],
+                "k{k} s{s}"
+            );
+        }
+    }
+
+    #[test]
+    fn every_instruction_set_computes_the_same_bits() {
+        use crate::guidance::cpu::simd::{detected, tests_only::force, Level};
+        let x = Act::from_data(2, 10, 14, 24, ramp(2 * 10 * 14 * 24, 0.3));
+        let bn = Affine {
+            scale: ramp(16, 0.5),
+            shift: ramp(16, 1.5),
+        };
+        let winograd = Conv::new(&ramp(16 * 24 * 9, 0.2), [16, 24, 3, 3], 1, Some(&bn), true);
+        let direct = Conv::new(&ramp(16 * 24 * 9, 0.2), [16, 24, 3, 3], 2, Some(&bn), false);
+        let depthwise = Depthwise::new(
+            &ramp(48 * 9, 0.8),
+            24,
+            2,
+            3,
+            1,
+            &Affine {
+                scale: ramp(48, 0.1),
+                shift: ramp(48, 0.6),
+            },
+        );
+        let run = || {
+            let y = winograd.forward(&x);
+            let embedded = resize_affine_relu_project(&y, 80, 112, &bn, &ramp(4 * 16, 2.0));
+            [
+                y.data,
+                direct.forward(&x).data,
+                depthwise.forward(&x).data,
+                pool_same(&x, 3, 2, false).data,
+                resize_bilinear_legacy(&x, 20, 28).data,
+                embedded.data,
+            ]
+        };
+        let levels: Vec<Level> = [Level::Baseline, Level::Avx2, Level::Avx512]
+            .into_iter()
+            .filter(|&l| l <= detected())
+            .collect();
+        let results: Vec<_> = levels
+            .iter()
+            .map(|&l| {
+                force(Some(l));
+                let r = run();
+                force(None);
+                r
+            })
+            .collect();
+        for (l, r) in levels.iter().zip(&results).skip(1) {
+            assert!(r == &results[0], "{l:?} differs from the baseline");
         }
     }
 
@@ -728,26 +945,34 @@ mod tests {
 
     #[test]
     fn fused_resize_affine_relu_projection_equals_the_four_steps() {
-        let x = Act::from_data(2, 3, 4, 9, ramp(2 * 3 * 4 * 9, 0.4));
-        let projection = ramp(2 * 9, 2.0);
-        let affine = Affine {
-            scale: ramp(9, 0.5),
-            shift: ramp(9, 1.5),
-        };
-        let fused = resize_affine_relu_project(&x, 12, 16, &affine, &projection);
-        let mut up = resize_bilinear_legacy(&x, 12, 16);
-        affine.apply(&mut up);
-        let up = up.map(|v| v.max(0.0));
-        let want: Vec<f32> = up
-            .data
-            .chunks_exact(9)
-            .flat_map(|f| {
-                projection
-                    .chunks_exact(9)
-                    .map(|p| f.iter().zip(p).map(|(a, b)| a * b).sum::<f32>())
-                    .collect::<Vec<_>>()
-            })
-            .collect();
-        assert!(max_diff(&fused.data, &want) < 1e-5);
+        // An even ×4 upsample, and one whose output rows do not divide into the input's (its
+        // tasks straddle frames and reuse no interpolated row by position alone).
+        for (h, w, out_h, out_w) in [(3, 4, 12, 16), (5, 3, 13, 7)] {
+            let x = Act::from_data(2, h, w, 9, ramp(2 * h * w * 9, 0.4));
+            let projection = ramp(2 * 9, 2.0);
+            let affine = Affine {
+                scale: ramp(9, 0.5),
+                shift: ramp(9, 1.5),
+            };
+            let fused = resize_affine_relu_project(&x, out_h, out_w, &affine, &projection);
+            let mut up = resize_bilinear_legacy(&x, out_h, out_w);
+            affine.apply(&mut up);
+            let up = up.map(|v| v.max(0.0));
+            let want: Vec<f32> = up
+                .data
+                .chunks_exact(9)
+                .flat_map(|f| {
+                    projection
+                        .chunks_exact(9)
+                        .map(|p| f.iter().zip(p).map(|(a, b)| a * b).sum::<f32>())
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            assert_eq!(fused.data.len(), want.len());
+            assert!(
+                max_diff(&fused.data, &want) < 1e-5,
+                "{h}x{w} to {out_h}x{out_w}"
+            );
+        }
     }
 }
