@@ -153,6 +153,58 @@ fn a_random_lanenet_scores_far_below_the_teacher() {
     std::fs::remove_file(&frames).ok();
 }
 
+/// `lkalert lanenet baselines`: the lane prior is made from the training clip alone and its
+/// threshold is one of those tried; the teacher's next frame is paired within a clip only; on
+/// the held-out clip the prior scores below its fit and below the teacher's own next frame.
+#[test]
+fn baselines_pair_frames_within_clips_and_fit_the_prior_on_training_alone() {
+    let data = dataset("teacher-baselines", &CLIPS[..2]);
+    let out = lkalert(
+        &["lanenet", "baselines", "--heldout-every", "2", "--data"],
+        &[&data],
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let prior = &report["lane_prior"];
+    let train_frames = report["train"]["frames"].as_u64().unwrap();
+    assert_eq!(prior["from_training_frames"], train_frames, "{report}");
+    let threshold = prior["threshold"].as_f64().unwrap();
+    assert!((0.05..=0.5).contains(&threshold), "{threshold}");
+    assert_eq!(
+        prior["training_mean_f1"], report["train"]["lane_prior_mean_f1"],
+        "the prior's training score is the one reported for the training split"
+    );
+    for split in ["heldout", "train"] {
+        let r = &report[split];
+        let (frames, pairs) = (
+            r["frames"].as_u64().unwrap(),
+            r["next_frame_pairs"].as_u64().unwrap(),
+        );
+        // One clip per split: at most one pair fewer than its frames, none across clips.
+        assert!(pairs > 0 && pairs < frames, "{split}: {r}");
+        let (next, fixed) = (
+            r["next_frame_mean_f1"].as_f64().unwrap(),
+            r["lane_prior_mean_f1"].as_f64().unwrap(),
+        );
+        assert!(
+            (0.0..=1.0).contains(&next) && (0.0..=1.0).contains(&fixed),
+            "{r}"
+        );
+    }
+    // Fitted to the training clip, the prior scores better there than on the held-out clip,
+    // where the teacher's own next frame beats it.
+    let score = |split: &str, key: &str| report[split][key].as_f64().unwrap();
+    let heldout_prior = score("heldout", "lane_prior_mean_f1");
+    assert!(
+        heldout_prior < score("train", "lane_prior_mean_f1"),
+        "{report}"
+    );
+    assert!(
+        score("heldout", "next_frame_mean_f1") > heldout_prior,
+        "{report}"
+    );
+    std::fs::remove_dir_all(&data).ok();
+}
+
 /// `lkalert lanenet rules` with the public LaneNet's masks: every frame with figures scored by
 /// both rules; the guidance rule never below the CAN rule (it adds the masks' risks), and on a
 /// night clip whose CAN signals look calm the masks' missing lines alert from its first frame.

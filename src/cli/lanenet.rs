@@ -19,7 +19,9 @@ use serde_json::json;
 use crate::eval::{load_openlka, FrameSelection, OpenLkaOptions, Sample};
 use crate::guidance::postprocess::{cluster_lanes, PostprocessConfig, BACKGROUND, NOISE};
 use crate::guidance::preprocess::resize_frame_bgr;
-use crate::guidance::teacher::{lane_f1, recover_binary, recover_embedding, teacher_guidance};
+use crate::guidance::teacher::{
+    lane_f1, mask_share, recover_binary, recover_embedding, share_mask, teacher_guidance,
+};
 use crate::guidance::{Guidance, LaneNet, INPUT_HEIGHT, INPUT_WIDTH};
 use crate::pack::ModelPack;
 use crate::pipeline::GuidanceImages;
@@ -34,6 +36,19 @@ pub enum LanenetCommand {
     /// How early the guidance rule (masks and CAN) alerts on each clip against the CAN rule
     /// alone: with the public LaneNet's masks, or with a LaneNet's.
     Rules(RulesArgs),
+    /// What `score`'s figures mean on this data: two references scored the same way, no
+    /// network run. The teacher's own mask of the next frame (half a second on), and one fixed
+    /// mask, the training clips' lane prior.
+    Baselines(BaselinesArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BaselinesArgs {
+    #[command(flatten)]
+    pub split: SplitArgs,
+    /// Distance in pixels within which a lane pixel counts as matched.
+    #[arg(long, default_value_t = 2)]
+    pub tolerance: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -115,6 +130,7 @@ pub fn run(cmd: LanenetCommand) -> Result<()> {
         LanenetCommand::Teacher(args) => teacher(args),
         LanenetCommand::Score(args) => score(args),
         LanenetCommand::Rules(args) => rules(args),
+        LanenetCommand::Baselines(args) => baselines(args),
     }
 }
 
@@ -499,6 +515,111 @@ fn score(args: ScoreArgs) -> Result<()> {
             }),
         );
     }
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+/// Thresholds of the lane prior tried on the training clips (shares of their frames).
+const PRIOR_THRESHOLDS: [f32; 10] = [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5];
+
+/// The mean F1 of one fixed mask against each of `masks`.
+fn fixed_mask_f1(fixed: &[u8], masks: &[&[u8]], tolerance: usize) -> Result<f64> {
+    let mut sum = 0.0;
+    for mask in masks {
+        sum += lane_f1(fixed, mask, INPUT_WIDTH, INPUT_HEIGHT, tolerance)?.f1;
+    }
+    Ok(sum / masks.len().max(1) as f64)
+}
+
+/// Pairs (frame, the next frame of its clip), as indices into `frames`: the same clip and the
+/// next frame number (half a second later), never across clips or gaps.
+fn next_frame_pairs(frames: &[TeacherFrame]) -> Vec<(usize, usize)> {
+    frames
+        .windows(2)
+        .enumerate()
+        .filter(|(_, w)| {
+            w[0].sample.clip.is_some()
+                && w[0].sample.clip == w[1].sample.clip
+                && w[0]
+                    .sample
+                    .frame
+                    .zip(w[1].sample.frame)
+                    .is_some_and(|(a, b)| b == a + 1)
+        })
+        .map(|(i, _)| (i, i + 1))
+        .collect()
+}
+
+fn baselines(args: BaselinesArgs) -> Result<()> {
+    let frames = teacher_frames(&args.split)?;
+    let masks = frames
+        .iter()
+        .map(|f| recover_binary(&open_rgb(&f.binary_figure)?))
+        .collect::<Result<Vec<_>>>()?;
+    let of_split = |heldout: bool| -> Vec<&[u8]> {
+        frames
+            .iter()
+            .zip(&masks)
+            .filter(|(f, _)| f.heldout == heldout)
+            .map(|(_, m)| m.as_slice())
+            .collect()
+    };
+    let (train, heldout) = (of_split(false), of_split(true));
+    if train.is_empty() {
+        bail!("no training clip under {}", args.split.data.display());
+    }
+    // The prior and its threshold come from the training clips alone, like trained weights.
+    let share = mask_share(&train)?;
+    let mut best = (PRIOR_THRESHOLDS[0], f64::NEG_INFINITY);
+    for t in PRIOR_THRESHOLDS {
+        let f1 = fixed_mask_f1(&share_mask(&share, t), &train, args.tolerance)?;
+        if f1 > best.1 {
+            best = (t, f1);
+        }
+    }
+    let prior = share_mask(&share, best.0);
+    let pairs = next_frame_pairs(&frames);
+    let mut report = serde_json::Map::new();
+    for (name, split, is_heldout) in [("heldout", &heldout, true), ("train", &train, false)] {
+        if split.is_empty() {
+            continue;
+        }
+        let mut next = Vec::new();
+        for &(a, b) in pairs
+            .iter()
+            .filter(|(a, _)| frames[*a].heldout == is_heldout)
+        {
+            next.push(
+                lane_f1(
+                    &masks[b],
+                    &masks[a],
+                    INPUT_WIDTH,
+                    INPUT_HEIGHT,
+                    args.tolerance,
+                )?
+                .f1,
+            );
+        }
+        report.insert(
+            name.into(),
+            json!({
+                "frames": split.len(),
+                "lane_prior_mean_f1": fixed_mask_f1(&prior, split, args.tolerance)?,
+                "next_frame_pairs": next.len(),
+                "next_frame_mean_f1": next.iter().sum::<f64>() / next.len().max(1) as f64,
+                "tolerance_px": args.tolerance,
+            }),
+        );
+    }
+    report.insert(
+        "lane_prior".into(),
+        json!({
+            "from_training_frames": train.len(),
+            "threshold": best.0,
+            "training_mean_f1": best.1,
+            "lane_pixels": prior.iter().filter(|&&p| p != 0).count(),
+        }),
+    );
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }
