@@ -20,7 +20,7 @@ use crate::eval::{load_openlka, FrameSelection, OpenLkaOptions, Sample};
 use crate::guidance::postprocess::{cluster_lanes, PostprocessConfig, BACKGROUND, NOISE};
 use crate::guidance::preprocess::resize_frame_bgr;
 use crate::guidance::teacher::{
-    lane_f1, mask_share, recover_binary, recover_embedding, share_mask, teacher_guidance,
+    lane_f1, lane_prior, prior_mask, recover_binary, recover_embedding, teacher_guidance,
 };
 use crate::guidance::{Guidance, LaneNet, INPUT_HEIGHT, INPUT_WIDTH};
 use crate::pack::ModelPack;
@@ -532,7 +532,9 @@ fn fixed_mask_f1(fixed: &[u8], masks: &[&[u8]], tolerance: usize) -> Result<f64>
 }
 
 /// Pairs (frame, the next frame of its clip), as indices into `frames`: the same clip and the
-/// next frame number (half a second later), never across clips or gaps.
+/// next frame number (half a second later), never across clips or gaps. `frames` must be in
+/// [`teacher_frames`]' order (clips in path order, each clip's frames by number), which the
+/// held-out rule relies on too.
 fn next_frame_pairs(frames: &[TeacherFrame]) -> Vec<(usize, usize)> {
     frames
         .windows(2)
@@ -569,15 +571,15 @@ fn baselines(args: BaselinesArgs) -> Result<()> {
         bail!("no training clip under {}", args.split.data.display());
     }
     // The prior and its threshold come from the training clips alone, like trained weights.
-    let share = mask_share(&train)?;
+    let share = lane_prior(&train)?;
     let mut best = (PRIOR_THRESHOLDS[0], f64::NEG_INFINITY);
     for t in PRIOR_THRESHOLDS {
-        let f1 = fixed_mask_f1(&share_mask(&share, t), &train, args.tolerance)?;
+        let f1 = fixed_mask_f1(&prior_mask(&share, t), &train, args.tolerance)?;
         if f1 > best.1 {
             best = (t, f1);
         }
     }
-    let prior = share_mask(&share, best.0);
+    let prior = prior_mask(&share, best.0);
     let pairs = next_frame_pairs(&frames);
     let mut report = serde_json::Map::new();
     for (name, split, is_heldout) in [("heldout", &heldout, true), ("train", &train, false)] {

@@ -149,15 +149,15 @@ pub fn lane_f1(
 }
 
 /// The share of `masks` (0/1, all one size) that mark each pixel: a lane prior.
-pub fn mask_share(masks: &[&[u8]]) -> Result<Vec<f32>> {
+pub fn lane_prior(masks: &[&[u8]]) -> Result<Vec<f32>> {
     let Some(first) = masks.first() else {
-        bail!("mask_share: no masks");
+        bail!("lane_prior: no masks");
     };
     let mut share = vec![0f32; first.len()];
     for mask in masks {
         if mask.len() != share.len() {
             bail!(
-                "mask_share: masks of {} and {} pixels",
+                "lane_prior: masks of {} and {} pixels",
                 share.len(),
                 mask.len()
             );
@@ -172,7 +172,7 @@ pub fn mask_share(masks: &[&[u8]]) -> Result<Vec<f32>> {
 }
 
 /// The pixels whose share is at least `threshold`, as a 0/1 mask.
-pub fn share_mask(share: &[f32], threshold: f32) -> Vec<u8> {
+pub fn prior_mask(share: &[f32], threshold: f32) -> Vec<u8> {
     share.iter().map(|&s| u8::from(s >= threshold)).collect()
 }
 
@@ -302,13 +302,13 @@ mod tests {
     #[test]
     fn the_share_counts_marked_pixels_and_thresholds_inclusively() {
         let (a, b, c) = ([1u8, 0, 1, 0], [1u8, 1, 0, 0], [255u8, 0, 0, 0]);
-        let share = mask_share(&[&a, &b, &c]).unwrap();
+        let share = lane_prior(&[&a, &b, &c]).unwrap();
         let third = 1.0 / 3.0;
         assert_eq!(share, vec![1.0, third, third, 0.0]);
-        assert_eq!(share_mask(&share, third), vec![1, 1, 1, 0]);
-        assert_eq!(share_mask(&share, 0.5), vec![1, 0, 0, 0]);
-        assert!(mask_share(&[&a, &[1u8, 0][..]]).is_err());
-        assert!(mask_share(&[]).is_err());
+        assert_eq!(prior_mask(&share, third), vec![1, 1, 1, 0]);
+        assert_eq!(prior_mask(&share, 0.5), vec![1, 0, 0, 0]);
+        assert!(lane_prior(&[&a, &[1u8, 0][..]]).is_err());
+        assert!(lane_prior(&[]).is_err());
     }
 
     #[test]

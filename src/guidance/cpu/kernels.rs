@@ -612,42 +612,44 @@ pub fn resize_affine_relu_project(
     let mut out = Act::zeros(x.n, out_h, out_w, d);
     // Tasks of the output rows one input row spans (8 for LaneNet's ×8): their taps share
     // input rows, whose horizontal interpolation (`tl + (tr - tl) * dx`, TF's first step) is
-    // then done once per input row, not once per output row.
+    // then done once per task (each input row at most twice), not once per output row. The
+    // interpolated rows (two of `out_w * C` floats) are kept per rayon job, not made per task.
     let rows = out_h.div_ceil(x.h).max(1);
     out.data
         .par_chunks_mut(rows * out_w * d)
         .enumerate()
-        .for_each(|(task, dst)| {
-            wide(
-                #[inline(always)]
-                || {
-                    let mut across = AcrossRows::default();
-                    let mut feature = vec![0f32; c];
-                    for (r, dst) in dst.chunks_exact_mut(out_w * d).enumerate() {
-                        let row = task * rows + r;
-                        let (frame, oy) = (row / out_h, row % out_h);
-                        let tap = ty[oy];
-                        let (top, bottom) = across.rows(x, frame, tap.i0, tap.i1, &tx);
-                        for (ox, px) in dst.chunks_exact_mut(d).enumerate() {
-                            let (top, bottom) = (&top[ox * c..][..c], &bottom[ox * c..][..c]);
-                            for ((((v, &t), &b), s), sh) in feature
-                                .iter_mut()
-                                .zip(top)
-                                .zip(bottom)
-                                .zip(&affine.scale)
-                                .zip(&affine.shift)
-                            {
-                                let resized = t + (b - t) * tap.frac;
-                                *v = (resized * s + sh).max(0.0);
-                            }
-                            for (e, p) in px.iter_mut().zip(projection.chunks_exact(c)) {
-                                *e = dot(&feature, p);
+        .for_each_init(
+            || (AcrossRows::default(), vec![0f32; c]),
+            |(across, feature), (task, dst)| {
+                wide(
+                    #[inline(always)]
+                    || {
+                        for (r, dst) in dst.chunks_exact_mut(out_w * d).enumerate() {
+                            let row = task * rows + r;
+                            let (frame, oy) = (row / out_h, row % out_h);
+                            let tap = ty[oy];
+                            let (top, bottom) = across.rows(x, frame, tap.i0, tap.i1, &tx);
+                            for (ox, px) in dst.chunks_exact_mut(d).enumerate() {
+                                let (top, bottom) = (&top[ox * c..][..c], &bottom[ox * c..][..c]);
+                                for ((((v, &t), &b), s), sh) in feature
+                                    .iter_mut()
+                                    .zip(top)
+                                    .zip(bottom)
+                                    .zip(&affine.scale)
+                                    .zip(&affine.shift)
+                                {
+                                    let resized = t + (b - t) * tap.frac;
+                                    *v = (resized * s + sh).max(0.0);
+                                }
+                                for (e, p) in px.iter_mut().zip(projection.chunks_exact(c)) {
+                                    *e = dot(feature, p);
+                                }
                             }
                         }
-                    }
-                },
-            )
-        });
+                    },
+                )
+            },
+        );
     out
 }
 
@@ -792,6 +794,8 @@ mod tests {
             (1, 1, 4, 3, 3, 1),
             (2, 3, 5, 2, 3, 1),
             (64, 6, 8, 8, 3, 1),
+            // Tasks of three tile rows (six output rows): the last holds five.
+            (35, 20, 16, 12, 3, 1),
         ] {
             let x = Act::from_data(2, h, w, c_in, ramp(2 * h * w * c_in, 0.1));
             let oihw = ramp(c_out * c_in * k * k, 0.7);
@@ -855,6 +859,7 @@ mod tests {
                 shift: ramp(48, 0.6),
             },
         );
+        let pointwise = Conv::new(&ramp(16 * 24, 0.9), [16, 24, 1, 1], 1, None, false);
         let run = || {
             let y = winograd.forward(&x);
             let embedded = resize_affine_relu_project(&y, 80, 112, &bn, &ramp(4 * 16, 2.0));
@@ -865,7 +870,11 @@ mod tests {
                 pool_same(&x, 3, 2, false).data,
                 resize_bilinear_legacy(&x, 20, 28).data,
                 embedded.data,
+                pointwise.forward(&x).data,
+                x.clone().map(|v| v * 0.5 - 0.25).data,
+                x.clone().zip_map(&x, |a, b| a * b + 1.0).data,
             ]
+            .map(|v| v.into_iter().map(f32::to_bits).collect::<Vec<u32>>())
         };
         let levels: Vec<Level> = [Level::Baseline, Level::Avx2, Level::Avx512]
             .into_iter()
