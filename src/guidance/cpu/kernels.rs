@@ -316,24 +316,31 @@ impl Conv {
                     span.fill(0.0);
                     continue;
                 }
-                let row_at = (frame * x.h + iy as usize) * x.w;
-                if x0 >= 0 && x0 as usize + k <= x.w {
-                    // The window's k pixels are adjacent in NHWC: one copy.
-                    let at = (row_at + x0 as usize) * c;
-                    span.copy_from_slice(&x.data[at..at + k * c]);
-                } else {
-                    for kx in 0..k {
-                        let ix = x0 + kx as isize;
-                        let tap = &mut span[kx * c..(kx + 1) * c];
-                        if ix < 0 || ix >= x.w as isize {
-                            tap.fill(0.0);
-                        } else {
-                            let at = (row_at + ix as usize) * c;
-                            tap.copy_from_slice(&x.data[at..at + c]);
-                        }
-                    }
-                }
+                copy_row_span(x, frame, iy as usize, x0, k, span);
             }
+        }
+    }
+}
+
+/// Pixels `x0 .. x0 + n` of row `y` of `frame` into `dst` (`n * c` floats), zeros for those
+/// left or right of the frame: one row of a convolution's window.
+#[inline(always)]
+pub(super) fn copy_row_span(x: &Act, frame: usize, y: usize, x0: isize, n: usize, dst: &mut [f32]) {
+    let c = x.c;
+    let row_at = (frame * x.h + y) * x.w;
+    if x0 >= 0 && x0 as usize + n <= x.w {
+        // The span's pixels are adjacent in NHWC: one copy.
+        let at = (row_at + x0 as usize) * c;
+        dst.copy_from_slice(&x.data[at..at + n * c]);
+        return;
+    }
+    for (j, tap) in dst.chunks_exact_mut(c).enumerate() {
+        let ix = x0 + j as isize;
+        if ix < 0 || ix >= x.w as isize {
+            tap.fill(0.0);
+        } else {
+            let at = (row_at + ix as usize) * c;
+            tap.copy_from_slice(&x.data[at..at + c]);
         }
     }
 }

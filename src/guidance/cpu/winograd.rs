@@ -16,7 +16,7 @@
 
 use rayon::prelude::*;
 
-use super::kernels::{matmul, rows_per_task, Act, PATCH_BUDGET};
+use super::kernels::{copy_row_span, matmul, rows_per_task, Act, PATCH_BUDGET};
 use super::simd::wide;
 
 /// The 16 elements of a transformed 4x4 tile.
@@ -162,24 +162,7 @@ fn gather_patch(x: &Act, frame: usize, y0: usize, x0: usize, patch: &mut [f32]) 
             row.fill(0.0);
             continue;
         }
-        let row_at = (frame * x.h + iy as usize) * x.w;
-        let left = x0 as isize - 1;
-        if left >= 0 && left as usize + 4 <= x.w {
-            // The patch row's 4 pixels are adjacent in NHWC: one copy.
-            let at = (row_at + left as usize) * c;
-            row.copy_from_slice(&x.data[at..at + 4 * c]);
-        } else {
-            for j in 0..4 {
-                let ix = left + j as isize;
-                let dst = &mut row[j * c..(j + 1) * c];
-                if ix < 0 || ix >= x.w as isize {
-                    dst.fill(0.0);
-                } else {
-                    let at = (row_at + ix as usize) * c;
-                    dst.copy_from_slice(&x.data[at..at + c]);
-                }
-            }
-        }
+        copy_row_span(x, frame, iy as usize, x0 as isize - 1, 4, row);
     }
 }
 
