@@ -34,4 +34,5 @@ pub mod model;
 pub mod pack;
 pub mod pipeline;
 pub mod server;
+pub mod simd;
 pub mod vlm;

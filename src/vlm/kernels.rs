@@ -3,6 +3,7 @@
 //! the compiler vectorises them, compiled for AVX-512 and AVX2 and picked at run time; every
 //! copy sums in the same order, so results do not depend on the CPU or the batch.
 
+use crate::simd::wide;
 use anyhow::Result;
 use candle_core::{Storage, Tensor};
 use rayon::prelude::*;
@@ -75,31 +76,10 @@ pub fn fast() -> bool {
 /// A dot product with a fixed summation order (on every CPU the same result): 64 strided
 /// partial sums, combined pairwise, then the tail.
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the features this copy is compiled for.
-            return unsafe { dot_avx512(a, b) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { dot_avx2(a, b) };
-        }
-    }
-    dot_portable(a, b)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn dot_avx512(a: &[f32], b: &[f32]) -> f32 {
-    dot_portable(a, b)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
-    dot_portable(a, b)
+    wide(
+        #[inline(always)]
+        || dot_portable(a, b),
+    )
 }
 
 /// Written so that the compiler vectorises it: the `LANES` accumulators are independent.
@@ -140,31 +120,10 @@ pub fn combine_pairwise(acc: &mut [f32]) -> f32 {
 
 /// `y += a · x`.
 pub fn axpy(a: f32, x: &[f32], y: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the features this copy is compiled for.
-            return unsafe { axpy_avx512(a, x, y) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { axpy_avx2(a, x, y) };
-        }
-    }
-    axpy_portable(a, x, y)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn axpy_avx512(a: f32, x: &[f32], y: &mut [f32]) {
-    axpy_portable(a, x, y)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn axpy_avx2(a: f32, x: &[f32], y: &mut [f32]) {
-    axpy_portable(a, x, y)
+    wide(
+        #[inline(always)]
+        || axpy_portable(a, x, y),
+    )
 }
 
 #[inline(always)]

@@ -128,17 +128,18 @@ fn reread_if_faster(
     }
     // The read probe reads the start of the file least on 2 MiB pages, and looks at that file's
     // pages before and after.
-    let files: Vec<MappingPages> = weights
-        .file_ranges()
-        .into_iter()
-        .map(|range| MappingPages::of_ranges(&[range]).unwrap_or_default())
+    let ranges = weights.file_ranges();
+    let smaps = std::fs::read_to_string("/proc/self/smaps").unwrap_or_default();
+    let files: Vec<MappingPages> = ranges
+        .iter()
+        .map(|&range| MappingPages::from_smaps(&smaps, &[range]))
         .collect();
     let (index, file_before) = files
         .iter()
         .enumerate()
         .min_by(|a, b| a.1.huge_share().total_cmp(&b.1.huge_share()))?;
     let (read_time, read) = weights.reread_start(index, probe_bytes)?;
-    let file_after = MappingPages::of_ranges(&[weights.file_ranges()[index]]).unwrap_or_default();
+    let file_after = MappingPages::of_ranges(&[ranges[index]]).unwrap_or_default();
     let gained = file_after
         .on_huge_pages
         .saturating_sub(file_before.on_huge_pages);

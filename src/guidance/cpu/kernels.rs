@@ -11,9 +11,9 @@
 
 use rayon::prelude::*;
 
-use super::simd::wide;
 use super::winograd::Winograd;
 use crate::guidance::ops::same_padding;
+use crate::simd::wide;
 
 /// An NHWC activation.
 #[derive(Debug, Clone, PartialEq)]
@@ -847,7 +847,7 @@ mod tests {
 
     #[test]
     fn every_instruction_set_computes_the_same_bits() {
-        use crate::guidance::cpu::simd::{detected, tests_only::force, Level};
+        use crate::simd::{detected, tests_only::force, Level};
         let x = Act::from_data(2, 10, 14, 24, ramp(2 * 10 * 14 * 24, 0.3));
         let bn = Affine {
             scale: ramp(16, 0.5),

@@ -9,7 +9,6 @@
 //! upsample are separate passes over memory. The candle backend stays for other devices.
 
 pub mod kernels;
-mod simd;
 mod winograd;
 
 use anyhow::Result;

@@ -17,7 +17,7 @@
 use rayon::prelude::*;
 
 use super::kernels::{copy_row_span, matmul, rows_per_task, Act, PATCH_BUDGET};
-use super::simd::wide;
+use crate::simd::wide;
 
 /// The 16 elements of a transformed 4x4 tile.
 const TILE: usize = 16;

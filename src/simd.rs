@@ -1,12 +1,14 @@
-//! The kernels' own loops (Winograd's transforms, depthwise convolutions, pooling, resizing,
-//! element-wise maps) compiled for the widest vectors the CPU has, chosen at run time.
+//! Plain Rust loops compiled for the widest vectors the CPU has, chosen at run time: LaneNet's
+//! CPU kernels (Winograd's transforms, depthwise convolutions, pooling, resizing, element-wise
+//! maps) and the VLM's f32 matrix-vector kernels (`vlm::kernels`).
 //!
-//! The crate is built for baseline x86-64, so without this those loops run on 128-bit SSE2
+//! The crate is built for baseline x86-64, so without this such loops run on 128-bit SSE2
 //! while gemm's products already pick AVX2 or AVX-512 at run time. [`wide`] runs a closure
 //! inside a function compiled with AVX-512 (F, BW, DQ, VL) or AVX2 and FMA enabled, into which
-//! the closure is inlined. Rust never contracts `a * b + c` into a fused multiply-add on its
-//! own and the loops keep their order of operations, so every path computes the same bits;
-//! only the width of the instructions changes.
+//! the closure is inlined (mark it, and what it calls, `#[inline(always)]`). Rust never
+//! contracts `a * b + c` into a fused multiply-add on its own (`mul_add` is fused on every
+//! level) and the loops keep their order of operations, so every level computes the same
+//! bits; only the width of the instructions changes.
 
 use std::sync::OnceLock;
 
