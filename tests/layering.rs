@@ -1,7 +1,7 @@
 //! The module layering of `src/`, read from the source: every `crate::<module>` path a module
 //! names (in `use` items, paths and doc links alike) must point to a module it may build on.
 //!
-//! From the bottom: `decode`, `can`, `guidance`, `vlm` → `model` (the seam) → `pack` → `pipeline` (the real
+//! From the bottom: `simd` (vector-width dispatch), `decode`, `can`, `guidance`, `vlm` → `model` (the seam) → `pack` → `pipeline` (the real
 //! model); `server` and `eval` build on those and never on each other; `cli` and the binaries
 //! compose everything.
 
@@ -13,15 +13,16 @@ use regex::Regex;
 /// The top-level modules each module may name. A module may always name itself.
 fn allowed() -> BTreeMap<&'static str, &'static [&'static str]> {
     BTreeMap::from([
+        ("simd", &[][..]),
         ("decode", &[][..]),
         ("can", &[][..]),
-        ("guidance", &["decode"][..]),
-        ("vlm", &["decode"][..]),
+        ("guidance", &["decode", "simd"][..]),
+        ("vlm", &["decode", "simd"][..]),
         ("model", &["can"][..]),
         ("pack", &["can", "model"][..]),
         (
             "pipeline",
-            &["decode", "can", "guidance", "vlm", "model", "pack"][..],
+            &["decode", "can", "guidance", "vlm", "model", "pack", "simd"][..],
         ),
         ("server", &["decode", "can", "model"][..]),
         ("eval", &["decode", "can", "model", "pack"][..]),
@@ -29,6 +30,7 @@ fn allowed() -> BTreeMap<&'static str, &'static [&'static str]> {
             "cli",
             &[
                 "decode", "can", "guidance", "vlm", "model", "pack", "pipeline", "server", "eval",
+                "simd",
             ][..],
         ),
     ])
